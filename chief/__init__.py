@@ -1,0 +1,1 @@
+"""The chief of an IPE run: best-learner selection, beta by eq. (2), the guide, the learning curve."""

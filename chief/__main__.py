@@ -1,0 +1,59 @@
+"""python -m chief: the chief of a run."""
+
+from __future__ import annotations
+
+from proto import Keys, RunConfig
+from proto.runtime import (
+    EXIT_BAD_INPUT,
+    EXIT_FAILED,
+    EXIT_INTERRUPTED,
+    EXIT_PEER_MISSING,
+    fail,
+    parse,
+    setup_logging,
+    stop_event,
+)
+from proto.transport import TransportError, close_session, open_session
+
+
+def main(args: list[str] | None = None) -> int:
+    cfg = parse(RunConfig, "IPE chief: picks the best learner and beta (eq. 2) every M time steps.", args)
+    log = setup_logging("chief")
+    stop = stop_event()
+    keys = Keys(cfg.run)
+    try:
+        session = open_session(cfg, wait_s=cfg.peer_timeout)
+    except TransportError as exc:
+        fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
+             EXIT_PEER_MISSING)
+    chief = None
+    token = None
+    try:
+        if any(r.ok is not None for r in session.liveliness().get(keys.alive("chief", 0), timeout=2.0)):
+            fail(f"a chief of run {cfg.run} is already running", EXIT_BAD_INPUT)
+        from chief.server import Chief, ChiefError
+
+        cfg.write(cfg.run_path() / "config.json")
+        chief = Chief(cfg, session, out=lambda line: print(line, flush=True))
+        token = session.liveliness().declare_token(keys.alive("chief", 0))
+        log.info("chief of run %s: waiting for %d learners (up to %.0f s)", cfg.run, cfg.learners,
+                 cfg.start_timeout)
+        try:
+            code = chief.serve(stop)
+        except ChiefError as exc:
+            log.error("%s", exc)
+            return EXIT_PEER_MISSING
+        if stop.is_set():
+            chief.write_results()
+            return EXIT_INTERRUPTED
+        return code if code in (0, 1) else EXIT_FAILED
+    finally:
+        if token is not None:
+            token.undeclare()
+        if chief is not None:
+            chief.close()
+        close_session(session)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,60 @@
+"""The chief's decisions, algorithm-agnostic and free of transport: eq. (2), eq. (3), best selection."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping, Sequence
+
+
+def update_beta(beta: float, d_best: float, d_change: float, d_search: float, rho: float,
+                beta_min: float = 1e-3, beta_max: float = 1e3) -> float:
+    """Eq. (2): double beta when D_best >= 1.5 max(rho D_change, d_search), halve it when
+    D_best < max(rho D_change, d_search) / 1.5, keep it in between; clamp to [beta_min, beta_max].
+
+    The doubling test is >= as eq. (2) prints it (the P3S code uses >), DESIGN "Edge cases".
+    """
+    threshold = max(rho * d_change, d_search)
+    if d_best >= 1.5 * threshold:
+        beta = 2.0 * beta
+    elif d_best < threshold / 1.5:
+        beta = beta / 2.0
+    return min(max(beta, beta_min), beta_max)
+
+
+def period_distances(reports: Mapping[int, float], best: int) -> tuple[float | None, float | None]:
+    """Eq. (3) from one period's distance reports {learner: E[D(pi^i, pi^b)]}, b = the period's best.
+
+    D_best: mean over the reports of learners i != b (None if there is none).
+    D_change: b's own report, i.e. how far b moved from its snapshot phi^b (None if b did not report,
+    e.g. guide 0, which has no best learner).
+    """
+    others = [d for i, d in reports.items() if i != best]
+    d_best = sum(others) / len(others) if others else None
+    return d_best, reports.get(best)
+
+
+def select_best(recent: Mapping[int, Sequence[float]], candidates: Iterable[int], recent_episodes: int,
+                fallback: int) -> int:
+    """b = argmax over candidates of the mean of its last E_r episodic rewards (section 3).
+
+    A learner with fewer than E_r episodes is judged on those it has; one with none cannot be best.
+    Ties go to the lower id. With no candidate that has an episode, `fallback` is kept.
+    """
+    best, best_score = fallback, -math.inf
+    for i in sorted(candidates):
+        rewards = list(recent.get(i, ()))[-recent_episodes:]
+        if not rewards:
+            continue
+        score = sum(rewards) / len(rewards)
+        if score > best_score:
+            best, best_score = i, score
+    return best
+
+
+def stop_time_step(period_t: int, env_steps_done: int, budget: int, alive: int) -> int:
+    """The time step at which live learners stop so that the run spends exactly its budget:
+    environment steps = sum of every learner's steps, shared equally among the live ones."""
+    remaining = budget - env_steps_done
+    if remaining <= 0 or alive <= 0:
+        return period_t
+    return period_t + -(-remaining // alive)

@@ -1,0 +1,369 @@
+"""The chief process: collects rewards and reports, picks b and beta every M steps, publishes guides.
+
+DESIGN step 4 per period k: once period k's reports are in (or the barrier timeout passes, or the
+missing learners' liveliness tokens are gone), D_best and D_change by eq. (3), beta by eq. (2),
+b_new by the mean of the last E_r episodic rewards, phi^{b_new} fetched from learner b_new, and
+guide k = (k, b_new, beta, phi^{b_new}) published.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import json
+import logging
+import queue
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from chief.logic import period_distances, select_best, stop_time_step, update_beta
+from proto import (
+    ChiefStatus,
+    Control,
+    DistanceReport,
+    EpisodeReward,
+    EvalResult,
+    Guide,
+    Keys,
+    LearnerRow,
+    LearnerStatus,
+    PolicyReply,
+    RejectCounter,
+    RunConfig,
+)
+from proto.transport import BLOCK, AliveSet
+
+log = logging.getLogger("chief")
+
+
+class ChiefError(RuntimeError):
+    pass
+
+
+@dataclass
+class LearnerView:
+    """What the chief knows of one learner."""
+
+    recent: collections.deque
+    episodes: int = 0
+    last_reward: float | None = None
+    status: LearnerStatus | None = None
+    env_steps: int = 0
+    t: int = 0
+    ever_alive: bool = False
+    evals: dict[int, float] = field(default_factory=dict)
+
+
+class Chief:
+    def __init__(self, cfg: RunConfig, session: zenoh.Session, out=print):
+        self.cfg = cfg
+        self.session = session
+        self.keys = Keys(cfg.run)
+        self.out = out
+        self.rejects = RejectCounter(log)
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        n = cfg.learners
+        self.view = {i: LearnerView(recent=collections.deque(maxlen=cfg.recent_episodes)) for i in range(n)}
+        self.reports: dict[int, dict[int, DistanceReport]] = collections.defaultdict(dict)
+        self.report_first_seen: dict[int, float] = {}
+        self.evals: dict[int, dict[int, EvalResult]] = collections.defaultdict(dict)
+        self.beta = cfg.beta_init
+        self.best = -1
+        self.period = 0  # the last period whose guide has been published
+        self.d_best: float | None = None
+        self.d_change: float | None = None
+        self.guide: Guide | None = None
+        self._guide_bytes: bytes | None = None
+        self.phase = "start"
+        self.started_at = time.monotonic()
+        self.t0_run: float | None = None
+        self.period_log: list[dict] = []
+        self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
+        self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
+        self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
+        put = self.inbox.put
+        self.decls = [
+            session.declare_subscriber(self.keys.episode("*"), lambda s: put((EpisodeReward, s))),
+            session.declare_subscriber(self.keys.report("*"), lambda s: put((DistanceReport, s))),
+            session.declare_subscriber(self.keys.evaluation("*"), lambda s: put((EvalResult, s))),
+            session.declare_subscriber(self.keys.learner_status("*"), lambda s: put((LearnerStatus, s))),
+            session.declare_queryable(self.keys.guide, self._on_guide_query),
+        ]
+        self.alive = AliveSet(session, self.keys.alive_all("learner"), self._on_alive_change)
+
+    # --- Zenoh callbacks -------------------------------------------------------------------------
+    def _on_guide_query(self, query: zenoh.Query) -> None:
+        with query:
+            if self._guide_bytes is not None:
+                query.reply(self.keys.guide, self._guide_bytes)
+
+    def _on_alive_change(self, i: int, alive: bool) -> None:
+        self.inbox.put(("alive", (i, alive)))
+
+    # --- ingest ----------------------------------------------------------------------------------
+    def _learner_of(self, msg, key: str, kind: str) -> int | None:
+        i = msg.learner
+        if not 0 <= i < self.cfg.learners or Keys.last_chunk_int(key, 2) != i:
+            self.rejects.reject(kind, f"learner id {i} outside the run or not its key", key)
+            return None
+        return i
+
+    def _ingest(self, item) -> None:
+        kind, obj = item
+        if kind == "alive":
+            i, up = obj
+            if 0 <= i < self.cfg.learners:
+                if up:
+                    self.view[i].ever_alive = True
+                log.info("learner %d %s", i, "joined" if up else "is gone (liveliness token dropped)")
+            return
+        key = str(obj.key_expr)
+        msg = self.rejects.decode(kind, obj.payload.to_bytes(), key)
+        if msg is None:
+            return
+        i = self._learner_of(msg, key, kind.KIND)
+        if i is None:
+            return
+        v = self.view[i]
+        if kind is EpisodeReward:
+            v.recent.append(msg.reward)
+            v.episodes += 1
+            v.last_reward = msg.reward
+        elif kind is DistanceReport:
+            if msg.period not in self.reports or i not in self.reports[msg.period]:
+                self.report_first_seen.setdefault(msg.period, time.monotonic())
+            self.reports[msg.period][i] = msg
+            v.env_steps = max(v.env_steps, msg.env_steps)
+            v.t = max(v.t, msg.t)
+        elif kind is LearnerStatus:
+            v.status = msg
+            v.env_steps = max(v.env_steps, msg.env_steps)
+            v.t = max(v.t, msg.t)
+        elif kind is EvalResult:
+            self.evals[msg.index][i] = msg
+            v.evals[msg.index] = msg.mean_return
+
+    def drain(self, timeout: float) -> None:
+        try:
+            item = self.inbox.get(timeout=timeout)
+        except queue.Empty:
+            return
+        while True:
+            try:
+                self._ingest(item)
+            except Exception:  # a message never kills the chief
+                log.exception("error while handling a message")
+            try:
+                item = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def live(self) -> set[int]:
+        return self.alive.snapshot()
+
+    def running(self) -> set[int]:
+        """Live learners that have not reached the end of their budget."""
+        return {i for i in self.live() if not (self.view[i].status and self.view[i].status.phase == "done")}
+
+    def env_steps(self) -> int:
+        return sum(v.env_steps for v in self.view.values())
+
+    def fetch_policy(self, i: int, period: int | None, timeout: float = 10.0) -> PolicyReply | None:
+        """Ask learner i for phi^i (the snapshot it took at t = period * M when `period` is given)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for reply in self.session.get(self.keys.policy(i), timeout=2.0):
+                if reply.ok is None:
+                    continue
+                pol = self.rejects.decode(PolicyReply, reply.ok.payload.to_bytes(), self.keys.policy(i))
+                if pol is not None and pol.learner == i and (period is None or pol.period >= period):
+                    return pol
+            if i not in self.live():
+                return None
+            self.drain(0.05)  # a learner still on its way to the barrier: keep ingesting meanwhile
+        return None
+
+    def _publish_guide(self, g: Guide) -> None:
+        self.guide = g
+        self._guide_bytes = g.encode()
+        self.pub_guide.put(self._guide_bytes)
+
+    # --- the protocol ----------------------------------------------------------------------------
+    def start(self) -> bool:
+        """Wait for the N learners (or --start-timeout), then publish guide 0 with phi^init."""
+        live = self.live()
+        waited = time.monotonic() - self.started_at
+        if len(live) < self.cfg.learners and waited < self.cfg.start_timeout:
+            return False
+        if not live:
+            raise ChiefError(f"no learner of run {self.cfg.run} appeared within {self.cfg.start_timeout:.0f} s")
+        if len(live) < self.cfg.learners:
+            log.warning("starting with %d of %d learners after %.0f s", len(live), self.cfg.learners, waited)
+        # Algorithm 1, line 1: phi^1 = ... = phi^N = phi^b; every learner initialised identically from the
+        # run seed, so any learner's t = 0 policy is the common initialisation.
+        pol = None
+        for i in sorted(live):
+            pol = self.fetch_policy(i, None)
+            if pol is not None:
+                break
+        if pol is None:
+            raise ChiefError("no learner answered a policy query")
+        t_stop = stop_time_step(0, 0, self.cfg.env_steps, len(live))
+        self._publish_guide(Guide(period=0, t=0, best=-1, beta=self.beta, params=pol.params, t_stop=t_stop))
+        self.phase = "run"
+        self.t0_run = time.monotonic()
+        log.info("run %s started: %d learners, %d env steps, t_stop %d", self.cfg.run, len(live),
+                 self.cfg.env_steps, t_stop)
+        return True
+
+    def period_ready(self, k: int) -> bool:
+        got = self.reports.get(k, {})
+        waiting_for = self.running() - set(got)
+        if not got:
+            return False
+        if not waiting_for:
+            return True
+        if time.monotonic() - self.report_first_seen[k] > self.cfg.barrier_timeout:
+            log.warning("period %d: no report from %s within %.0f s; going on", k, sorted(waiting_for),
+                        self.cfg.barrier_timeout)
+            return True
+        return False
+
+    def end_period(self, k: int) -> None:
+        cfg = self.cfg
+        reports = {i: r.distance for i, r in self.reports.pop(k, {}).items()}
+        self.report_first_seen.pop(k, None)
+        prev_best = self.best
+        d_best, d_change = period_distances(reports, prev_best)
+        # Guide 0 has no best learner (b = -1): nothing moved "unguided", so D_change counts as 0.
+        self.d_best, self.d_change = d_best, d_change
+        if d_best is not None:
+            self.beta = update_beta(self.beta, d_best, d_change or 0.0, cfg.d_search, cfg.rho,
+                                    cfg.beta_min, cfg.beta_max)
+        live = self.live()
+        candidates = live & set(reports) or live
+        fallback = prev_best if prev_best in candidates else min(candidates, default=prev_best)
+        recent = {i: self.view[i].recent for i in candidates}
+        b_new = select_best(recent, candidates, cfg.recent_episodes, fallback)
+        pol = None
+        tried = set()
+        while pol is None and b_new not in tried and b_new >= 0:
+            tried.add(b_new)
+            pol = self.fetch_policy(b_new, k if cfg.barrier else None)
+            if pol is None:
+                log.warning("period %d: learner %d did not answer the policy query", k, b_new)
+                rest = candidates - tried
+                if rest:
+                    b_new = select_best({i: self.view[i].recent for i in rest}, rest, cfg.recent_episodes,
+                                        min(rest))
+        if pol is None:  # keep the previous reference
+            assert self.guide is not None
+            b_new, params = prev_best, self.guide.params
+        else:
+            params = pol.params
+        self.best = b_new
+        running = self.running()
+        t_stop = stop_time_step(k * cfg.period, self.env_steps(), cfg.env_steps, max(len(running), 1))
+        if self.guide is not None and not running:
+            t_stop = self.guide.t_stop
+        self._publish_guide(Guide(period=k, t=k * cfg.period, best=b_new, beta=self.beta, params=params,
+                                  t_stop=t_stop, d_best=d_best, d_change=d_change))
+        self.period = k
+        means = {i: (sum(v.recent) / len(v.recent) if v.recent else None) for i, v in self.view.items()}
+        row = {"period": k, "t": k * cfg.period, "env_steps": self.env_steps(), "beta": self.beta, "best": b_new,
+               "d_best": d_best, "d_change": d_change, "reports": reports, "mean_rewards": means}
+        self.period_log.append(row)
+        fmt = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
+        self.out(f"period {k:5d} t {k * cfg.period:7d} env_steps {self.env_steps():8d} beta {self.beta:8.4g} "
+                 f"b {b_new} D_best {fmt(d_best)} D_change {fmt(d_change)} "
+                 f"R {' '.join(fmt(means[i]) for i in sorted(means))} eval {fmt(self.best_eval())}")
+
+    def best_eval(self) -> float | None:
+        if not self.evals:
+            return None
+        last = max(self.evals)
+        return max(e.mean_return for e in self.evals[last].values())
+
+    def status(self) -> ChiefStatus:
+        live = self.live()
+        rows = []
+        for i, v in self.view.items():
+            st = v.status
+            rows.append(LearnerRow(
+                learner=i, alive=i in live, t=v.t, env_steps=v.env_steps, last_reward=v.last_reward,
+                mean_reward=(sum(v.recent) / len(v.recent)) if v.recent else None, episodes=v.episodes,
+                updates_per_s=st.updates_per_s if st else 0.0, last_eval=st.last_eval if st else None,
+                phase=st.phase if st else "-").__dict__)
+        t = max((v.t for v in self.view.values()), default=0)
+        return ChiefStatus(period=self.period, t=t, env_steps=self.env_steps(), env_steps_budget=self.cfg.env_steps,
+                           beta=self.beta, best=self.best, learners=rows, d_best=self.d_best, d_change=self.d_change,
+                           best_eval=self.best_eval(), elapsed_s=time.monotonic() - self.started_at, phase=self.phase)
+
+    def finished(self) -> bool:
+        """Every learner that ever ran is done or gone, and none is running."""
+        return self.phase == "run" and not self.running() and any(v.ever_alive for v in self.view.values())
+
+    def finish(self) -> int:
+        total = self.env_steps()
+        expected = sum(v.status.transitions_sent for v in self.view.values() if v.status is not None)
+        self.phase = "done"
+        self.pub_status.put(self.status().encode())
+        self.pub_control.put(Control(command="exit", reason="budget reached" if total >= self.cfg.env_steps
+                                     else "no learner left", expected_transitions=expected).encode())
+        self.write_results()
+        secs = time.monotonic() - (self.t0_run or self.started_at)
+        self.out(f"done: {total} of {self.cfg.env_steps} env steps in {secs:.1f} s "
+                 f"({1e4 * secs / max(total, 1):.2f} s per 10k env steps), best eval {self.best_eval()}")
+        if total < self.cfg.env_steps:
+            log.error("the run ended with %d of %d env steps", total, self.cfg.env_steps)
+            return 1
+        return 0
+
+    def write_results(self) -> None:
+        """The learning curve (section 4.2: max over learners of the 10-episode means) and the periods."""
+        out = self.cfg.run_path()
+        out.mkdir(parents=True, exist_ok=True)
+        n = self.cfg.learners
+        with open(out / "curve.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(n)])
+            for idx in sorted(self.evals):
+                ev = self.evals[idx]
+                w.writerow([idx, max(e.env_steps for e in ev.values()), max(e.mean_return for e in ev.values())]
+                           + [ev[i].mean_return if i in ev else "" for i in range(n)])
+        with open(out / "periods.jsonl", "w") as f:
+            for row in self.period_log:
+                f.write(json.dumps(row) + "\n")
+
+    def serve(self, stop) -> int:
+        next_status = 0.0
+        last_running = time.monotonic()
+        while not stop.is_set():
+            self.drain(0.02)
+            if self.phase == "start":
+                self.start()
+            elif self.phase == "run":
+                k = self.period + 1
+                while self.period_ready(k):
+                    self.end_period(k)
+                    k += 1
+                if self.finished():
+                    return self.finish()
+                if self.live():
+                    last_running = time.monotonic()
+                elif time.monotonic() - last_running > self.cfg.peer_timeout:
+                    log.error("no learner alive for %.0f s", self.cfg.peer_timeout)
+                    return self.finish() or 1
+            now = time.monotonic()
+            if now >= next_status:
+                self.pub_status.put(self.status().encode())
+                next_status = now + self.cfg.status_period
+        return 130
+
+    def close(self) -> None:
+        self.alive.undeclare()
+        for d in self.decls:
+            d.undeclare()

@@ -1,0 +1,1 @@
+"""Learner i of an IPE run: env copy, TD3 with the IPE term, and its side of the protocol."""

@@ -1,0 +1,71 @@
+"""python -m learner --id I: one learner of a run."""
+
+from __future__ import annotations
+
+from proto import Keys, LearnerConfig
+from proto.runtime import (
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_PEER_MISSING,
+    EXIT_TRANSPORT,
+    fail,
+    parse,
+    setup_logging,
+    stop_event,
+)
+from proto.transport import TransportError, close_session, open_session, wait_alive
+
+
+def main(args: list[str] | None = None) -> int:
+    cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
+    log = setup_logging(f"learner{cfg.id}")
+    from learner.envs import EnvError, make_env
+
+    # Bad input is refused before anything is started.
+    try:
+        make_env(cfg.env).close()
+    except EnvError as exc:
+        fail(str(exc), EXIT_BAD_INPUT)
+    stop = stop_event()
+    keys = Keys(cfg.run)
+    try:
+        session = open_session(cfg, wait_s=cfg.peer_timeout)
+    except TransportError as exc:
+        fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
+             EXIT_PEER_MISSING)
+    learner = None
+    token = None
+    try:
+        if any(r.ok is not None for r in session.liveliness().get(keys.alive("learner", cfg.id), timeout=2.0)):
+            fail(f"learner {cfg.id} of run {cfg.run} is already running", EXIT_BAD_INPUT)
+        log.info("waiting up to %.0f s for the chief of run %s", cfg.peer_timeout, cfg.run)
+        if not wait_alive(session, keys.alive("chief", 0), cfg.peer_timeout):
+            fail(f"the chief of run {cfg.run} did not appear within {cfg.peer_timeout:.0f} s "
+                 f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
+                 EXIT_PEER_MISSING)
+        from learner.agent import Learner, PeerLost
+
+        learner = Learner(cfg, session)
+        token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
+        try:
+            learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)
+            learner.run(stop)
+        except PeerLost as exc:
+            fail(str(exc), EXIT_PEER_MISSING)
+        if stop.is_set():
+            log.info("stopped by signal at t = %d", learner.t)
+            return EXIT_INTERRUPTED
+        log.info("done at t = %d (%d env steps, %d updates)", learner.t, learner.env_steps, learner.td3.updates)
+        learner.wait_exit(timeout=60.0)
+        return EXIT_OK
+    finally:
+        if token is not None:
+            token.undeclare()
+        if learner is not None:
+            learner.close()
+        close_session(session)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,394 @@
+"""Learner i of an IPE run: its env copy E^i, its TD3, and its side of the protocol.
+
+The time-step loop follows Algorithm 1 (Appendix B) for one i: act (uniform random while
+t < T_initial, else pi^i(s) + N(0, sigma^2)), publish the transition, N updates on mini-batches
+from D, and at t = kM the distance report and the period barrier (DESIGN step 3-5).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+
+import numpy as np
+import torch
+import zenoh
+
+from learner.envs import ActionScale, make_env
+from learner.td3 import TD3, Batch, TD3Params
+from proto import (
+    Control,
+    DistanceReport,
+    EpisodeReward,
+    EvalResult,
+    Guide,
+    Keys,
+    LearnerConfig,
+    LearnerStatus,
+    PolicyReply,
+    RejectCounter,
+    SampleReply,
+    SampleRequest,
+    Transition,
+)
+from proto.transport import BLOCK
+
+log = logging.getLogger("learner")
+
+
+class PeerLost(RuntimeError):
+    """The replay server or the chief is gone for longer than --peer-timeout."""
+
+
+def derived_seed(seed: int, i: int, stream: int) -> int:
+    """Learner i's seed for one purpose (env, noise, eval), derived from the run seed."""
+    return int(np.random.SeedSequence([seed, i, stream]).generate_state(1)[0])
+
+
+def to_numpy_params(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+    return {k: v.numpy() for k, v in params.items()}
+
+
+def to_torch_params(params: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in params.items()}
+
+
+class Sampler:
+    """Keeps `depth` sample queries in flight so that an update never waits on the network."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, learner: int, batches: int, batch_size: int,
+                 depth: int, timeout: float):
+        self.session = session
+        self.key = keys.replay_sample
+        self.request = SampleRequest(learner=learner, batches=batches, batch_size=batch_size).encode()
+        self.depth = depth
+        self.timeout = timeout
+        self.pending: collections.deque = collections.deque()
+        self.rejects = RejectCounter(log)
+
+    def _issue(self) -> None:
+        self.pending.append(self.session.get(self.key, payload=self.request, timeout=self.timeout))
+
+    def next(self, give_up_at: float) -> SampleReply:
+        """The next reply; re-asks while the buffer is empty or a reply is lost."""
+        while True:
+            while len(self.pending) < self.depth:
+                self._issue()
+            handler = self.pending.popleft()
+            self._issue()
+            got = None
+            for reply in handler:
+                if reply.ok is not None:
+                    got = self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
+                break
+            if got is not None:
+                return got
+            if time.monotonic() > give_up_at:
+                raise PeerLost("no sample reply from the replay server")
+            time.sleep(0.01)  # pacing while the buffer fills or the server restarts
+
+
+class Learner:
+    def __init__(self, cfg: LearnerConfig, session: zenoh.Session):
+        self.cfg = cfg
+        self.i = cfg.id
+        self.session = session
+        self.keys = Keys(cfg.run)
+        self.rejects = RejectCounter(log)
+        torch.set_num_threads(cfg.torch_threads)
+
+        self.env = make_env(cfg.env)
+        self.eval_env = make_env(cfg.env)
+        self.scale = ActionScale(self.env.action_space)
+        obs_dim = self.env.observation_space.shape[0]
+        act_dim = self.env.action_space.shape[0]
+        self.act_dim = act_dim
+        self._center = torch.as_tensor(self.scale.center)
+        self._half = torch.as_tensor(self.scale.half)
+        params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
+                           policy_delay=cfg.policy_delay, target_noise=cfg.target_noise,
+                           noise_clip=cfg.noise_clip, distance=cfg.distance)
+        self.td3 = TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, self.i, 1))
+        self.rng = np.random.default_rng(derived_seed(cfg.seed, self.i, 2))
+        self.env.action_space.seed(derived_seed(cfg.seed, self.i, 3))
+        self.env_seed = derived_seed(cfg.seed, self.i, 0) % (2**31)
+        self.eval_seed = derived_seed(cfg.seed, self.i, 4) % (2**31)
+
+        # Run state.
+        self.t = 0
+        self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
+        self.episodes = 0
+        self.transitions_sent = 0
+        self.last_reward: float | None = None
+        self.last_eval: float | None = None
+        self.eval_index = 0
+        self.guide: Guide | None = None
+        self.beta = cfg.beta_init
+        self.best = -1
+        self.t_stop = cfg.time_steps
+        self.phase = "wait"
+        self.exit_requested = threading.Event()
+
+        # Guides arrive on a Zenoh thread; the loop takes the newest under this condition.
+        self._cond = threading.Condition()
+        self._newest: Guide | None = None
+        self._chief_alive = threading.Event()
+        self._chief_lost_at: float | None = None
+
+        self.pub_transition = session.declare_publisher(self.keys.transitions(self.i), congestion_control=BLOCK)
+        self.pub_episode = session.declare_publisher(self.keys.episode(self.i), congestion_control=BLOCK)
+        self.pub_report = session.declare_publisher(self.keys.report(self.i), congestion_control=BLOCK)
+        self.pub_eval = session.declare_publisher(self.keys.evaluation(self.i), congestion_control=BLOCK)
+        self.pub_status = session.declare_publisher(self.keys.learner_status(self.i), congestion_control=BLOCK)
+        self._policy_reply = self._snapshot_policy()
+        self.decls = [
+            session.declare_subscriber(self.keys.guide, self._on_guide),
+            session.declare_subscriber(self.keys.control, self._on_control),
+            session.declare_queryable(self.keys.policy(self.i), self._on_policy_query),
+            session.liveliness().declare_subscriber(self.keys.alive("chief", 0), self._on_chief_alive, history=True),
+        ]
+        self.sampler = Sampler(session, self.keys, self.i, max(cfg.n_updates, 1), cfg.batch_size,
+                               cfg.prefetch, timeout=10.0)
+        self._rate = (time.monotonic(), 0, 0)
+        self.updates_per_s = 0.0
+        self.steps_per_s = 0.0
+        self._next_status = 0.0
+
+    # --- Zenoh callbacks (decode and hand over; no work here) ------------------------------------
+    def _on_guide(self, sample: zenoh.Sample) -> None:
+        g = self.rejects.decode(Guide, sample.payload.to_bytes(), str(sample.key_expr))
+        if g is not None:
+            self._offer_guide(g)
+
+    def _offer_guide(self, g: Guide) -> None:
+        if not -1 <= g.best < self.cfg.learners:
+            self.rejects.reject(Guide.KIND, f"best learner {g.best} outside the run")
+            return
+        with self._cond:
+            if self._newest is None or g.period > self._newest.period or (
+                    g.period == self._newest.period and g.t_stop != self._newest.t_stop):
+                self._newest = g
+                self._cond.notify_all()
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(Control, sample.payload.to_bytes(), str(sample.key_expr))
+        if msg is not None and msg.command == "exit":
+            self.exit_requested.set()
+            with self._cond:
+                self._cond.notify_all()
+
+    def _on_policy_query(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.keys.policy(self.i), self._policy_reply)
+
+    def _on_chief_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._chief_alive.set()
+            self._chief_lost_at = None
+        else:
+            self._chief_alive.clear()
+            self._chief_lost_at = time.monotonic()
+            with self._cond:
+                self._cond.notify_all()
+
+    # --- protocol pieces -------------------------------------------------------------------------
+    def _snapshot_policy(self) -> bytes:
+        period = self.t // self.cfg.period
+        return PolicyReply(learner=self.i, t=self.t, period=period,
+                           params=to_numpy_params(self.td3.policy_params())).encode()
+
+    def _check_chief(self) -> None:
+        lost = self._chief_lost_at
+        if lost is not None and time.monotonic() - lost > self.cfg.peer_timeout:
+            raise PeerLost(f"the chief of run {self.cfg.run} has been gone for {self.cfg.peer_timeout:.0f} s")
+
+    def fetch_initial_guide(self, timeout: float) -> None:
+        """Ask the chief for its current guide (a late joiner gets the run's current one)."""
+        deadline = time.monotonic() + timeout
+        while self._newest is None and not self.exit_requested.is_set():
+            for reply in self.session.get(self.keys.guide, timeout=2.0):
+                if reply.ok is not None:
+                    g = self.rejects.decode(Guide, reply.ok.payload.to_bytes(), self.keys.guide)
+                    if g is not None:
+                        self._offer_guide(g)
+            if self._newest is not None:
+                break
+            self._check_chief()
+            if time.monotonic() > deadline:
+                raise PeerLost(f"the chief of run {self.cfg.run} gave no guide within {timeout:.0f} s")
+            with self._cond:
+                self._cond.wait(0.5)  # a published guide wakes us earlier
+        g = self._newest
+        if g is not None and g.period > 0:
+            # A learner joining a running run: take the run's clock and start from phi^b.
+            self.t = g.t
+            self.td3.actor.load_state_dict(to_torch_params(g.params))
+            self.td3.actor_t.load_state_dict(self.td3.actor.state_dict())
+            log.info("joined run %s at period %d (t = %d), policy initialised from learner %d",
+                     self.cfg.run, g.period, g.t, g.best)
+        self._apply_newest()
+
+    def _apply_newest(self) -> None:
+        with self._cond:
+            g = self._newest
+        if g is None or g is self.guide:
+            return
+        self.td3.set_reference(to_torch_params(g.params))
+        self.guide, self.beta, self.best, self.t_stop = g, g.beta, g.best, g.t_stop
+
+    def _wait_for_guide(self, period: int) -> None:
+        """The period barrier: wait for guide `period` (or newer), at most --barrier-timeout s."""
+        deadline = time.monotonic() + self.cfg.barrier_timeout
+        self.phase = "wait"
+        with self._cond:
+            while (self._newest is None or self._newest.period < period) and not self.exit_requested.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    log.warning("no guide %d after %.0f s: going on with guide %d", period,
+                                self.cfg.barrier_timeout, self._newest.period if self._newest else -1)
+                    break
+                self._check_chief()
+                self._cond.wait(min(left, 0.5))
+                self._maybe_status()
+        self.phase = "run"
+        self._apply_newest()
+
+    def _distance_report(self, period: int) -> None:
+        """Eq. (3): E_{s~D}[D(pi^i(s), pi^b(s))] on fresh mini-batches from D."""
+        k = max(1, self.cfg.distance_batches // max(self.cfg.n_updates, 1))
+        states = [torch.from_numpy(np.array(self.sampler.next(self._give_up()).obs, dtype=np.float32))
+                  for _ in range(k)]
+        obs = torch.cat([s.reshape(-1, s.shape[-1]) for s in states])
+        d = self.td3.distance_to_ref(obs)
+        ref_period = self.guide.period if self.guide is not None else 0
+        self.pub_report.put(DistanceReport(learner=self.i, period=period, t=self.t, ref_period=ref_period,
+                                           distance=d, env_steps=self.env_steps, updates=self.td3.updates).encode())
+
+    def _give_up(self) -> float:
+        return time.monotonic() + self.cfg.peer_timeout
+
+    def _batches(self, reply: SampleReply):
+        obs = torch.from_numpy(np.array(reply.obs))
+        act = torch.from_numpy(np.array(reply.action))
+        if not self.scale.identity:
+            act = (act - self._center) / self._half
+        rew = torch.from_numpy(np.array(reply.reward))
+        nxt = torch.from_numpy(np.array(reply.next_obs))
+        term = torch.from_numpy(np.array(reply.terminated))
+        for k in range(reply.reward.shape[0]):
+            yield Batch(obs[k], act[k], rew[k], nxt[k], term[k])
+
+    @torch.no_grad()
+    def evaluate(self) -> float:
+        """Section 4.2: the policy as it is now, deterministic, on a separate env copy."""
+        returns = []
+        for ep in range(self.cfg.eval_episodes):
+            obs, _ = self.eval_env.reset(seed=self.eval_seed + 1000 * self.eval_index + ep)
+            done, total = False, 0.0
+            while not done:
+                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                obs, r, term, trunc, _ = self.eval_env.step(self.scale.to_env(a))
+                total += float(r)
+                done = term or trunc
+            returns.append(total)
+        mean = float(np.mean(returns))
+        self.pub_eval.put(EvalResult(learner=self.i, index=self.eval_index, t=self.t,
+                                     env_steps=self.cfg.learners * self.t, mean_return=mean,
+                                     returns=returns).encode())
+        self.last_eval = mean
+        return mean
+
+    def _maybe_status(self, force: bool = False) -> None:
+        now = time.monotonic()
+        if not force and now < self._next_status:
+            return
+        t0, u0, s0 = self._rate
+        if now - t0 >= 1.0:
+            self.updates_per_s = (self.td3.updates - u0) / (now - t0)
+            self.steps_per_s = (self.env_steps - s0) / (now - t0)
+            self._rate = (now, self.td3.updates, self.env_steps)
+        self.pub_status.put(LearnerStatus(
+            learner=self.i, t=self.t, env_steps=self.env_steps, episodes=self.episodes,
+            updates=self.td3.updates, updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s,
+            transitions_sent=self.transitions_sent, guide_period=self.guide.period if self.guide else -1,
+            last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase).encode())
+        self._next_status = now + self.cfg.status_period
+
+    # --- the time-step loop ----------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        cfg = self.cfg
+        obs, _ = self.env.reset(seed=self.env_seed)
+        ep_return, ep_len = 0.0, 0
+        self.eval_index = (cfg.learners * self.t) // cfg.eval_every if cfg.eval_every else 0
+        self.phase = "run"
+        log.info("learner %d of run %s on %s: t_stop %d, %d updates per time step", self.i, cfg.run, cfg.env,
+                 self.t_stop, cfg.n_updates)
+        while self.t < self.t_stop and not stop.is_set() and not self.exit_requested.is_set():
+            self.t += 1
+            t = self.t
+            # Act (Algorithm 1, lines 6-10).
+            if t < cfg.t_initial:
+                env_action = self.env.action_space.sample()
+            else:
+                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                a = np.clip(a + self.rng.normal(0.0, cfg.expl_noise, size=self.act_dim), -1.0, 1.0)
+                env_action = self.scale.to_env(a.astype(np.float32))
+            next_obs, reward, terminated, truncated, _ = self.env.step(env_action)
+            # Store to the shared D (line 11), with both flags: bootstrap through truncation.
+            self.pub_transition.put(Transition(
+                learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
+                reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
+                truncated=bool(truncated)).encode())
+            self.transitions_sent += 1
+            self.env_steps += 1
+            ep_return += float(reward)
+            ep_len += 1
+            if terminated or truncated:
+                self.episodes += 1
+                self.last_reward = ep_return
+                self.pub_episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=ep_return,
+                                                   length=ep_len).encode())
+                obs, _ = self.env.reset()
+                ep_return, ep_len = 0.0, 0
+            else:
+                obs = next_obs
+            # N updates, each on its own mini-batch from D (lines 16-24).
+            if t >= cfg.t_initial and cfg.n_updates > 0:
+                guided = self.i != self.best
+                for batch in self._batches(self.sampler.next(self._give_up())):
+                    self.td3.update(batch, self.beta, guided)
+            # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
+            if cfg.eval_every and (cfg.learners * t) // cfg.eval_every > self.eval_index:
+                self.eval_index = (cfg.learners * t) // cfg.eval_every
+                self.evaluate()
+            # Period end (DESIGN step 3): snapshot phi^i, report, wait for guide k.
+            if t % cfg.period == 0:
+                k = t // cfg.period
+                self._policy_reply = self._snapshot_policy()
+                self._distance_report(k)
+                if cfg.barrier:
+                    self._wait_for_guide(k)
+            self._apply_newest()
+            self._check_chief()
+            self._maybe_status()
+        if self.t >= self.t_stop and cfg.eval_every and (cfg.learners * self.t) % cfg.eval_every:
+            self.eval_index += 1
+            self.evaluate()  # the curve's last point is at the end of the budget
+        self.phase = "done"
+        self._maybe_status(force=True)
+
+    def wait_exit(self, timeout: float) -> None:
+        """After the budget: stay reachable (policy queries) until the chief says exit."""
+        deadline = time.monotonic() + timeout
+        while not self.exit_requested.wait(0.5):
+            self._maybe_status(force=True)
+            if time.monotonic() > deadline or self._chief_lost_at is not None:
+                break
+
+    def close(self) -> None:
+        for d in self.decls:
+            d.undeclare()
+        self.env.close()
+        self.eval_env.close()

@@ -1,0 +1,49 @@
+"""Environment creation and the action-space mapping between env units and the policy's [-1, 1]."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+
+class EnvError(ValueError):
+    """The env cannot be used for this algorithm (unknown id, discrete actions, ...)."""
+
+
+def make_env(env_id: str) -> gym.Env:
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as exc:
+        raise EnvError(f"gymnasium does not know env {env_id!r}: {exc}") from None
+    except Exception as exc:  # missing optional dependencies surface as other errors
+        raise EnvError(f"cannot create env {env_id!r}: {type(exc).__name__}: {exc}") from None
+    if not isinstance(env.action_space, gym.spaces.Box):
+        env.close()
+        raise EnvError(f"td3 needs a continuous (Box) action space; {env_id} has {env.action_space}")
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(env.observation_space.shape) != 1:
+        env.close()
+        raise EnvError(f"td3 needs a flat Box observation space; {env_id} has {env.observation_space}")
+    if not (np.all(np.isfinite(env.action_space.low)) and np.all(np.isfinite(env.action_space.high))):
+        env.close()
+        raise EnvError(f"td3 needs a bounded action space; {env_id} has {env.action_space}")
+    return env
+
+
+class ActionScale:
+    """Affine map between env actions [low, high] and the tanh policy's [-1, 1]."""
+
+    def __init__(self, space: gym.spaces.Box):
+        self.low = space.low.astype(np.float32)
+        self.high = space.high.astype(np.float32)
+        self.center = (self.high + self.low) / 2
+        self.half = (self.high - self.low) / 2
+        self.identity = bool(np.all(self.center == 0) and np.all(self.half == 1))
+
+    def to_env(self, a: np.ndarray) -> np.ndarray:
+        return a if self.identity else self.center + self.half * a
+
+    def to_policy(self, a):
+        """Works on numpy arrays and torch tensors alike (broadcast over the last axis)."""
+        if self.identity:
+            return a
+        return (a - self.center) / self.half

@@ -1,0 +1,178 @@
+"""TD3 with the IPE policy term: eq. (4), (5), (6) of the paper (Appendix A.1 for TD3 itself).
+
+The transport is nowhere in here: `TD3.update` takes one mini-batch of tensors and a reference
+policy. Actions live in the policy's normalised space [-1, 1]^act_dim (the learner maps env actions
+in and out), so sigma, sigma~, c and the distance of eq. (4) mean the same on every env.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+
+class Batch(NamedTuple):
+    """One mini-batch from D; actions already normalised to [-1, 1]."""
+
+    obs: torch.Tensor  # [B, obs_dim]
+    action: torch.Tensor  # [B, act_dim]
+    reward: torch.Tensor  # [B]
+    next_obs: torch.Tensor  # [B, obs_dim]
+    terminated: torch.Tensor  # [B], 1.0 where the episode ended by termination (not truncation)
+
+
+@dataclass
+class TD3Params:
+    hidden: tuple[int, ...] = (400, 300)
+    lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    policy_delay: int = 2
+    target_noise: float = 0.2
+    noise_clip: float = 0.5
+    distance: str = "sum"  # "sum": eq. (4) as printed; "mean": per-dimension mean (P3S code)
+
+
+def mlp(inp: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(inp, h), nn.ReLU()]
+        inp = h
+    layers.append(nn.Linear(inp, out))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """pi_phi(s): ReLU hidden layers, tanh output (section 4.1)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+
+class Critic(nn.Module):
+    """Q_theta1 and Q_theta2 (clipped double-Q), each ReLU hidden layers with a linear output."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.q1 = mlp(obs_dim + act_dim, hidden, 1)
+        self.q2 = mlp(obs_dim + act_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sa = torch.cat([obs, action], dim=-1)
+        return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
+
+
+def policy_distance(a: torch.Tensor, b: torch.Tensor, mode: str = "sum") -> torch.Tensor:
+    """Eq. (4): D(pi(s), pi~(s)) = 1/2 ||pi(s) - pi~(s)||^2, one value per state ([B]).
+
+    mode "mean" divides by act_dim (the per-dimension mean of the official P3S code).
+    """
+    d = 0.5 * (a - b).pow(2).sum(dim=-1)
+    return d / a.shape[-1] if mode == "mean" else d
+
+
+def td3_target(batch: Batch, actor_t: Actor, critic_t: Critic, gamma: float, target_noise: float,
+               noise_clip: float, generator: torch.Generator | None = None) -> torch.Tensor:
+    """y = r + gamma * (1 - terminated) * min_j Q'_j(s', pi'(s') + eps), eps ~ clip(N(0, s~^2), -c, c).
+
+    Eq. (5). Only termination stops the bootstrap: a time-limit truncation is not an end of the MDP.
+    """
+    with torch.no_grad():
+        a_next = actor_t(batch.next_obs)
+        noise = torch.randn(a_next.shape, generator=generator, dtype=a_next.dtype, device=a_next.device)
+        noise = (noise * target_noise).clamp(-noise_clip, noise_clip)
+        a_next = (a_next + noise).clamp(-1.0, 1.0)
+        q1_t, q2_t = critic_t(batch.next_obs, a_next)
+        return batch.reward + gamma * (1.0 - batch.terminated) * torch.min(q1_t, q2_t)
+
+
+def ipe_policy_loss(actor: Actor, critic: Critic, obs: torch.Tensor, ref_action: torch.Tensor | None,
+                    beta: float, distance: str = "sum") -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Eq. (6): E_s[-Q_theta1(s, pi(s)) + 1{i != b} (beta/2) ||pi(s) - pi^b(s)||^2].
+
+    `ref_action` = pi^b(s) for a non-best learner, None for the best one (the term is absent).
+    Returns the loss and the mean distance (None for the best learner).
+    """
+    a = actor(obs)
+    q1, _ = critic(obs, a)
+    loss = -q1.mean()
+    dist = None
+    if ref_action is not None:
+        dist = policy_distance(a, ref_action, distance).mean()
+        loss = loss + beta * dist  # beta * 1/2 ||.||^2 = (beta/2) ||.||^2
+    return loss, dist
+
+
+class TD3:
+    """One learner's TD3 networks, targets and optimisers, with the IPE reference policy pi^b."""
+
+    def __init__(self, obs_dim: int, act_dim: int, params: TD3Params, init_seed: int,
+                 noise_seed: int, device: str | torch.device = "cpu"):
+        self.p = params
+        self.device = torch.device(device)
+        # Algorithm 1, line 1: every learner starts from the same parameters, drawn from the run seed.
+        with torch.random.fork_rng(devices=[]):  # leave the process's global generator alone
+            torch.manual_seed(init_seed)
+            self.actor = Actor(obs_dim, act_dim, params.hidden).to(self.device)
+            self.critic = Critic(obs_dim, act_dim, params.hidden).to(self.device)
+        self.actor_t = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
+        # The reference pi^b: phi^b of the latest guide (guide 0: the common initialisation).
+        self.ref = copy.deepcopy(self.actor).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=params.lr)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=params.lr)
+        self.gen = torch.Generator(device=self.device)
+        self.gen.manual_seed(noise_seed)
+        self.updates = 0
+        self._online = list(self.actor.parameters()) + list(self.critic.parameters())
+        self._target = list(self.actor_t.parameters()) + list(self.critic_t.parameters())
+
+    def update(self, batch: Batch, beta: float, guided: bool) -> dict[str, float]:
+        """One gradient update (Algorithm 1, lines 18-23). `guided`: i != b, add the IPE term."""
+        self.updates += 1
+        # Critics, eq. (5): both Q nets regress onto the clipped double-Q target.
+        y = td3_target(batch, self.actor_t, self.critic_t, self.p.gamma, self.p.target_noise,
+                       self.p.noise_clip, self.gen)
+        q1, q2 = self.critic(batch.obs, batch.action)
+        critic_loss = (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        out = {"critic": critic_loss.item()}
+        # Delayed policy update, eq. (6), and soft target update, eq. (10), every d-th update.
+        if self.updates % self.p.policy_delay == 0:
+            ref_a = None
+            if guided:
+                with torch.no_grad():
+                    ref_a = self.ref(batch.obs)
+            actor_loss, _ = ipe_policy_loss(self.actor, self.critic, batch.obs, ref_a, beta, self.p.distance)
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self._target, self._online, self.p.tau)
+            out["actor"] = actor_loss.item()
+        return out
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    @torch.no_grad()
+    def distance_to_ref(self, obs: torch.Tensor) -> float:
+        """E_{s~D}[D(pi^i(s), pi^b(s))] over the given states: the distance report (eq. 3)."""
+        return policy_distance(self.actor(obs), self.ref(obs), self.p.distance).mean().item()
+
+    def policy_params(self) -> dict[str, torch.Tensor]:
+        return {k: v.detach().cpu().clone() for k, v in self.actor.state_dict().items()}
+
+    def set_reference(self, params: dict[str, torch.Tensor]) -> None:
+        self.ref.load_state_dict(params)

@@ -1,0 +1,32 @@
+"""Wire formats, key expressions, the shared run config and the Zenoh session helpers of IPE."""
+
+from proto.config import DEFAULT_ENDPOINT, LearnerConfig, RunConfig, WatchConfig
+from proto.keys import Keys
+from proto.messages import (
+    SCHEMA_VERSION,
+    ChiefStatus,
+    Control,
+    DecodeError,
+    DistanceReport,
+    EpisodeReward,
+    EvalResult,
+    Guide,
+    LearnerRow,
+    LearnerStatus,
+    Message,
+    PolicyReply,
+    RejectCounter,
+    ReplayStatus,
+    SampleReply,
+    SampleRequest,
+    Transition,
+)
+
+IS_IPE_PROTO = True  # lets a test tell this package from the third-party `proto` (proto-plus)
+
+__all__ = [
+    "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
+    "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
+    "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
+    "ReplayStatus", "SampleReply", "SampleRequest", "Transition", "IS_IPE_PROTO",
+]

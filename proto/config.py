@@ -1,0 +1,182 @@
+"""The run configuration shared by every process of a run.
+
+Every process (replay server, chief, learners) parses the same flat dataclass, so that
+`deploy/local.sh` can pass any flag through to all of them and every process agrees on the run's
+parameters. Defaults are the paper's (section 4.1: TD3 and IPE-TD3 hyperparameters). The field
+docstrings are the `--help` text.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class RunConfig:
+    # --- the run -------------------------------------------------------------------------------
+    run: str = "default"
+    """Run name: every key of the run lives under ipe/<run>/, logs under <run-dir>/<run>/."""
+    env: str = "Hopper-v5"
+    """Gymnasium environment id (continuous action space for td3)."""
+    learners: int = 4
+    """N: number of learner slots; learner ids are 0..N-1 (paper: N = 4)."""
+    env_steps: int = 1_000_000
+    """Budget in environment steps, summed over learners (environment steps = N * t)."""
+    seed: int = 0
+    """Run seed: networks are initialised identically from it; learner i derives its own."""
+    algo: Literal["td3"] = "td3"
+    """Base algorithm."""
+    run_dir: str = "runs"
+    """Folder under which <run>/ holds logs, the resolved config and the learning curve."""
+
+    # --- Zenoh ---------------------------------------------------------------------------------
+    endpoint: str = DEFAULT_ENDPOINT
+    """The run's Zenoh endpoint: the replay server (a Zenoh router) listens here, the others connect."""
+    listen: list[str] | None = None
+    """Override: endpoints this process listens on (default: the endpoint for the replay server, none otherwise)."""
+    connect: list[str] | None = None
+    """Override: endpoints this process connects to (default: the endpoint, none for the replay server)."""
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 config file applied first; --listen/--connect, when given, override its endpoints."""
+
+    # --- TD3 (section 4.1) ---------------------------------------------------------------------
+    hidden: tuple[int, ...] = (400, 300)
+    """Hidden layer sizes of the Q networks and the policy (ReLU; tanh on the policy output)."""
+    lr: float = 1e-3
+    """Adam learning rate for the critics and the policy."""
+    gamma: float = 0.99
+    """Discount factor."""
+    tau: float = 0.005
+    """Target smoothing factor, eq. (10)."""
+    policy_delay: int = 2
+    """d: the policy and targets are updated every d-th gradient update of the critics."""
+    batch_size: int = 100
+    """B: mini-batch size."""
+    expl_noise: float = 0.1
+    """sigma: std of the Gaussian exploration noise, in units of half the action range."""
+    target_noise: float = 0.2
+    """sigma~: std of the target policy smoothing noise, eq. (5)."""
+    noise_clip: float = 0.5
+    """c: clip of the target policy smoothing noise."""
+    t_initial: int = 250
+    """T_initial: time steps of uniform random actions before any update (paper: 250 Hopper/Walker, 2500 HalfCheetah/Ant)."""
+    updates_per_step: int | None = None
+    """Gradient updates per time step per learner (default: N, as in Algorithm 1)."""
+    prefetch: int = 2
+    """Sample queries each learner keeps in flight, so compute never waits on the network."""
+    torch_threads: int = 1
+    """torch intra-op threads per learner (1 keeps N learners from oversubscribing the cores)."""
+    distance: Literal["sum", "mean"] = "sum"
+    """Policy distance, eq. (4): 'sum' = 1/2 sum over action dims (paper); 'mean' = per-dimension mean (P3S code)."""
+    distance_batches: int = 10
+    """Mini-batches of states from D used for each distance report, eq. (3)."""
+
+    # --- evaluation (section 4.2) --------------------------------------------------------------
+    eval_every: int = 4000
+    """R_eval: evaluate every this many environment steps (0 disables)."""
+    eval_episodes: int = 10
+    """Deterministic episodes per evaluation, on a separate env copy."""
+
+    # --- chief (section 3.1) -------------------------------------------------------------------
+    period: int = 250
+    """M: best-policy and beta update period, in time steps."""
+    recent_episodes: int = 10
+    """E_r: the best learner is the one with the highest mean of its last E_r episodic rewards."""
+    d_search: float = 0.04
+    """d_search of eq. (2)."""
+    rho: float = 2.0
+    """rho of eq. (2)."""
+    beta_init: float = 1.0
+    """Initial beta (Algorithm 1, line 2)."""
+    beta_min: float = 1e-3
+    """Lower clamp of beta."""
+    beta_max: float = 1e3
+    """Upper clamp of beta."""
+    barrier: bool = True
+    """Period barrier: a learner at t = kM waits for guide k (faithful). --no-barrier never waits."""
+    barrier_timeout: float = 60.0
+    """Seconds a learner waits for guide k, and the chief for period k's reports, before going on."""
+    start_timeout: float = 120.0
+    """Seconds the chief waits for all N learners before starting with those present."""
+    peer_timeout: float = 60.0
+    """Seconds a process waits for the replay server and the chief to appear before giving up (exit 3)."""
+    status_period: float = 0.5
+    """Seconds between status messages of every process."""
+
+    # --- replay server -------------------------------------------------------------------------
+    capacity: int = 1_000_000
+    """Replay buffer capacity in transitions (FIFO ring)."""
+
+    def validate(self) -> None:
+        """Raise ValueError with one clear message for a configuration that cannot run."""
+        if self.learners < 1:
+            raise ValueError(f"--learners must be at least 1, got {self.learners}")
+        for name in ("env_steps", "batch_size", "period", "recent_episodes", "capacity",
+                     "policy_delay", "prefetch", "torch_threads", "distance_batches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
+        if self.updates_per_step is not None and self.updates_per_step < 0:
+            raise ValueError("--updates-per-step must be >= 0")
+        if self.t_initial < 0 or self.eval_every < 0 or self.eval_episodes < 1:
+            raise ValueError("--t-initial and --eval-every must be >= 0, --eval-episodes >= 1")
+        if not (0 < self.beta_min <= self.beta_init <= self.beta_max):
+            raise ValueError("need 0 < --beta-min <= --beta-init <= --beta-max")
+        if not self.run or any(c in self.run for c in "/*$?# "):
+            raise ValueError(f"--run must be a non-empty name without '/', '*', '$', '?', '#' or spaces: {self.run!r}")
+        if not any(ch.isalnum() for ch in self.run):
+            raise ValueError(f"--run needs at least one letter or digit: {self.run!r}")
+
+    @property
+    def n_updates(self) -> int:
+        """Updates per time step: N by default (Algorithm 1, line 17)."""
+        return self.learners if self.updates_per_step is None else self.updates_per_step
+
+    @property
+    def time_steps(self) -> int:
+        """T: the time-step budget when all N learners run (environment steps = N * t)."""
+        return -(-self.env_steps // self.learners)
+
+    def run_path(self) -> Path:
+        return Path(self.run_dir) / self.run
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def write(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
+@dataclass
+class LearnerConfig(RunConfig):
+    id: int = field(default=0)
+    """This learner's index i in 0..N-1."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not 0 <= self.id < self.learners:
+            raise ValueError(f"--id must be in 0..{self.learners - 1} for --learners {self.learners}, got {self.id}")
+
+
+@dataclass
+class WatchConfig:
+    run: str = "default"
+    """Run name to watch."""
+    endpoint: str = DEFAULT_ENDPOINT
+    """The run's Zenoh endpoint to connect to."""
+    connect: list[str] | None = None
+    """Override: endpoints to connect to."""
+    listen: list[str] | None = None
+    """Override: endpoints to listen on (none by default)."""
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 config file applied first."""
+    once: bool = False
+    """Print one table as soon as the chief's status arrives, then exit (for scripts)."""
+    timeout: float = 30.0
+    """With --once: seconds to wait for the first status before exiting with code 3."""

@@ -1,0 +1,440 @@
+"""Typed, versioned wire messages (msgpack). No other module calls msgpack.
+
+Each message is a dataclass. On the wire it is a msgpack map::
+
+    {"v": SCHEMA_VERSION, "kind": "<kind>", <field>: <value>, ...}
+
+Arrays travel as ``{"dtype": "<f4", "shape": [..], "data": <bytes>}``; a dict of arrays (policy
+parameters) as a map of such. Decoding checks the version, the kind, every field's type, array
+dtype/shape/byte length, and that floats and float arrays are finite. Anything else raises
+:class:`DecodeError`; receivers drop the message and count it (see :class:`RejectCounter`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+import numpy as np
+
+SCHEMA_VERSION = 1
+_ALLOWED_DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1", "<i2"}
+_MAX_DIMS = 8
+
+
+class DecodeError(ValueError):
+    """A message that cannot be accepted: wrong bytes, version, kind, field, shape or value."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(f"{kind}: {reason}")
+        self.kind = kind
+        self.reason = reason
+
+
+# --- arrays --------------------------------------------------------------------------------------
+
+def _enc_array(a: np.ndarray) -> dict:
+    a = np.ascontiguousarray(a)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise DecodeError(kind, f"field {name!r} is not an array")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if not isinstance(dtype, str) or dtype not in _ALLOWED_DTYPES:
+        raise DecodeError(kind, f"field {name!r} has unsupported dtype {dtype!r}")
+    if (not isinstance(shape, list) or len(shape) > _MAX_DIMS
+            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+        raise DecodeError(kind, f"field {name!r} has a bad shape {shape!r}")
+    if not isinstance(data, bytes):
+        raise DecodeError(kind, f"field {name!r} data is not bytes")
+    dt = np.dtype(dtype)
+    if len(data) != dt.itemsize * math.prod(shape):
+        raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dtype}")
+    # Zero-copy view on the received bytes (read-only); consumers copy only where they must.
+    arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    if finite and dt.kind == "f" and not np.isfinite(arr).all():
+        raise DecodeError(kind, f"field {name!r} holds non-finite numbers")
+    return arr
+
+
+# --- the generic codec ---------------------------------------------------------------------------
+
+def _check_scalar(kind: str, name: str, tp: Any, value: Any, finite: bool) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _check_scalar(kind, name, inner[0], value, finite)
+    if tp is np.ndarray:
+        return _dec_array(kind, name, value, finite)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise DecodeError(kind, f"field {name!r} must be a bool")
+        return value
+    if tp is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise DecodeError(kind, f"field {name!r} must be an int")
+        return value
+    if tp is float:
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            raise DecodeError(kind, f"field {name!r} must be a number")
+        value = float(value)
+        if finite and not math.isfinite(value):
+            raise DecodeError(kind, f"field {name!r} is not finite")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise DecodeError(kind, f"field {name!r} must be a string")
+        return value
+    if origin is dict:
+        _, vt = typing.get_args(tp)
+        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+            raise DecodeError(kind, f"field {name!r} must be a map with string keys")
+        return {k: _check_scalar(kind, f"{name}.{k}", vt, v, finite) for k, v in value.items()}
+    if origin is list:
+        (vt,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            raise DecodeError(kind, f"field {name!r} must be a list")
+        return [_check_scalar(kind, f"{name}[]", vt, v, finite) for v in value]
+    if tp is Any:
+        return value
+    raise TypeError(f"unsupported field type {tp!r}")  # a bug in a message class, not bad input
+
+
+def _enc_value(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return _enc_array(value)
+    if isinstance(value, dict):
+        return {k: _enc_value(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_enc_value(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass
+class Message:
+    """Base of every wire message: encode() to bytes, decode(bytes) back, with validation."""
+
+    KIND: ClassVar[str] = ""
+    # Fields whose float values may legitimately be non-finite (none by default).
+    NONFINITE_OK: ClassVar[frozenset[str]] = frozenset()
+
+    def encode(self) -> bytes:
+        body = {"v": SCHEMA_VERSION, "kind": self.KIND}
+        for f in dataclasses.fields(self):
+            body[f.name] = _enc_value(getattr(self, f.name))
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray) -> M:
+        kind = cls.KIND
+        try:
+            body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several types for garbage
+            raise DecodeError(kind, f"not msgpack ({type(exc).__name__})") from None
+        if not isinstance(body, dict):
+            raise DecodeError(kind, "not a map")
+        v = body.get("v")
+        if type(v) is not int or v != SCHEMA_VERSION:  # True == 1 and 1.0 == 1 in Python: check the type
+            raise DecodeError(kind, f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
+        if body.get("kind") != kind:
+            raise DecodeError(kind, f"kind {body.get('kind')!r}, expected {kind!r}")
+        hints = _hints(cls)
+        values = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in body:
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                    continue
+                raise DecodeError(kind, f"missing field {f.name!r}")
+            values[f.name] = _check_scalar(kind, f.name, hints[f.name], body[f.name],
+                                           finite=f.name not in cls.NONFINITE_OK)
+        msg = cls(**values)
+        msg.check()
+        return msg
+
+    def check(self) -> None:
+        """Cross-field checks of a decoded message; raise DecodeError."""
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    if cls not in _HINTS:
+        _HINTS[cls] = typing.get_type_hints(cls)
+    return _HINTS[cls]
+
+
+def _vector(kind: str, name: str, a: np.ndarray) -> None:
+    if a.ndim != 1 or a.dtype != np.float32:
+        raise DecodeError(kind, f"{name} must be a float32 vector, got {a.dtype} {a.shape}")
+
+
+# --- learner -> replay ---------------------------------------------------------------------------
+
+@dataclass
+class Transition(Message):
+    """One environment step of learner `learner` at time step `t` (gymnasium semantics)."""
+
+    KIND: ClassVar[str] = "transition"
+    learner: int
+    t: int
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+
+    def check(self) -> None:
+        for name in ("obs", "action", "next_obs"):
+            _vector(self.KIND, name, getattr(self, name))
+        if self.obs.shape != self.next_obs.shape:
+            raise DecodeError(self.KIND, "obs and next_obs differ in shape")
+
+
+@dataclass
+class SampleRequest(Message):
+    """Ask the replay server for `batches` uniform mini-batches of `batch_size` transitions."""
+
+    KIND: ClassVar[str] = "sample_request"
+    learner: int
+    batches: int
+    batch_size: int
+
+    def check(self) -> None:
+        if not (1 <= self.batches <= 1024 and 1 <= self.batch_size <= 65536):
+            raise DecodeError(self.KIND, f"batches {self.batches} x batch_size {self.batch_size} out of range")
+
+
+@dataclass
+class SampleReply(Message):
+    """k mini-batches of B transitions: obs/next_obs [k,B,obs_dim], action [k,B,act_dim], reward and terminated [k,B]."""
+
+    KIND: ClassVar[str] = "sample_reply"
+    size: int
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+
+    def check(self) -> None:
+        k, b = self.reward.shape[:2] if self.reward.ndim == 2 else (-1, -1)
+        if k < 0 or self.obs.ndim != 3 or self.obs.shape[:2] != (k, b) or self.next_obs.shape != self.obs.shape \
+                or self.action.ndim != 3 or self.action.shape[:2] != (k, b) or self.terminated.shape != (k, b):
+            raise DecodeError(self.KIND, "inconsistent batch shapes")
+
+
+# --- learner -> chief ----------------------------------------------------------------------------
+
+@dataclass
+class EpisodeReward(Message):
+    """An episode of learner `learner` ended at time step `t` with return `reward`."""
+
+    KIND: ClassVar[str] = "episode"
+    learner: int
+    t: int
+    episode: int
+    reward: float
+    length: int
+
+
+@dataclass
+class DistanceReport(Message):
+    """At t = period * M: E_{s~D}[D(pi^i(s), pi^b(s))] against the reference phi^b of guide `ref_period` (eq. 3, 4)."""
+
+    KIND: ClassVar[str] = "report"
+    learner: int
+    period: int
+    t: int
+    ref_period: int
+    distance: float
+    env_steps: int
+    updates: int
+
+
+@dataclass
+class EvalResult(Message):
+    """Deterministic evaluation of learner `learner`'s policy at `env_steps` (section 4.2)."""
+
+    KIND: ClassVar[str] = "eval"
+    learner: int
+    index: int
+    t: int
+    env_steps: int
+    mean_return: float
+    returns: list[float]
+
+
+@dataclass
+class LearnerStatus(Message):
+    """Periodic status of one learner."""
+
+    KIND: ClassVar[str] = "learner_status"
+    learner: int
+    t: int
+    env_steps: int
+    episodes: int
+    updates: int
+    updates_per_s: float
+    steps_per_s: float
+    transitions_sent: int
+    guide_period: int
+    last_reward: float | None = None
+    last_eval: float | None = None
+    phase: str = "run"
+    """'wait' (at the barrier or start), 'run', 'done'."""
+
+
+@dataclass
+class PolicyReply(Message):
+    """Learner `learner`'s policy parameters phi^i (state-dict order), snapshotted at time step `t`."""
+
+    KIND: ClassVar[str] = "policy"
+    learner: int
+    t: int
+    period: int
+    params: dict[str, np.ndarray]
+
+
+# --- chief -> everyone ---------------------------------------------------------------------------
+
+@dataclass
+class Guide(Message):
+    """Guide k: the best learner b, beta and phi^b for period k+1 (section 3, DESIGN step 4).
+
+    `best` is -1 for guide 0 (before any selection: phi^b is the common initialisation,
+    Algorithm 1 line 1). `t_stop` is the time step at which learners stop: the chief moves it
+    when learners die so that the run still spends its environment-step budget.
+    """
+
+    KIND: ClassVar[str] = "guide"
+    period: int
+    t: int
+    best: int
+    beta: float
+    params: dict[str, np.ndarray]
+    t_stop: int
+    d_best: float | None = None
+    d_change: float | None = None
+
+
+@dataclass
+class Control(Message):
+    """`exit`: the run is over; `expected_transitions` tells the replay server what must have arrived."""
+
+    KIND: ClassVar[str] = "control"
+    command: str
+    reason: str = ""
+    expected_transitions: int = 0
+
+    def check(self) -> None:
+        if self.command not in ("exit",):
+            raise DecodeError(self.KIND, f"unknown command {self.command!r}")
+
+
+@dataclass
+class LearnerRow:
+    """One learner's line in the chief's status (not a message on its own)."""
+
+    learner: int
+    alive: bool
+    t: int
+    env_steps: int
+    last_reward: float | None
+    mean_reward: float | None
+    episodes: int
+    updates_per_s: float
+    last_eval: float | None
+    phase: str
+
+
+@dataclass
+class ChiefStatus(Message):
+    """The chief's view of the run, published at least once a second."""
+
+    KIND: ClassVar[str] = "chief_status"
+    period: int
+    t: int
+    env_steps: int
+    env_steps_budget: int
+    beta: float
+    best: int
+    learners: list[dict[str, Any]]
+    d_best: float | None = None
+    d_change: float | None = None
+    best_eval: float | None = None
+    elapsed_s: float = 0.0
+    phase: str = "run"
+    """'start' (waiting for learners), 'run', 'done'."""
+
+    def rows(self) -> list[LearnerRow]:
+        hints = _hints(LearnerRow)
+        out = []
+        for d in self.learners:
+            if not isinstance(d, dict) or set(d) != set(hints):
+                raise DecodeError(self.KIND, f"bad learner row: {d!r}")
+            out.append(LearnerRow(**{k: _check_scalar(self.KIND, f"learners[].{k}", hints[k], v, True)
+                                     for k, v in d.items()}))
+        return out
+
+    def check(self) -> None:
+        self.rows()
+
+
+@dataclass
+class ReplayStatus(Message):
+    """The replay server's counters."""
+
+    KIND: ClassVar[str] = "replay_status"
+    size: int
+    capacity: int
+    inserts: int
+    sample_requests: int
+    batches_served: int
+    insert_rate: float
+    sample_rate: float
+    rejected: dict[str, int] = field(default_factory=dict)
+    obs_dim: int = 0
+    act_dim: int = 0
+    phase: str = "run"
+
+
+# --- receiving side ------------------------------------------------------------------------------
+
+class RejectCounter:
+    """Counts rejected messages per kind and logs the first of each kind once."""
+
+    def __init__(self, log: logging.Logger):
+        self.log = log
+        self.counts: dict[str, int] = {}
+
+    def reject(self, kind: str, reason: str, key: str = "") -> None:
+        n = self.counts.get(kind, 0) + 1
+        self.counts[kind] = n
+        if n == 1:
+            self.log.warning("dropped a malformed %s message on %s: %s (further ones are only counted)",
+                             kind, key or "?", reason)
+
+    def decode(self, cls: type[M], payload: bytes | bytearray, key: str = "") -> M | None:
+        try:
+            return cls.decode(payload)
+        except DecodeError as exc:
+            self.reject(cls.KIND, exc.reason, key)
+            return None

@@ -1,0 +1,141 @@
+"""Opening and closing Zenoh sessions the way every process of a run needs them.
+
+Topology (README "Zenoh endpoints"): the replay server is a Zenoh router listening on the run's
+endpoint (default tcp/127.0.0.1:7447); the chief, the learners and watchers are Zenoh clients that
+connect to it. Multicast scouting is always off (it fails silently on loopback). `--listen`,
+`--connect` and `--zenoh-config` override this.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+log = logging.getLogger("proto.transport")
+
+BLOCK = zenoh.CongestionControl.BLOCK
+
+
+class TransportError(RuntimeError):
+    """The Zenoh session could not be opened as configured (bad endpoint, port in use, ...)."""
+
+
+def zenoh_config(cfg: Any, hub: bool) -> zenoh.Config:
+    """Build the Zenoh config of one process. `hub`: this process is the run's router."""
+    if getattr(cfg, "zenoh_config", None):
+        try:
+            conf = zenoh.Config.from_file(cfg.zenoh_config)
+        except Exception as exc:
+            raise TransportError(f"cannot read Zenoh config {cfg.zenoh_config}: {exc}") from None
+        from_file = True
+    else:
+        conf = zenoh.Config()
+        from_file = False
+    listen = cfg.listen
+    connect = cfg.connect
+    if not from_file:
+        conf.insert_json5("mode", json.dumps("router" if hub else "client"))
+        if listen is None:
+            listen = [cfg.endpoint] if hub else []
+        if connect is None:
+            connect = [] if hub else [cfg.endpoint]
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        # A hung peer is noticed in ~1.5 s instead of ~8 s (ZENOH-NOTES): the chief drops it sooner.
+        conf.insert_json5("transport/link/tx/lease", "2000")
+        if not hub:
+            # Fail fast on a bad endpoint; processes retry opening themselves (open_session).
+            conf.insert_json5("connect/timeout_ms", "1000")
+            conf.insert_json5("connect/exit_on_failure", "true")
+    try:
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    except Exception as exc:
+        raise TransportError(f"bad Zenoh endpoint in {listen or connect}: {exc}") from None
+    return conf
+
+
+def open_session(cfg: Any, hub: bool = False, wait_s: float = 0.0, what: str = "the replay server") -> zenoh.Session:
+    """Open a session; a client retries for `wait_s` seconds while the router is not up yet."""
+    conf_err = None
+    deadline = time.monotonic() + wait_s
+    told = False
+    while True:
+        conf = zenoh_config(cfg, hub)
+        try:
+            return zenoh.open(conf)
+        except Exception as exc:  # zenoh.ZError for unreachable or unbindable endpoints
+            conf_err = exc
+        if hub or time.monotonic() >= deadline:
+            where = (cfg.listen or [cfg.endpoint]) if hub else (cfg.connect or [cfg.endpoint])
+            verb = "listen on" if hub else "reach " + what + " at"
+            raise TransportError(f"cannot {verb} {', '.join(where)}: {conf_err}")
+        if not told:
+            log.info("waiting up to %.0f s for %s at %s", wait_s, what, ", ".join(cfg.connect or [cfg.endpoint]))
+            told = True
+        time.sleep(0.2)  # retry pacing while the router starts, not synchronisation
+
+
+def close_session(session: zenoh.Session, limit_s: float = 5.0) -> None:
+    """Close with a time limit: close() can block ~10 s on a bad link (ZENOH-NOTES)."""
+    t = threading.Thread(target=session.close, daemon=True)
+    t.start()
+    t.join(limit_s)
+
+
+def wait_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
+    """Block until a liveliness token matching `key` exists, or `timeout` passes."""
+    seen = threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            seen.set()
+
+    sub = session.liveliness().declare_subscriber(key, on_sample, history=True)
+    try:
+        return seen.wait(timeout)
+    finally:
+        sub.undeclare()
+
+
+class AliveSet:
+    """The ids whose liveliness token under `key` (ending in /<id>) is present, kept current."""
+
+    def __init__(self, session: zenoh.Session, key: str,
+                 on_change: Callable[[int, bool], None] | None = None):
+        self._lock = threading.Lock()
+        self.ids: set[int] = set()
+        self._on_change = on_change
+        self._sub = session.liveliness().declare_subscriber(key, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            i = int(str(sample.key_expr).rsplit("/", 1)[-1])
+        except ValueError:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._lock:
+            if alive:
+                self.ids.add(i)
+            else:
+                self.ids.discard(i)
+        if self._on_change is not None:
+            self._on_change(i, alive)
+
+    def snapshot(self) -> set[int]:
+        with self._lock:
+            return set(self.ids)
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+def payload_bytes(sample_or_reply_ok: Any) -> bytes:
+    return sample_or_reply_ok.payload.to_bytes()

@@ -1,0 +1,1 @@
+"""The shared replay-buffer server of an IPE run."""

@@ -1,0 +1,33 @@
+"""python -m replay: the replay-buffer server of a run (the run's Zenoh router by default)."""
+
+from __future__ import annotations
+
+from proto import RunConfig
+from proto.runtime import EXIT_INTERRUPTED, EXIT_TRANSPORT, fail, parse, setup_logging, stop_event
+from proto.transport import TransportError, close_session, open_session
+
+
+def main(args: list[str] | None = None) -> int:
+    cfg = parse(RunConfig, "IPE replay-buffer server: the shared buffer D of a run.", args)
+    log = setup_logging("replay")
+    stop = stop_event()
+    try:
+        session = open_session(cfg, hub=True)
+    except TransportError as exc:
+        fail(str(exc), EXIT_TRANSPORT)
+    from replay.server import ReplayServer
+
+    server = ReplayServer(cfg, session)
+    try:
+        code = server.serve(stop)
+    finally:
+        server.close()
+        close_session(session)
+    if stop.is_set():
+        log.info("stopped by signal")
+        return EXIT_INTERRUPTED
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

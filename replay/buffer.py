@@ -1,0 +1,60 @@
+"""The shared common experience replay buffer D (section 3): a FIFO ring of float32 transitions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class RingBuffer:
+    """FIFO ring of capacity C; dimensions fixed at the first insert (or given up front)."""
+
+    def __init__(self, capacity: int, seed: int = 0, obs_dim: int | None = None, act_dim: int | None = None):
+        self.capacity = capacity
+        self.rng = np.random.default_rng(seed)
+        self.size = 0
+        self.pos = 0
+        self.inserts = 0
+        self.obs_dim: int | None = None
+        self.act_dim: int | None = None
+        if obs_dim is not None and act_dim is not None:
+            self._allocate(obs_dim, act_dim)
+
+    def _allocate(self, obs_dim: int, act_dim: int) -> None:
+        c = self.capacity
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        # np.zeros maps pages lazily: resident memory grows with the data, not the capacity.
+        self.obs = np.zeros((c, obs_dim), np.float32)
+        self.next_obs = np.zeros((c, obs_dim), np.float32)
+        self.action = np.zeros((c, act_dim), np.float32)
+        self.reward = np.zeros(c, np.float32)
+        self.terminated = np.zeros(c, np.float32)
+
+    def accepts(self, obs_dim: int, act_dim: int) -> bool:
+        return self.obs_dim is None or (obs_dim == self.obs_dim and act_dim == self.act_dim)
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
+            terminated: bool) -> None:
+        if self.obs_dim is None:
+            self._allocate(obs.shape[0], action.shape[0])
+        p = self.pos
+        self.obs[p] = obs
+        self.action[p] = action
+        self.reward[p] = reward
+        self.next_obs[p] = next_obs
+        self.terminated[p] = terminated
+        self.pos = (p + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+        self.inserts += 1
+
+    def sample(self, batches: int, batch_size: int) -> dict[str, np.ndarray]:
+        """`batches` mini-batches of `batch_size`, drawn uniformly with replacement from D."""
+        if self.size == 0:
+            raise LookupError("the buffer is empty")
+        idx = self.rng.integers(0, self.size, size=(batches, batch_size))
+        return {
+            "obs": self.obs[idx],
+            "action": self.action[idx],
+            "reward": self.reward[idx],
+            "next_obs": self.next_obs[idx],
+            "terminated": self.terminated[idx],
+        }

@@ -1,0 +1,140 @@
+"""The replay-buffer server: ingests every learner's transitions, answers sample queries.
+
+Zenoh callbacks only enqueue (ZENOH-NOTES: a slow callback stalls the session); one worker
+thread owns the buffer, so inserts and samples need no lock and keep their arrival order.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+
+import zenoh
+
+from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transition
+from proto.transport import BLOCK
+from replay.buffer import RingBuffer
+
+log = logging.getLogger("replay")
+
+
+class ReplayServer:
+    def __init__(self, cfg: RunConfig, session: zenoh.Session):
+        self.cfg = cfg
+        self.session = session
+        self.keys = Keys(cfg.run)
+        self.buffer = RingBuffer(cfg.capacity, seed=cfg.seed + 7919)
+        self.rejects = RejectCounter(log)
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.sample_requests = 0
+        self.batches_served = 0
+        self.exit_msg: Control | None = None
+        self._rate_mark = (time.monotonic(), 0, 0)
+        self.insert_rate = 0.0
+        self.sample_rate = 0.0
+        self.status_pub = session.declare_publisher(self.keys.replay_status, congestion_control=BLOCK)
+        self.decls = [
+            session.declare_subscriber(self.keys.transitions("*"), lambda s: self.inbox.put(("t", s))),
+            session.declare_subscriber(self.keys.control, lambda s: self.inbox.put(("c", s))),
+            session.declare_queryable(self.keys.replay_sample, lambda q: self.inbox.put(("q", q))),
+        ]
+        self.token = session.liveliness().declare_token(self.keys.alive("replay", 0))
+
+    # --- handlers, all on the worker thread ------------------------------------------------------
+    def _on_transition(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        msg = self.rejects.decode(Transition, sample.payload.to_bytes(), key)
+        if msg is None:
+            return
+        if not 0 <= msg.learner < self.cfg.learners or Keys.last_chunk_int(key, 1) != msg.learner:
+            self.rejects.reject(Transition.KIND, f"learner id {msg.learner} outside the run or not its key", key)
+            return
+        if not self.buffer.accepts(msg.obs.shape[0], msg.action.shape[0]):
+            self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
+                                f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
+            return
+        self.buffer.add(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with query:  # drop() on exit finalises the query, so the querier never hangs
+            payload = query.payload
+            req = self.rejects.decode(SampleRequest, payload.to_bytes() if payload is not None else b"",
+                                      str(query.key_expr))
+            if req is None:
+                query.reply_err(b"malformed sample request")
+                return
+            if self.buffer.size == 0:
+                query.reply_err(b"empty")
+                return
+            b = self.buffer.sample(req.batches, req.batch_size)
+            query.reply(self.keys.replay_sample, SampleReply(size=self.buffer.size, **b).encode())
+            self.sample_requests += 1
+            self.batches_served += req.batches
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(Control, sample.payload.to_bytes(), str(sample.key_expr))
+        if msg is not None and msg.command == "exit":
+            self.exit_msg = msg
+
+    # --- status ----------------------------------------------------------------------------------
+    def status(self, phase: str = "run") -> ReplayStatus:
+        now = time.monotonic()
+        t0, n0, s0 = self._rate_mark
+        if now - t0 >= 1.0:
+            self.insert_rate = (self.buffer.inserts - n0) / (now - t0)
+            self.sample_rate = (self.batches_served - s0) / (now - t0)
+            self._rate_mark = (now, self.buffer.inserts, self.batches_served)
+        return ReplayStatus(size=self.buffer.size, capacity=self.buffer.capacity, inserts=self.buffer.inserts,
+                            sample_requests=self.sample_requests, batches_served=self.batches_served,
+                            insert_rate=self.insert_rate, sample_rate=self.sample_rate,
+                            rejected=dict(self.rejects.counts), obs_dim=self.buffer.obs_dim or 0,
+                            act_dim=self.buffer.act_dim or 0, phase=phase)
+
+    def _handle(self, item: tuple) -> None:
+        kind, obj = item
+        try:
+            if kind == "t":
+                self._on_transition(obj)
+            elif kind == "q":
+                self._on_query(obj)
+            else:
+                self._on_control(obj)
+        except Exception:  # a message never kills the server
+            log.exception("error while handling a %s message", kind)
+
+    def serve(self, stop) -> int:
+        log.info("replay server for run %s: capacity %d, sampling on %s", self.cfg.run, self.cfg.capacity,
+                 self.keys.replay_sample)
+        next_status = 0.0
+        drain_deadline = None
+        while not stop.is_set():
+            try:
+                self._handle(self.inbox.get(timeout=0.05))
+            except queue.Empty:
+                pass
+            now = time.monotonic()
+            if self.exit_msg is not None and drain_deadline is None:
+                drain_deadline = now + 10.0
+                log.info("exit requested (%s); expecting %d transitions, have %d", self.exit_msg.reason,
+                         self.exit_msg.expected_transitions, self.buffer.inserts)
+            if drain_deadline is not None and (self.buffer.inserts >= self.exit_msg.expected_transitions
+                                               or now > drain_deadline) and self.inbox.empty():
+                break
+            if now >= next_status:
+                self.status_pub.put(self.status().encode())
+                next_status = now + self.cfg.status_period
+        final = self.status(phase="done")
+        self.status_pub.put(final.encode())
+        log.info("final: size %d, inserts %d, batches served %d, rejected %s", final.size, final.inserts,
+                 final.batches_served, final.rejected)
+        if self.exit_msg is not None and self.buffer.inserts < self.exit_msg.expected_transitions:
+            log.error("only %d of %d promised transitions arrived", self.buffer.inserts,
+                      self.exit_msg.expected_transitions)
+            return 1
+        return 0
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for d in self.decls:
+            d.undeclare()

@@ -1,0 +1,160 @@
+"""Shared helpers for the integration tests: free loopback ports, an independent Zenoh observer,
+and running deploy/local.sh or single processes as real subprocesses. No fixed sleeps: every wait
+is on something expected, with a deadline."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import zenoh
+
+from proto import ChiefStatus, Guide, Keys, LearnerStatus, RejectCounter, ReplayStatus
+from proto.transport import close_session, open_session
+
+ROOT = Path(__file__).resolve().parent.parent
+PY = sys.executable
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(poll)  # polling interval of a deadline-bounded wait, not synchronisation
+
+
+class Observer:
+    """An independent Zenoh client that records what a run publishes."""
+
+    def __init__(self, run: str, endpoint: str, wait_s: float = 60.0):
+        import logging
+
+        self.keys = Keys(run)
+        self.session = open_session(SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint),
+                                    wait_s=wait_s)
+        self.lock = threading.Lock()
+        self.guides: dict[int, Guide] = {}
+        self.guide_order: list[tuple[int, int]] = []  # (period, t_stop) in arrival order
+        self.chief: list[ChiefStatus] = []
+        self.replay: list[ReplayStatus] = []
+        self.learners: dict[int, list[LearnerStatus]] = {}
+        self.rejects = RejectCounter(logging.getLogger("observer"))
+        s = self.session
+        self.decls = [
+            s.declare_subscriber(self.keys.guide, self._guide),
+            s.declare_subscriber(self.keys.chief_status, self._mk(ChiefStatus, self.chief)),
+            s.declare_subscriber(self.keys.replay_status, self._mk(ReplayStatus, self.replay)),
+            s.declare_subscriber(self.keys.learner_status("*"), self._learner),
+        ]
+
+    def _guide(self, sample: zenoh.Sample) -> None:
+        g = self.rejects.decode(Guide, sample.payload.to_bytes())
+        if g is not None:
+            with self.lock:
+                self.guides[g.period] = g
+                self.guide_order.append((g.period, g.t_stop))
+
+    def _mk(self, cls, store):
+        def cb(sample):
+            m = self.rejects.decode(cls, sample.payload.to_bytes())
+            if m is not None:
+                with self.lock:
+                    store.append(m)
+        return cb
+
+    def _learner(self, sample):
+        m = self.rejects.decode(LearnerStatus, sample.payload.to_bytes())
+        if m is not None:
+            with self.lock:
+                self.learners.setdefault(m.learner, []).append(m)
+
+    def close(self) -> None:
+        for d in self.decls:
+            d.undeclare()
+        close_session(self.session)
+
+
+def local_sh(args: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen(["bash", str(ROOT / "deploy" / "local.sh"), *args], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
+
+
+def module(name: str, args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-m", name, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
+
+
+def finish(p: subprocess.Popen, timeout: float) -> tuple[int, str]:
+    try:
+        out, _ = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, _ = p.communicate()
+        raise AssertionError(f"process did not finish within {timeout:.0f} s; output:\n{out[-4000:]}") from None
+    return p.returncode, out
+
+
+def pids_of(run: str, needle: str) -> list[int]:
+    """PIDs whose command line holds `--run <run>` and `needle` (e.g. '-m learner ... --id 2')."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        args = [c.decode(errors="replace") for c in cmd if c]
+        line = " ".join(args)
+        if f"--run {run} " in line + " " and needle in line:
+            found.append(int(d.name))
+    return found
+
+
+@pytest.fixture
+def observer_factory():
+    made: list[Observer] = []
+
+    def make(run: str, endpoint: str) -> Observer:
+        o = Observer(run, endpoint)
+        made.append(o)
+        return o
+
+    yield make
+    for o in made:
+        o.close()
+
+
+@pytest.fixture
+def procs():
+    """Processes started by a test; killed at the end whatever happens."""
+    started: list[subprocess.Popen] = []
+    yield started
+    for p in started:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            p.wait()

@@ -1,0 +1,145 @@
+"""Bad input gets one clear error and a non-zero exit before anything is half-started; malformed
+messages on any key are dropped and counted, never crash a process, never enter the buffer."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+
+from conftest import Observer, finish, local_sh, module, wait_until
+from proto import EpisodeReward, Keys, SampleReply, SampleRequest, Transition
+from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
+from proto.transport import BLOCK
+
+
+def _refused(tmp_path, args, code, needle):
+    p = local_sh(["--run", "bad", "--run-dir", str(tmp_path), *args])
+    rc, out = finish(p, timeout=120)
+    assert rc == code, out
+    assert needle in out, out
+    assert out.count("error:") == 1, out
+    assert not (tmp_path / "bad" / "replay.log").exists(), "a process was started"
+
+
+def test_unknown_env(tmp_path, endpoint):
+    _refused(tmp_path, ["--env", "NoSuchEnv-v0", "--endpoint", endpoint], EXIT_BAD_INPUT, "does not know env")
+
+
+def test_discrete_env_for_td3(tmp_path, endpoint):
+    _refused(tmp_path, ["--env", "CartPole-v1", "--endpoint", endpoint], EXIT_BAD_INPUT, "continuous")
+
+
+def test_zero_learners(tmp_path, endpoint):
+    _refused(tmp_path, ["--learners", "0", "--endpoint", endpoint], EXIT_BAD_INPUT, "--learners")
+
+
+def test_unknown_flag(tmp_path, endpoint):
+    p = local_sh(["--run", "bad", "--run-dir", str(tmp_path), "--endpoint", endpoint, "--no-such-flag", "3"])
+    rc, out = finish(p, timeout=120)
+    assert rc == EXIT_BAD_INPUT, out
+    assert "no-such-flag" in out
+    assert not (tmp_path / "bad" / "replay.log").exists()
+
+
+def test_endpoint_that_cannot_be_bound(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = local_sh(["--run", "busy", "--run-dir", str(tmp_path), "--env", "InvertedPendulum-v5",
+                      "--endpoint", f"tcp/127.0.0.1:{port}"])
+        rc, out = finish(p, timeout=120)
+    assert rc == EXIT_TRANSPORT, out
+    assert "cannot listen on" in out and str(port) in out, out
+    assert not (tmp_path / "busy" / "chief.log").exists(), "the chief was started"
+
+
+def test_learner_without_replay_server(endpoint):
+    p = module("learner", ["--run", "lonely", "--env", "InvertedPendulum-v5", "--endpoint", endpoint,
+                           "--peer-timeout", "2"])
+    rc, out = finish(p, timeout=60)
+    assert rc == EXIT_PEER_MISSING, out
+    assert "replay server" in out
+
+
+def test_learner_whose_chief_never_appears(endpoint, procs):
+    replay = module("replay", ["--run", "nochief", "--endpoint", endpoint])
+    procs.append(replay)
+    p = module("learner", ["--run", "nochief", "--env", "InvertedPendulum-v5", "--endpoint", endpoint,
+                           "--peer-timeout", "3"])
+    procs.append(p)
+    rc, out = finish(p, timeout=60)
+    assert rc == EXIT_PEER_MISSING, out
+    assert "waiting up to 3 s for the chief" in out
+    assert "the chief of run nochief did not appear within 3 s" in out
+
+
+def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
+    run = "garbage"
+    keys = Keys(run)
+    replay = module("replay", ["--run", run, "--endpoint", endpoint, "--learners", "2", "--status-period", "0.1"])
+    procs.append(replay)
+    obs = Observer(run, endpoint)
+    try:
+        s = obs.session
+        wait_until(lambda: len(obs.replay) > 0, 30, "the replay server's status")
+        ok = Transition(learner=0, t=1, obs=np.zeros(3, np.float32), action=np.zeros(1, np.float32), reward=1.0,
+                        next_obs=np.ones(3, np.float32), terminated=False, truncated=True)
+        pub0 = s.declare_publisher(keys.transitions(0), congestion_control=BLOCK)
+        bad = [
+            b"\xc1 not msgpack",
+            b"\x93\x01\x02\x03",  # a msgpack list, not a map
+            Transition(**{**ok.__dict__, "reward": float("nan")}).encode(),
+            Transition(**{**ok.__dict__, "obs": np.zeros(4, np.float32)}).encode(),  # obs/next_obs differ
+            Transition(**{**ok.__dict__, "learner": 1}).encode(),  # id does not match the key
+        ]
+        pub0.put(ok.encode())
+        for b in bad:
+            pub0.put(b)
+        s.put(keys.transitions(7), Transition(**{**ok.__dict__, "learner": 7}).encode(), congestion_control=BLOCK)
+        # A transition with other dimensions than the buffer's first one.
+        pub0.put(Transition(**{**ok.__dict__, "obs": np.zeros(5, np.float32),
+                               "next_obs": np.zeros(5, np.float32)}).encode())
+        s.put(keys.control, b"\x00garbage", congestion_control=BLOCK)
+        pub0.put(Transition(**{**ok.__dict__, "t": 2}).encode())
+        wait_until(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transition", 0) == 7, 30,
+                   "2 inserts and 7 rejected transitions")
+        assert obs.replay[-1].size == 2
+        assert obs.replay[-1].rejected.get("control") == 1
+        # Queries: a garbage request gets an error reply; a good one gets 2 batches of 4 of the 2 transitions.
+        replies = list(s.get(keys.replay_sample, payload=b"\xff\xff", timeout=5))
+        assert len(replies) == 1 and replies[0].err is not None
+        replies = list(s.get(keys.replay_sample, payload=SampleRequest(learner=0, batches=2, batch_size=4).encode(),
+                             timeout=5))
+        batch = SampleReply.decode(replies[0].ok.payload.to_bytes())
+        assert batch.obs.shape == (2, 4, 3) and batch.size == 2
+        assert np.all(batch.next_obs == 1.0) and np.all(batch.terminated == 0.0)
+        assert replay.poll() is None, "the replay server died"
+    finally:
+        obs.close()
+
+
+def test_chief_survives_garbage(endpoint, procs):
+    run = "garbage2"
+    keys = Keys(run)
+    procs.append(module("replay", ["--run", run, "--endpoint", endpoint]))
+    chief = module("chief", ["--run", run, "--endpoint", endpoint, "--learners", "2", "--status-period", "0.1",
+                             "--run-dir", "/tmp/ipe-test-runs"])
+    procs.append(chief)
+    obs = Observer(run, endpoint)
+    try:
+        wait_until(lambda: len(obs.chief) > 0, 30, "the chief's status")
+        s = obs.session
+        for key in (keys.episode(0), keys.report(1), keys.evaluation(0), keys.learner_status(1), keys.episode(9)):
+            s.put(key, b"\x82\xa1v\x01\xa4kind\xa3bad", congestion_control=BLOCK)
+        s.put(keys.episode(0), EpisodeReward(learner=1, t=1, episode=1, reward=1.0, length=1).encode(),
+              congestion_control=BLOCK)  # learner id does not match the key
+        s.put(keys.episode(1), EpisodeReward(learner=1, t=5, episode=1, reward=42.0, length=5).encode(),
+              congestion_control=BLOCK)
+        wait_until(lambda: obs.chief[-1].learners[1]["last_reward"] == 42.0, 30, "the valid episode reward")
+        row0 = obs.chief[-1].learners[0]
+        assert row0["episodes"] == 0 and row0["last_reward"] is None
+        assert chief.poll() is None, "the chief died"
+    finally:
+        obs.close()

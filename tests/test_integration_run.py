@@ -1,0 +1,101 @@
+"""Whole runs over real processes on loopback Zenoh: deploy/local.sh, the chief's guides and status,
+the replay server's counts, and a learner killed mid-run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+
+from chief.logic import update_beta
+from conftest import ROOT, finish, local_sh, pids_of, wait_until
+
+SMALL = ["--env", "InvertedPendulum-v5", "--period", "50", "--t-initial", "50", "--eval-every", "1000",
+         "--eval-episodes", "2", "--hidden", "64", "64", "--status-period", "0.2"]
+
+
+def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
+    run = "it-run"
+    n, budget = 2, 3000
+    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), *SMALL])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    # The final replay status is the last thing the server says; wait for it, with a deadline.
+    wait_until(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
+    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+
+    # Guides: beta follows eq. (2) from one guide to the next, with the D's the guide carries.
+    with obs.lock:
+        guides = dict(obs.guides)
+    periods = sorted(guides)
+    pairs = [(guides[k - 1], guides[k]) for k in periods if k - 1 in guides]
+    assert len(pairs) >= 20, f"only {len(pairs)} consecutive guides seen: {periods}"
+    changed = 0
+    for prev, cur in pairs:
+        assert cur.d_best is not None
+        expect = update_beta(prev.beta, cur.d_best, cur.d_change or 0.0, 0.04, 2.0)
+        assert cur.beta == expect, (prev.period, prev.beta, cur.d_best, cur.d_change, cur.beta)
+        changed += cur.beta != prev.beta
+        assert 0 <= cur.best < n
+        assert set(cur.params) == set(guides[periods[0]].params)
+    assert changed >= 1, "beta never changed"
+    assert guides[periods[-1]].t_stop == budget // n
+
+    # Status messages from the chief, the replay server and every learner.
+    assert len(obs.chief) >= 3 and obs.chief[-1].env_steps == budget
+    assert {row["learner"] for row in obs.chief[-1].learners} == set(range(n))
+    assert set(obs.learners) == set(range(n))
+    sent = sum(obs.learners[i][-1].transitions_sent for i in range(n))
+    final = [r for r in obs.replay if r.phase == "done"][-1]
+    # Nothing promised is lost: every transition sent is in the buffer, nothing else is.
+    assert sent == budget
+    assert final.size == final.inserts == sent
+    assert final.rejected == {}
+
+    # The run folder: resolved config, learning curve (max over learners), one row per period.
+    folder = tmp_path / run
+    assert json.loads((folder / "config.json").read_text())["learners"] == n
+    rows = list(csv.DictReader(open(folder / "curve.csv")))
+    assert [int(r["env_steps"]) for r in rows] == [1000, 2000, 3000]
+    for r in rows:
+        assert float(r["max_return"]) == max(float(r["learner0"]), float(r["learner1"]))
+    periods_logged = [json.loads(line) for line in open(folder / "periods.jsonl")]
+    assert [r["period"] for r in periods_logged] == list(range(1, budget // n // 50 + 1))
+    assert "done: 3000 of 3000 env steps" in out
+
+
+def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer_factory, procs):
+    run = "it-kill"
+    n, budget = 3, 4500
+    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), *SMALL])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
+    victims = pids_of(run, "-m learner")
+    victims = [pid for pid in victims if "--id 2" in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+    assert len(victims) == 1, victims
+    killed_at = max(obs.guides)
+    os.kill(victims[0], signal.SIGKILL)
+
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    with obs.lock:
+        guides = dict(obs.guides)
+        last = obs.chief[-1]
+    # The budget is still spent: the two survivors run longer (t_stop moved) and the total is reached.
+    assert last.env_steps >= budget
+    rows = {r["learner"]: r for r in last.learners}
+    assert rows[2]["alive"] is False
+    assert rows[0]["alive"] and rows[1]["alive"]
+    assert rows[0]["t"] > rows[2]["t"] and rows[1]["t"] > rows[2]["t"]
+    assert max(g.t_stop for g in guides.values()) > budget // n
+    # After the kill no guide names the dead learner as best, and periods went on.
+    assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
+    assert max(guides) > killed_at + 5
+    assert (ROOT / "deploy" / "local.sh").exists()

@@ -1,0 +1,203 @@
+"""Unit tests of chief/logic.py: eq. (2) beta update, eq. (3) period distances, best selection,
+and the environment-step budget split."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import pytest
+
+from chief.logic import period_distances, select_best, stop_time_step, update_beta
+
+D_SEARCH = 0.04  # paper values (section 4.1)
+RHO = 2.0
+
+
+# --- eq. (2) -------------------------------------------------------------------------------------
+# threshold = max(rho * D_change, d_search); double if D_best >= 1.5 threshold,
+# halve if D_best < threshold / 1.5, otherwise keep; clamp to [1e-3, 1e3].
+#
+# Hand arithmetic:
+#   D_change = 0     -> threshold 0.04: double at >= 0.06, halve below 0.04/1.5 = 0.026666...
+#   D_change = 0.01  -> rho*Dc = 0.02 < 0.04 (term inactive): same thresholds as above
+#   D_change = 0.02  -> rho*Dc = 0.04 = d_search: same thresholds
+#   D_change = 0.04  -> rho*Dc = 0.08 > 0.04 (active): double at >= 0.12, halve below 0.0533...
+#   D_change = 0.05  -> rho*Dc = 0.10 > 0.04 (active): double at >= 0.15, halve below 0.0666...
+BETA_CASES = [
+    # beta, D_best, D_change, expected, what
+    (1.0, 0.06, 0.0, 2.0, "D_best == 1.5*d_search exactly doubles (>= as in eq. 2)"),
+    (1.0, 0.10, 0.0, 2.0, "well above 1.5*d_search doubles"),
+    (1.0, 0.059, 0.0, 1.0, "just below 1.5*d_search: band, unchanged"),
+    (1.0, 0.04, 0.0, 1.0, "D_best == d_search: band"),
+    (1.0, 0.0267, 0.0, 1.0, "just above d_search/1.5 = 0.026667: band"),
+    (1.0, 0.0266, 0.0, 0.5, "just below d_search/1.5 = 0.026667: halves"),
+    (1.0, 0.0, 0.0, 0.5, "zero distance halves"),
+    (0.25, 0.2, 0.0, 0.5, "doubling from a non-unit beta"),
+    (3.0, 0.01, 0.0, 1.5, "halving from a non-unit beta"),
+    # rho*D_change <= d_search: the term is invisible
+    (1.0, 0.06, 0.01, 2.0, "inactive term (0.02 < 0.04): doubles at 0.06"),
+    (1.0, 0.0266, 0.01, 0.5, "inactive term: halves below 0.026667"),
+    (1.0, 0.04, 0.01, 1.0, "inactive term: band"),
+    (1.0, 0.06, 0.02, 2.0, "rho*D_change == d_search: doubles at 0.06"),
+    # rho*D_change > d_search: the term is active
+    (1.0, 0.06, 0.05, 0.5, "active term, threshold 0.1: 0.06 < 0.0667 halves (would double without it)"),
+    (1.0, 0.07, 0.05, 1.0, "active term: 0.0667 <= 0.07 < 0.15 band (would double without it)"),
+    (1.0, 0.14, 0.05, 1.0, "active term: 0.14 < 0.15 band"),
+    (1.0, 0.16, 0.05, 2.0, "active term: 0.16 >= 0.15 doubles"),
+    (1.0, 0.12, 0.04, 2.0, "active term, threshold 0.08: D_best == 0.12 exactly doubles"),
+    (1.0, 0.119, 0.04, 1.0, "active term: just below 0.12 band"),
+    (1.0, 0.054, 0.04, 1.0, "active term: just above 0.08/1.5 = 0.05333 band"),
+    (1.0, 0.053, 0.04, 0.5, "active term: just below 0.05333 halves"),
+    # clamp
+    (1e3, 1.0, 0.0, 1e3, "doubling at beta_max stays at beta_max"),
+    (600.0, 1.0, 0.0, 1e3, "doubling past beta_max is clamped (1200 -> 1000)"),
+    (1e3, 0.0, 0.0, 500.0, "halving from beta_max"),
+    (1e-3, 0.0, 0.0, 1e-3, "halving at beta_min stays at beta_min"),
+    (1.5e-3, 0.0, 0.0, 1e-3, "halving past beta_min is clamped (7.5e-4 -> 1e-3)"),
+    (2e-3, 0.0, 0.0, 1e-3, "halving onto beta_min"),
+    (1e-3, 1.0, 0.0, 2e-3, "doubling from beta_min"),
+]
+
+
+@pytest.mark.parametrize("beta,d_best,d_change,expected,what", BETA_CASES, ids=[c[4] for c in BETA_CASES])
+def test_update_beta_table(beta, d_best, d_change, expected, what):
+    got = update_beta(beta, d_best, d_change, D_SEARCH, RHO, beta_min=1e-3, beta_max=1e3)
+    assert got == pytest.approx(expected, rel=1e-12, abs=0), what
+    # the defaults are the same clamp
+    assert update_beta(beta, d_best, d_change, D_SEARCH, RHO) == got
+
+
+def test_update_beta_custom_clamp():
+    assert update_beta(1.0, 1.0, 0.0, D_SEARCH, RHO, beta_min=0.1, beta_max=1.5) == 1.5
+    assert update_beta(0.15, 0.0, 0.0, D_SEARCH, RHO, beta_min=0.1, beta_max=1.5) == 0.1
+    # a beta outside the range in the band is brought back into it
+    assert update_beta(5.0, 0.04, 0.0, D_SEARCH, RHO, beta_min=0.1, beta_max=1.5) == 1.5
+
+
+def test_update_beta_rho_scales_the_change_term():
+    # rho = 4: 4 * 0.02 = 0.08 > 0.04 -> threshold 0.08: 0.1 is in the band [0.0533, 0.12)
+    assert update_beta(1.0, 0.1, 0.02, D_SEARCH, 4.0) == 1.0
+    # rho = 2: 0.04 -> threshold 0.04: 0.1 >= 0.06 doubles
+    assert update_beta(1.0, 0.1, 0.02, D_SEARCH, 2.0) == 2.0
+
+
+# --- eq. (3) -------------------------------------------------------------------------------------
+
+def test_period_distances_mean_over_non_best_and_change_of_best():
+    d_best, d_change = period_distances({0: 0.1, 1: 0.2, 2: 0.3, 3: 0.05}, best=3)
+    assert d_best == pytest.approx((0.1 + 0.2 + 0.3) / 3)
+    assert d_change == 0.05
+
+
+def test_period_distances_best_in_the_middle():
+    d_best, d_change = period_distances({0: 0.4, 1: 7.0, 2: 0.2}, best=1)
+    assert d_best == pytest.approx(0.3)
+    assert d_change == 7.0
+
+
+def test_period_distances_no_best():
+    d_best, d_change = period_distances({0: 0.1, 1: 0.3, 2: 0.2, 3: 0.4}, best=-1)
+    assert d_change is None
+    assert d_best == pytest.approx(0.25)
+
+
+def test_period_distances_only_best_reported():
+    d_best, d_change = period_distances({2: 0.07}, best=2)
+    assert d_best is None
+    assert d_change == 0.07
+
+
+def test_period_distances_best_did_not_report():
+    d_best, d_change = period_distances({0: 0.1, 1: 0.2}, best=3)
+    assert d_best == pytest.approx(0.15)
+    assert d_change is None
+
+
+def test_period_distances_empty():
+    assert period_distances({}, best=0) == (None, None)
+
+
+# --- best selection ------------------------------------------------------------------------------
+
+def test_select_best_fewer_than_e_r_judged_on_what_they_have():
+    # learner 0 has one episode of 100 (mean 100); learner 1 has ten of 50
+    recent = {0: [100.0], 1: [50.0] * 10}
+    assert select_best(recent, [0, 1], recent_episodes=10, fallback=1) == 0
+    recent = {0: [1.0, 2.0, 3.0], 1: [10.0]}
+    assert select_best(recent, [0, 1], recent_episodes=5, fallback=0) == 1
+
+
+def test_select_best_only_last_e_r_count():
+    # learner 0: [1000, 1, 1] -> last 2 have mean 1 (all 3 would have mean 334); learner 1: mean 5
+    recent = {0: [1000.0, 1.0, 1.0], 1: [5.0, 5.0]}
+    assert select_best(recent, [0, 1], recent_episodes=2, fallback=0) == 1
+    # with E_r = 3 the old high reward counts again
+    assert select_best(recent, [0, 1], recent_episodes=3, fallback=1) == 0
+
+
+def test_select_best_accepts_deques():
+    recent = {0: deque([9.0, 0.0], maxlen=5), 1: deque([4.0], maxlen=5)}
+    assert select_best(recent, [0, 1], recent_episodes=1, fallback=0) == 1
+
+
+def test_select_best_learner_without_episodes_cannot_win():
+    # learner 0 has none (empty list), 2 is absent; 1 has a negative mean but still wins
+    recent = {0: [], 1: [-100.0]}
+    assert select_best(recent, [0, 1, 2], recent_episodes=10, fallback=0) == 1
+    assert select_best(recent, [0, 1, 2], recent_episodes=10, fallback=2) == 1
+
+
+def test_select_best_ties_go_to_lowest_id():
+    recent = {0: [5.0], 1: [5.0], 2: [3.0]}
+    assert select_best(recent, [0, 1, 2], recent_episodes=10, fallback=2) == 0
+    assert select_best(recent, [2, 1, 0], recent_episodes=10, fallback=2) == 0
+    recent = {1: [4.0, 6.0], 3: [5.0], 0: []}
+    assert select_best(recent, {3, 1, 0}, recent_episodes=10, fallback=3) == 1
+
+
+def test_select_best_no_episodes_returns_fallback():
+    assert select_best({}, [0, 1, 2], recent_episodes=10, fallback=2) == 2
+    assert select_best({0: [], 1: []}, [0, 1], recent_episodes=10, fallback=1) == 1
+    assert select_best({}, [0, 1], recent_episodes=10, fallback=-1) == -1
+
+
+def test_select_best_candidates_restrict_the_choice():
+    recent = {0: [100.0], 1: [50.0], 2: [10.0]}
+    assert select_best(recent, [0, 1, 2], recent_episodes=10, fallback=2) == 0
+    assert select_best(recent, [1, 2], recent_episodes=10, fallback=2) == 1
+    assert select_best(recent, [2], recent_episodes=10, fallback=0) == 2
+    assert select_best(recent, [], recent_episodes=10, fallback=1) == 1
+    assert select_best(recent, iter([2, 1]), recent_episodes=10, fallback=2) == 1
+
+
+# --- budget split --------------------------------------------------------------------------------
+
+def test_stop_time_step_initial_split():
+    assert stop_time_step(period_t=0, env_steps_done=0, budget=20000, alive=4) == 5000
+
+
+def test_stop_time_step_after_a_learner_died():
+    # one of 4 died at t = 1000 with 4000 steps done: 16000 left over 3 -> ceil(5333.33) = 5334
+    assert stop_time_step(1000, 4000, 20000, 3) == 1000 + math.ceil(16000 / 3) == 6334
+
+
+def test_stop_time_step_exact_and_rounded_up():
+    assert stop_time_step(1000, 4000, 19000, 3) == 6000  # 15000 / 3 exactly
+    assert stop_time_step(0, 0, 10, 4) == 3  # ceil(2.5)
+    assert stop_time_step(7, 0, 1, 4) == 8
+
+
+@pytest.mark.parametrize("period_t,done,budget,alive", [
+    (0, 0, 20000, 4), (1000, 4000, 20000, 3), (250, 1000, 1_000_000, 2), (123, 77, 1001, 7),
+])
+def test_stop_time_step_spends_the_budget(period_t, done, budget, alive):
+    stop = stop_time_step(period_t, done, budget, alive)
+    spent = done + alive * (stop - period_t)
+    assert budget <= spent < budget + alive
+
+
+def test_stop_time_step_budget_spent():
+    assert stop_time_step(500, 20000, 20000, 4) == 500
+    assert stop_time_step(500, 25000, 20000, 4) == 500
+    assert stop_time_step(500, 100, 20000, 0) == 500

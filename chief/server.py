@@ -50,10 +50,19 @@ class LearnerView:
     episodes: int = 0
     last_reward: float | None = None
     status: LearnerStatus | None = None
-    env_steps: int = 0
+    # Per process incarnation (a learner restarted with the same id is a new one): steps and transitions.
+    steps: dict[str, int] = field(default_factory=dict)
+    sent: dict[str, int] = field(default_factory=dict)
     t: int = 0
     ever_alive: bool = False
     evals: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def env_steps(self) -> int:
+        return sum(self.steps.values())
+
+    def count(self, incarnation: str, env_steps: int) -> None:
+        self.steps[incarnation] = max(self.steps.get(incarnation, 0), env_steps)
 
 
 class Chief:
@@ -135,11 +144,12 @@ class Chief:
             if msg.period not in self.reports or i not in self.reports[msg.period]:
                 self.report_first_seen.setdefault(msg.period, time.monotonic())
             self.reports[msg.period][i] = msg
-            v.env_steps = max(v.env_steps, msg.env_steps)
+            v.count(msg.incarnation, msg.env_steps)
             v.t = max(v.t, msg.t)
         elif kind is LearnerStatus:
             v.status = msg
-            v.env_steps = max(v.env_steps, msg.env_steps)
+            v.count(msg.incarnation, msg.env_steps)
+            v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
             v.t = max(v.t, msg.t)
         elif kind is EvalResult:
             self.evals[msg.index][i] = msg
@@ -308,7 +318,7 @@ class Chief:
 
     def finish(self) -> int:
         total = self.env_steps()
-        expected = sum(v.status.transitions_sent for v in self.view.values() if v.status is not None)
+        expected = sum(sum(v.sent.values()) for v in self.view.values())
         self.phase = "done"
         self.pub_status.put(self.status().encode())
         self.pub_control.put(Control(command="exit", reason="budget reached" if total >= self.cfg.env_steps

@@ -8,7 +8,6 @@ from proto.runtime import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_PEER_MISSING,
-    EXIT_TRANSPORT,
     fail,
     parse,
     setup_logging,
@@ -56,7 +55,8 @@ def main(args: list[str] | None = None) -> int:
         if stop.is_set():
             log.info("stopped by signal at t = %d", learner.t)
             return EXIT_INTERRUPTED
-        log.info("done at t = %d (%d env steps, %d updates)", learner.t, learner.env_steps, learner.td3.updates)
+        log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update)", learner.t,
+                 learner.env_steps, learner.td3.updates, learner.mean_update_rate())
         learner.wait_exit(timeout=60.0)
         return EXIT_OK
     finally:

@@ -11,6 +11,7 @@ import collections
 import logging
 import threading
 import time
+import uuid
 
 import numpy as np
 import torch
@@ -117,6 +118,7 @@ class Learner:
         self.eval_seed = derived_seed(cfg.seed, self.i, 4) % (2**31)
 
         # Run state.
+        self.incarnation = uuid.uuid4().hex[:12]
         self.t = 0
         self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
         self.episodes = 0
@@ -155,6 +157,8 @@ class Learner:
         self.updates_per_s = 0.0
         self.steps_per_s = 0.0
         self._next_status = 0.0
+        self._first_update_at: float | None = None
+        self._last_update_at = 0.0
 
     # --- Zenoh callbacks (decode and hand over; no work here) ------------------------------------
     def _on_guide(self, sample: zenoh.Sample) -> None:
@@ -264,7 +268,8 @@ class Learner:
         d = self.td3.distance_to_ref(obs)
         ref_period = self.guide.period if self.guide is not None else 0
         self.pub_report.put(DistanceReport(learner=self.i, period=period, t=self.t, ref_period=ref_period,
-                                           distance=d, env_steps=self.env_steps, updates=self.td3.updates).encode())
+                                           distance=d, env_steps=self.env_steps, updates=self.td3.updates,
+                                           incarnation=self.incarnation).encode())
 
     def _give_up(self) -> float:
         return time.monotonic() + self.cfg.peer_timeout
@@ -313,8 +318,14 @@ class Learner:
             learner=self.i, t=self.t, env_steps=self.env_steps, episodes=self.episodes,
             updates=self.td3.updates, updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s,
             transitions_sent=self.transitions_sent, guide_period=self.guide.period if self.guide else -1,
-            last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase).encode())
+            last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase,
+            incarnation=self.incarnation).encode())
         self._next_status = now + self.cfg.status_period
+
+    def mean_update_rate(self) -> float:
+        if self._first_update_at is None:
+            return 0.0
+        return self.td3.updates / max(self._last_update_at - self._first_update_at, 1e-9)
 
     # --- the time-step loop ----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> None:
@@ -357,8 +368,11 @@ class Learner:
             # N updates, each on its own mini-batch from D (lines 16-24).
             if t >= cfg.t_initial and cfg.n_updates > 0:
                 guided = self.i != self.best
+                if self._first_update_at is None:
+                    self._first_update_at = time.monotonic()
                 for batch in self._batches(self.sampler.next(self._give_up())):
                     self.td3.update(batch, self.beta, guided)
+                self._last_update_at = time.monotonic()
             # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
             if cfg.eval_every and (cfg.learners * t) // cfg.eval_every > self.eval_index:
                 self.eval_index = (cfg.learners * t) // cfg.eval_every

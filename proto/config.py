@@ -65,7 +65,7 @@ class RunConfig:
     noise_clip: float = 0.5
     """c: clip of the target policy smoothing noise."""
     t_initial: int = 250
-    """T_initial: time steps of uniform random actions before any update (paper: 250 Hopper/Walker, 2500 HalfCheetah/Ant)."""
+    """T_initial: time steps of random actions before any update (paper: 250 Hopper/Walker, 2500 HalfCheetah/Ant)."""
     updates_per_step: int | None = None
     """Gradient updates per time step per learner (default: N, as in Algorithm 1)."""
     prefetch: int = 2

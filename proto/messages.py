@@ -224,7 +224,7 @@ class SampleRequest(Message):
 
 @dataclass
 class SampleReply(Message):
-    """k mini-batches of B transitions: obs/next_obs [k,B,obs_dim], action [k,B,act_dim], reward and terminated [k,B]."""
+    """k mini-batches of B transitions: obs/next_obs [k,B,obs_dim], action [k,B,act_dim], reward, terminated [k,B]."""
 
     KIND: ClassVar[str] = "sample_reply"
     size: int
@@ -267,6 +267,8 @@ class DistanceReport(Message):
     distance: float
     env_steps: int
     updates: int
+    incarnation: str = ""
+    """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
 
 
 @dataclass
@@ -300,6 +302,8 @@ class LearnerStatus(Message):
     last_eval: float | None = None
     phase: str = "run"
     """'wait' (at the barrier or start), 'run', 'done'."""
+    incarnation: str = ""
+    """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
 
 
 @dataclass

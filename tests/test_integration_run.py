@@ -7,9 +7,11 @@ import csv
 import json
 import os
 import signal
+import subprocess
+
+from conftest import ROOT, finish, local_sh, pids_of, wait_until
 
 from chief.logic import update_beta
-from conftest import ROOT, finish, local_sh, pids_of, wait_until
 
 SMALL = ["--env", "InvertedPendulum-v5", "--period", "50", "--t-initial", "50", "--eval-every", "1000",
          "--eval-episodes", "2", "--hidden", "64", "64", "--status-period", "0.2"]
@@ -99,3 +101,48 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
     assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
     assert max(guides) > killed_at + 5
     assert (ROOT / "deploy" / "local.sh").exists()
+
+
+def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factory, procs):
+    run = "it-rejoin"
+    n, budget = 2, 3000
+    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), *SMALL])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
+    victims = [pid for pid in pids_of(run, "-m learner")
+               if "--id 1" in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+    assert len(victims) == 1, victims
+    cmd = [a for a in open(f"/proc/{victims[0]}/cmdline").read().split("\0") if a]
+    os.kill(victims[0], signal.SIGKILL)
+    wait_until(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
+    first = obs.learners[1][-1].incarnation
+    joined_at = max(obs.guides)
+    again = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
+    procs.append(again)
+
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    rc, out1 = finish(again, timeout=60)
+    assert rc == 0, out1[-3000:]
+    assert "joined run it-rejoin at period" in out1
+    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    wait_until(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
+    with obs.lock:
+        statuses = list(obs.learners[1])
+        final = [r for r in obs.replay if r.phase == "done"][-1]
+        last = obs.chief[-1]
+    second = [s for s in statuses if s.incarnation != first]
+    assert second, "no status from the restarted learner"
+    # It took the run's clock from the guide it joined with, and ran to the end with the others.
+    assert second[0].t >= joined_at * 50
+    assert second[-1].phase == "done" and second[-1].t == obs.learners[0][-1].t
+    # Both incarnations' steps count towards the budget; every transition sent is in the buffer (the
+    # killed process sent a few more after its last status, so the buffer may hold more than counted).
+    sent = {}
+    for s in statuses + obs.learners[0]:
+        sent[(s.learner, s.incarnation)] = max(sent.get((s.learner, s.incarnation), 0), s.transitions_sent)
+    assert last.env_steps >= budget
+    assert final.inserts == final.size >= max(sum(sent.values()), budget)

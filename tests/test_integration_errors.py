@@ -6,8 +6,8 @@ from __future__ import annotations
 import socket
 
 import numpy as np
-
 from conftest import Observer, finish, local_sh, module, wait_until
+
 from proto import EpisodeReward, Keys, SampleReply, SampleRequest, Transition
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
 from proto.transport import BLOCK

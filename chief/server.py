@@ -181,6 +181,18 @@ class Chief:
     def env_steps(self) -> int:
         return sum(v.env_steps for v in self.view.values())
 
+    def steps_at_period_end(self, period_reports: dict[int, DistanceReport]) -> int:
+        """Environment steps as of t = kM: a reporting learner counts what it had at its report (without the
+        barrier it may have run on since), the others what was last heard of them."""
+        total = 0
+        for i, v in self.view.items():
+            r = period_reports.get(i)
+            if r is None:
+                total += v.env_steps
+            else:
+                total += r.env_steps + sum(n for inc, n in v.steps.items() if inc != r.incarnation)
+        return total
+
     def fetch_policy(self, i: int, period: int | None, timeout: float = 10.0) -> PolicyReply | None:
         """Ask learner i for phi^i (the snapshot it took at t = period * M when `period` is given)."""
         deadline = time.monotonic() + timeout
@@ -244,7 +256,8 @@ class Chief:
 
     def end_period(self, k: int) -> None:
         cfg = self.cfg
-        reports = {i: r.distance for i, r in self.reports.pop(k, {}).items()}
+        period_reports = self.reports.pop(k, {})
+        reports = {i: r.distance for i, r in period_reports.items()}
         self.report_first_seen.pop(k, None)
         prev_best = self.best
         d_best, d_change = period_distances(reports, prev_best)
@@ -276,7 +289,8 @@ class Chief:
             params = pol.params
         self.best = b_new
         running = self.running()
-        t_stop = stop_time_step(k * cfg.period, self.env_steps(), cfg.env_steps, max(len(running), 1))
+        t_stop = stop_time_step(k * cfg.period, self.steps_at_period_end(period_reports), cfg.env_steps,
+                                max(len(running), 1))
         if self.guide is not None and not running:
             t_stop = self.guide.t_stop
         self._publish_guide(Guide(period=k, t=k * cfg.period, best=b_new, beta=self.beta, params=params,

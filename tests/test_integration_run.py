@@ -146,3 +146,19 @@ def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factor
         sent[(s.learner, s.incarnation)] = max(sent.get((s.learner, s.incarnation), 0), s.transitions_sent)
     assert last.env_steps >= budget
     assert final.inserts == final.size >= max(sum(sent.values()), budget)
+
+
+def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_factory, procs):
+    """--no-barrier: learners never wait for a guide; the budget is still spent (at most N - 1 over)."""
+    run = "it-async"
+    n, budget = 2, 2000
+    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), "--no-barrier", *SMALL])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    assert budget <= obs.chief[-1].env_steps <= budget + n - 1
+    assert all(obs.learners[i][-1].phase == "done" for i in range(n))
+    assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"

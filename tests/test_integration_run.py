@@ -162,3 +162,18 @@ def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_facto
     assert budget <= obs.chief[-1].env_steps <= budget + n - 1
     assert all(obs.learners[i][-1].phase == "done" for i in range(n))
     assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"
+
+
+def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, procs):
+    run = "it-sigint"
+    p = local_sh(["--learners", "2", "--env-steps", "1000000", "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), *SMALL])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
+    assert len(pids_of(run, "-m ")) == 4  # replay server, chief, 2 learners
+    os.kill(p.pid, signal.SIGINT)  # what Ctrl-C sends to local.sh
+    code, out = finish(p, timeout=60)
+    assert code == 130, out[-2000:]
+    assert "stopping every process" in out
+    wait_until(lambda: not pids_of(run, "-m "), 20, "every process of the run to exit")

@@ -42,6 +42,11 @@ class ChiefError(RuntimeError):
     pass
 
 
+def same_layout(a: dict, b: dict) -> bool:
+    """Two policies' parameters have the same names, shapes and dtypes (the chief relays only those)."""
+    return set(a) == set(b) and all(a[k].shape == b[k].shape and a[k].dtype == b[k].dtype for k in a)
+
+
 @dataclass
 class LearnerView:
     """What the chief knows of one learner."""
@@ -201,7 +206,12 @@ class Chief:
                 if reply.ok is None:
                     continue
                 pol = self.rejects.decode(PolicyReply, reply.ok.payload.to_bytes(), self.keys.policy(i))
-                if pol is not None and pol.learner == i and (period is None or pol.period >= period):
+                if pol is None or pol.learner != i:
+                    continue
+                if self.guide is not None and not same_layout(pol.params, self.guide.params):
+                    self.rejects.reject(PolicyReply.KIND, f"learner {i}'s policy does not match phi^init's layout")
+                    return None
+                if period is None or pol.period >= period:
                     return pol
             if i not in self.live():
                 return None
@@ -324,7 +334,8 @@ class Chief:
         t = max((v.t for v in self.view.values()), default=0)
         return ChiefStatus(period=self.period, t=t, env_steps=self.env_steps(), env_steps_budget=self.cfg.env_steps,
                            beta=self.beta, best=self.best, learners=rows, d_best=self.d_best, d_change=self.d_change,
-                           best_eval=self.best_eval(), elapsed_s=time.monotonic() - self.started_at, phase=self.phase)
+                           best_eval=self.best_eval(), elapsed_s=time.monotonic() - self.started_at, phase=self.phase,
+                           rejected=dict(self.rejects.counts))
 
     def finished(self) -> bool:
         """Every learner that ever ran is done or gone, and none is running."""

@@ -48,6 +48,16 @@ def derived_seed(seed: int, i: int, stream: int) -> int:
     return int(np.random.SeedSequence([seed, i, stream]).generate_state(1)[0])
 
 
+def params_mismatch(params: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]]) -> str:
+    """Why `params` cannot be loaded into a policy with these parameter shapes ('' if it can)."""
+    if set(params) != set(shapes):
+        return f"parameter names {sorted(params)} != {sorted(shapes)}"
+    for k, shape in shapes.items():
+        if tuple(params[k].shape) != shape or params[k].dtype != np.float32:
+            return f"{k}: {params[k].dtype} {tuple(params[k].shape)}, expected float32 {shape}"
+    return ""
+
+
 def to_numpy_params(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
     return {k: v.numpy() for k, v in params.items()}
 
@@ -112,6 +122,7 @@ class Learner:
                            policy_delay=cfg.policy_delay, target_noise=cfg.target_noise,
                            noise_clip=cfg.noise_clip, distance=cfg.distance)
         self.td3 = TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, self.i, 1))
+        self._param_shapes = {k: tuple(v.shape) for k, v in self.td3.actor.state_dict().items()}
         self.rng = np.random.default_rng(derived_seed(cfg.seed, self.i, 2))
         self.env.action_space.seed(derived_seed(cfg.seed, self.i, 3))
         self.env_seed = derived_seed(cfg.seed, self.i, 0) % (2**31)
@@ -169,6 +180,15 @@ class Learner:
     def _offer_guide(self, g: Guide) -> None:
         if not -1 <= g.best < self.cfg.learners:
             self.rejects.reject(Guide.KIND, f"best learner {g.best} outside the run")
+            return
+        bad = params_mismatch(g.params, self._param_shapes)
+        if bad:
+            self.rejects.reject(Guide.KIND, f"phi^b does not fit this policy: {bad}")
+            return
+        if self.guide is not None and g.period > self.t // self.cfg.period + 1:
+            # A running learner is never behind the chief's latest period end; such a guide is stray.
+            self.rejects.reject(Guide.KIND, f"guide {g.period} is ahead of this learner's period "
+                                f"{self.t // self.cfg.period}")
             return
         with self._cond:
             if self._newest is None or g.period > self._newest.period or (
@@ -318,6 +338,7 @@ class Learner:
             learner=self.i, t=self.t, env_steps=self.env_steps, episodes=self.episodes,
             updates=self.td3.updates, updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s,
             transitions_sent=self.transitions_sent, guide_period=self.guide.period if self.guide else -1,
+            rejected={**self.rejects.counts, **{f"sample/{k}": n for k, n in self.sampler.rejects.counts.items()}},
             last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase,
             incarnation=self.incarnation).encode())
         self._next_status = now + self.cfg.status_period

@@ -236,6 +236,8 @@ class SampleReply(Message):
 
     def check(self) -> None:
         k, b = self.reward.shape[:2] if self.reward.ndim == 2 else (-1, -1)
+        if any(a.dtype != np.float32 for a in (self.obs, self.action, self.reward, self.next_obs, self.terminated)):
+            raise DecodeError(self.KIND, "arrays must be float32")
         if k < 0 or self.obs.ndim != 3 or self.obs.shape[:2] != (k, b) or self.next_obs.shape != self.obs.shape \
                 or self.action.ndim != 3 or self.action.shape[:2] != (k, b) or self.terminated.shape != (k, b):
             raise DecodeError(self.KIND, "inconsistent batch shapes")
@@ -304,6 +306,8 @@ class LearnerStatus(Message):
     """'wait' (at the barrier or start), 'run', 'done'."""
     incarnation: str = ""
     """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Malformed messages this learner dropped, per kind."""
 
 
 @dataclass
@@ -371,7 +375,7 @@ class LearnerRow:
 
 @dataclass
 class ChiefStatus(Message):
-    """The chief's view of the run, published at least once a second."""
+    """The chief's view of the run, published every --status-period seconds (0.5 s)."""
 
     KIND: ClassVar[str] = "chief_status"
     period: int
@@ -387,6 +391,8 @@ class ChiefStatus(Message):
     elapsed_s: float = 0.0
     phase: str = "run"
     """'start' (waiting for learners), 'run', 'done'."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Malformed messages the chief dropped, per kind."""
 
     def rows(self) -> list[LearnerRow]:
         hints = _hints(LearnerRow)

@@ -22,6 +22,9 @@ from proto import ChiefStatus, Guide, Keys, LearnerStatus, RejectCounter, Replay
 from proto.transport import close_session, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
+# A cheap run configuration for the integration tests: small networks, short periods.
+SMALL_RUN = ["--env", "InvertedPendulum-v5", "--period", "50", "--t-initial", "50", "--eval-every", "1000",
+             "--eval-episodes", "2", "--hidden", "64", "64", "--status-period", "0.2"]
 PY = sys.executable
 
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import socket
 
 import numpy as np
-from conftest import Observer, finish, local_sh, module, wait_until
+from conftest import SMALL_RUN, Observer, finish, local_sh, module, wait_until
 
-from proto import EpisodeReward, Keys, SampleReply, SampleRequest, Transition
+from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
 from proto.transport import BLOCK
 
@@ -143,3 +143,24 @@ def test_chief_survives_garbage(endpoint, procs):
         assert chief.poll() is None, "the chief died"
     finally:
         obs.close()
+
+
+def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factory, procs):
+    run = "badguide"
+    p = local_sh(["--learners", "1", "--env-steps", "2000", "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), *SMALL_RUN])
+    procs.append(p)
+    obs = observer_factory(run, endpoint)
+    wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
+    good = obs.guides[max(obs.guides)]
+    k = good.period + 1
+    wrong_names = Guide(period=k, t=k * 50, best=0, beta=1.0, params={"bad": np.zeros(3, np.float32)}, t_stop=5)
+    wrong_shapes = Guide(period=k, t=k * 50, best=0, beta=1.0, t_stop=5,
+                         params={n: np.zeros((2, 2), np.float32) for n in good.params})
+    stray = Guide(period=10**6, t=0, best=0, beta=1.0, params=dict(good.params), t_stop=5)
+    for g in (wrong_names, wrong_shapes, stray):
+        obs.session.put(Keys(run).guide, g.encode(), congestion_control=BLOCK)
+    wait_until(lambda: obs.learners[0][-1].rejected.get("guide") == 3, 60, "the learner to reject 3 guides")
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    assert obs.learners[0][-1].phase == "done"

@@ -9,12 +9,11 @@ import os
 import signal
 import subprocess
 
-from conftest import ROOT, finish, local_sh, pids_of, wait_until
+from conftest import ROOT, SMALL_RUN, finish, local_sh, pids_of, wait_until
 
 from chief.logic import update_beta
 
-SMALL = ["--env", "InvertedPendulum-v5", "--period", "50", "--t-initial", "50", "--eval-every", "1000",
-         "--eval-episodes", "2", "--hidden", "64", "64", "--status-period", "0.2"]
+SMALL = SMALL_RUN
 
 
 def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):

@@ -1,0 +1,225 @@
+"""chief.watch: render() of hand-built statuses, the callbacks' handling of bad input, and --once on loopback."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import types
+
+import pytest
+from rich.console import Console
+from rich.table import Table
+
+import proto
+from chief import watch
+from chief.watch import render
+from proto import ChiefStatus, LearnerRow, ReplayStatus
+
+RUN = "watchtest"
+ENDPOINT = "tcp/127.0.0.1:17466"  # only shown by render(); the loopback tests pick a free port below
+
+
+def text(renderable, width: int = 160) -> str:
+    console = Console(record=True, width=width, file=open("/dev/null", "w"))
+    console.print(renderable)
+    return console.export_text()
+
+
+def chief_status(**over) -> ChiefStatus:
+    rows = [
+        LearnerRow(learner=0, alive=True, t=1500, env_steps=1500, last_reward=812.5, mean_reward=701.25,
+                   episodes=42, updates_per_s=123.4, last_eval=999.5, phase="run").__dict__,
+        LearnerRow(learner=1, alive=False, t=1200, env_steps=1200, last_reward=-3.5, mean_reward=None,
+                   episodes=7, updates_per_s=0.0, last_eval=None, phase="wait").__dict__,
+        LearnerRow(learner=2, alive=True, t=1490, env_steps=1490, last_reward=640.0, mean_reward=655.75,
+                   episodes=40, updates_per_s=98.6, last_eval=870.25, phase="run").__dict__,
+    ]
+    fields = dict(period=14, t=1500, env_steps=4190, env_steps_budget=10000, beta=0.125, best=2, learners=rows,
+                  d_best=0.03416, d_change=0.01234, best_eval=999.5, elapsed_s=3725.0, phase="run")
+    fields.update(over)
+    # Through the wire format, as the watcher gets it.
+    return ChiefStatus.decode(ChiefStatus(**fields).encode())
+
+
+def replay_status(**over) -> ReplayStatus:
+    fields = dict(size=4190, capacity=1000000, inserts=4190, sample_requests=3100, batches_served=12400,
+                  insert_rate=95.5, sample_rate=380.25, rejected={"transition": 3, "sample_request": 1},
+                  obs_dim=11, act_dim=3)
+    fields.update(over)
+    return ReplayStatus.decode(ReplayStatus(**fields).encode())
+
+
+def test_waiting_line_before_any_status():
+    out = text(render(None, None, RUN, ENDPOINT))
+    assert f"waiting for the chief of run {RUN} at {ENDPOINT}" in out
+    assert "replay" in out and "no status yet" in out
+
+
+def test_replay_status_before_the_chief():
+    out = text(render(None, replay_status(), RUN, ENDPOINT))
+    assert f"waiting for the chief of run {RUN} at {ENDPOINT}" in out
+    assert "4190 / 1000000" in out
+
+
+def test_header_shows_the_run_at_a_glance():
+    out = text(render(chief_status(), replay_status(), RUN, ENDPOINT))
+    for needle in (f"run {RUN}", "phase run", "period 14", "t 1500", "env steps 4190 / 10000 (41.9%)",
+                   "beta 0.125", "best b 2", "D_best 0.03416", "D_change 0.01234", "best eval 999.5",
+                   "elapsed 1:02:05"):
+        assert needle in out, (needle, out)
+
+
+def test_learner_table_rows():
+    out = text(render(chief_status(), replay_status(), RUN, ENDPOINT))
+    lines = out.splitlines()
+    row = {i: next(ln for ln in lines if ln.strip().startswith(f"{i} ")) for i in range(3)}
+    for needle in ("yes", "run", "1500", "812.5", "701.2", "42", "123.4", "999.5"):
+        assert needle in row[0], (needle, row[0])
+    for needle in ("no", "wait", "1200", "-3.5", "7", "0.0"):
+        assert needle in row[1], (needle, row[1])
+    assert row[2].strip().startswith("2 *")  # the best learner is marked ...
+    assert "*" not in row[0] and "*" not in row[1]
+    for needle in ("1490", "640.0", "655.8", "40", "98.6", "870.2"):
+        assert needle in row[2], (needle, row[2])
+
+
+def test_best_row_highlighted_and_dead_rows_dimmed():
+    group = render(chief_status(), None, RUN, ENDPOINT)
+    (table,) = [r for r in group.renderables if isinstance(r, Table)]
+    styles = [str(r.style) for r in table.rows]
+    assert "dim" in styles[1]  # learner 1: alive False
+    assert "bold" in styles[2] and "dim" not in styles[2]  # learner 2: b
+    assert "dim" not in styles[0] and "bold" not in styles[0]
+
+
+def test_replay_line():
+    out = text(render(chief_status(), replay_status(), RUN, ENDPOINT))
+    for needle in ("size 4190 / 1000000 (0.4%)", "inserts 4190 (95.5/s)", "batches served 12400 (380.2/s)",
+                   "sample requests 3100", "sample_request 1", "transition 3"):
+        assert needle in out, (needle, out)
+    assert "rejected none" in text(render(chief_status(), replay_status(rejected={}), RUN, ENDPOINT))
+
+
+def test_missing_values_and_no_best_yet():
+    st = chief_status(period=0, best=-1, d_best=None, d_change=None, best_eval=None, phase="start", env_steps=0)
+    out = text(render(st, None, RUN, ENDPOINT))
+    assert "best b -" in out and "D_best -" in out and "D_change -" in out and "best eval -" in out
+    assert "phase start" in out and "(0.0%)" in out
+    assert "no status yet" in out
+
+
+def test_network_strings_are_not_markup():
+    rows = [dict(chief_status().learners[0], phase="[bold red]x[/]")]
+    out = text(render(chief_status(learners=rows), None, "r[b]1", ENDPOINT))
+    assert "[bold red]x[/]" in out and "run r[b]1" in out
+
+
+def test_stale_and_gone_chief():
+    st = chief_status()
+    assert "no chief status for 12 s" in text(render(st, None, RUN, ENDPOINT, chief_age_s=12.0))
+    assert "no chief status" not in text(render(st, None, RUN, ENDPOINT, chief_age_s=1.0))
+    assert "the chief is gone" in text(render(st, None, RUN, ENDPOINT, chief_alive=False))
+    done = chief_status(phase="done")
+    out = text(render(done, None, RUN, ENDPOINT, chief_alive=False, chief_age_s=60.0))
+    assert "the chief is gone" not in out and "no chief status" not in out
+
+
+def test_narrow_terminal_still_renders():
+    out = text(render(chief_status(), replay_status(), RUN, ENDPOINT), width=60)
+    assert "999.5" in out
+
+
+# --- the callbacks: decode and store, count the malformed, never raise ---------------------------
+
+class FakeSession:
+    def declare_subscriber(self, key, cb, **kw):
+        return types.SimpleNamespace(key=key, cb=cb, undeclare=lambda: None)
+
+    def liveliness(self):
+        return self
+
+
+def sample(payload: bytes, key: str):
+    return types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: payload), key_expr=key)
+
+
+def test_callbacks_keep_the_newest_and_count_garbage():
+    w = watch.Watcher(FakeSession(), RUN)
+    keys = proto.Keys(RUN)
+    assert [d.key for d in w.decls] == [keys.chief_status, keys.replay_status, keys.alive("chief", 0)]
+    w._on_chief(sample(b"\xc1garbage", keys.chief_status))
+    w._on_chief(sample(replay_status().encode(), keys.chief_status))  # the wrong kind
+    w._on_replay(sample(b"", keys.replay_status))
+    assert w.latest.chief is None and w.latest.replay is None and not w.got_chief.is_set()
+    assert w.rejects.counts == {"chief_status": 2, "replay_status": 1}
+    w._on_chief(sample(chief_status().encode(), keys.chief_status))
+    w._on_replay(sample(replay_status().encode(), keys.replay_status))
+    assert w.got_chief.is_set() and not w.chief_done.is_set()
+    assert w.latest.chief.period == 14 and w.latest.replay.size == 4190
+    w._on_chief(sample(chief_status(phase="done", period=15).encode(), keys.chief_status))
+    assert w.chief_done.is_set() and w.latest.chief.period == 15
+    out = text(w.screen(RUN, ENDPOINT))
+    assert "period 15" in out and "chief_status 2" in out
+
+
+# --- --once against a real router on loopback ----------------------------------------------------
+
+def loopback_endpoint() -> str:
+    """A free port of 17460-17469 (the range this project's loopback trials keep to)."""
+    for port in range(17469, 17459, -1):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return f"tcp/127.0.0.1:{port}"
+    pytest.skip("no free port in 17460-17469")
+
+
+@pytest.fixture
+def router():
+    """A Zenoh router like the replay server's; yields (session, endpoint)."""
+    endpoint = loopback_endpoint()
+    cfg = types.SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint)
+    session = proto.transport.open_session(cfg, hub=True)
+    yield session, endpoint
+    proto.transport.close_session(session)
+
+
+def test_once_prints_the_table(router, capsys):
+    router, endpoint = router
+    keys = proto.Keys(RUN)
+    pub_c = router.declare_publisher(keys.chief_status, congestion_control=proto.transport.BLOCK)
+    pub_r = router.declare_publisher(keys.replay_status, congestion_control=proto.transport.BLOCK)
+    stop = threading.Event()
+
+    def publish():  # like the chief and the replay server: every status period
+        while not stop.is_set():
+            pub_c.put(chief_status().encode())
+            pub_r.put(replay_status().encode())
+            stop.wait(0.1)
+
+    th = threading.Thread(target=publish, daemon=True)
+    th.start()
+    try:
+        code = watch.main(["--run", RUN, "--endpoint", endpoint, "--once", "--timeout", "10"])
+    finally:
+        stop.set()
+        th.join()
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "env steps 4190 / 10000 (41.9%)" in out and "batches served 12400" in out
+
+
+def test_once_without_a_chief_exits_3(router, capsys):
+    _, endpoint = router
+    with pytest.raises(SystemExit) as exc:
+        watch.main(["--run", RUN, "--endpoint", endpoint, "--once", "--timeout", "0.5"])
+    assert exc.value.code == proto.runtime.EXIT_PEER_MISSING
+    assert f"no status from the chief of run {RUN}" in capsys.readouterr().err
+
+
+def test_bad_run_name_exits_2():
+    with pytest.raises(SystemExit) as exc:
+        watch.main(["--run", "a*b", "--once"])
+    assert exc.value.code == proto.runtime.EXIT_BAD_INPUT

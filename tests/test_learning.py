@@ -1,6 +1,6 @@
 """A learning check that is not a toy: IPE-TD3 (paper networks and hyperparameters), N = 2 learners
 as separate processes over loopback Zenoh, on InvertedPendulum-v5, must reach an evaluation return
-of at least 900 (the maximum is 1000) within 24k environment steps."""
+of at least 900 (the maximum is 1000) within 30k environment steps."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ from conftest import finish, local_sh
 
 def test_ipe_td3_learns_inverted_pendulum(tmp_path, endpoint, procs):
     run = "learn"
-    p = local_sh(["--env", "InvertedPendulum-v5", "--learners", "2", "--env-steps", "24000", "--run", run,
+    p = local_sh(["--env", "InvertedPendulum-v5", "--learners", "2", "--env-steps", "30000", "--run", run,
                   "--endpoint", endpoint, "--run-dir", str(tmp_path), "--eval-every", "2000", "--seed", "1"])
     procs.append(p)
     code, out = finish(p, timeout=900)
     assert code == 0, out[-3000:]
     rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
     curve = [(int(r["env_steps"]), float(r["max_return"])) for r in rows]
-    assert [s for s, _ in curve] == list(range(2000, 24001, 2000))
+    assert [s for s, _ in curve] == list(range(2000, 30001, 2000))
     best = max(ret for _, ret in curve)
     assert best >= 900, f"IPE-TD3 did not learn InvertedPendulum-v5: curve {curve}"

@@ -15,8 +15,14 @@ if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 10))' 2>/dev/null; th
   echo "error: need Python >= 3.10 ($py); set PYTHON=/path/to/python3" >&2
   exit 2
 fi
-echo "setting up $venv (first run only; takes a minute)" >&2
+echo "setting up $venv (first run only; takes a minute or two)" >&2
 [[ -x "$venv/bin/python" ]] || "$py" -m venv "$venv"
-"$venv/bin/python" -m pip install -q --upgrade pip >&2
-"$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test]" >&2
+log="$venv/setup.log"
+if ! { "$venv/bin/python" -m pip install -q --upgrade pip &&
+       "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test]"; } >"$log" 2>&1; then
+  echo "error: installing the project failed; the last lines of $log:" >&2
+  tail -n 20 "$log" >&2
+  exit 1
+fi
 echo "$want" > "$stamp"
+echo "set up $venv" >&2

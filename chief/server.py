@@ -15,6 +15,7 @@ import logging
 import queue
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import zenoh
 
@@ -98,7 +99,7 @@ class Chief:
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
         put = self.inbox.put
-        self.decls = [
+        self.decls: list[Any] = [
             session.declare_subscriber(self.keys.episode("*"), lambda s: put((EpisodeReward, s))),
             session.declare_subscriber(self.keys.report("*"), lambda s: put((DistanceReport, s))),
             session.declare_subscriber(self.keys.evaluation("*"), lambda s: put((EvalResult, s))),
@@ -181,7 +182,10 @@ class Chief:
 
     def running(self) -> set[int]:
         """Live learners that have not reached the end of their budget."""
-        return {i for i in self.live() if not (self.view[i].status and self.view[i].status.phase == "done")}
+        def done(st: LearnerStatus | None) -> bool:
+            return st is not None and st.phase == "done"
+
+        return {i for i in self.live() if not done(self.view[i].status)}
 
     def env_steps(self) -> int:
         return sum(v.env_steps for v in self.view.values())

@@ -12,7 +12,9 @@ import logging
 import threading
 import time
 import uuid
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
@@ -112,6 +114,8 @@ class Learner:
 
         self.env = make_env(cfg.env)
         self.eval_env = make_env(cfg.env)
+        assert isinstance(self.env.action_space, gym.spaces.Box)  # make_env refuses anything else
+        assert isinstance(self.env.observation_space, gym.spaces.Box)
         self.scale = ActionScale(self.env.action_space)
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
@@ -156,7 +160,7 @@ class Learner:
         self.pub_eval = session.declare_publisher(self.keys.evaluation(self.i), congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.learner_status(self.i), congestion_control=BLOCK)
         self._policy_reply = self._snapshot_policy()
-        self.decls = [
+        self.decls: list[Any] = [
             session.declare_subscriber(self.keys.guide, self._on_guide),
             session.declare_subscriber(self.keys.control, self._on_control),
             session.declare_queryable(self.keys.policy(self.i), self._on_policy_query),

@@ -132,8 +132,8 @@ class TD3:
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(noise_seed)
         self.updates = 0
-        self._online = list(self.actor.parameters()) + list(self.critic.parameters())
-        self._target = list(self.actor_t.parameters()) + list(self.critic_t.parameters())
+        self._online: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._target: list[torch.Tensor] = [*self.actor_t.parameters(), *self.critic_t.parameters()]
 
     def update(self, batch: Batch, beta: float, guided: bool) -> dict[str, float]:
         """One gradient update (Algorithm 1, lines 18-23). `guided`: i != b, add the IPE term."""

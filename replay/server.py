@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
+from typing import Any
 
 import zenoh
 
@@ -34,7 +35,7 @@ class ReplayServer:
         self.insert_rate = 0.0
         self.sample_rate = 0.0
         self.status_pub = session.declare_publisher(self.keys.replay_status, congestion_control=BLOCK)
-        self.decls = [
+        self.decls: list[Any] = [
             session.declare_subscriber(self.keys.transitions("*"), lambda s: self.inbox.put(("t", s))),
             session.declare_subscriber(self.keys.control, lambda s: self.inbox.put(("c", s))),
             session.declare_queryable(self.keys.replay_sample, lambda q: self.inbox.put(("q", q))),
@@ -118,8 +119,8 @@ class ReplayServer:
                 drain_deadline = now + 10.0
                 log.info("exit requested (%s); expecting %d transitions, have %d", self.exit_msg.reason,
                          self.exit_msg.expected_transitions, self.buffer.inserts)
-            if drain_deadline is not None and (self.buffer.inserts >= self.exit_msg.expected_transitions
-                                               or now > drain_deadline) and self.inbox.empty():
+            if (self.exit_msg is not None and drain_deadline is not None and self.inbox.empty()
+                    and (self.buffer.inserts >= self.exit_msg.expected_transitions or now > drain_deadline)):
                 break
             if now >= next_status:
                 self.status_pub.put(self.status().encode())

@@ -12,3 +12,8 @@ def test_ruff_clean():
     r = subprocess.run([sys.executable, "-m", "ruff", "check", "chief", "learner", "replay", "proto", "deploy",
                         "tests"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_mypy_clean():
+    r = subprocess.run([sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from proto import Keys, RunConfig
 from proto.runtime import (
-    EXIT_BAD_INPUT,
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_PEER_MISSING,
-    fail,
+    join_run,
     parse,
+    refuse_if_alive,
     setup_logging,
     stop_event,
 )
-from proto.transport import TransportError, close_session, open_session
+from proto.transport import close_session
 
 
 def main(args: list[str] | None = None) -> int:
@@ -21,16 +21,11 @@ def main(args: list[str] | None = None) -> int:
     log = setup_logging("chief")
     stop = stop_event()
     keys = Keys(cfg.run)
-    try:
-        session = open_session(cfg, wait_s=cfg.peer_timeout)
-    except TransportError as exc:
-        fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
-             EXIT_PEER_MISSING)
+    session = join_run(cfg)
     chief = None
     token = None
     try:
-        if any(r.ok is not None for r in session.liveliness().get(keys.alive("chief", 0), timeout=2.0)):
-            fail(f"a chief of run {cfg.run} is already running", EXIT_BAD_INPUT)
+        refuse_if_alive(session, keys.alive("chief", 0), f"a chief of run {cfg.run}")
         from chief.server import Chief, ChiefError
 
         cfg.write(cfg.run_path() / "config.json")

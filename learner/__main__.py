@@ -9,11 +9,13 @@ from proto.runtime import (
     EXIT_OK,
     EXIT_PEER_MISSING,
     fail,
+    join_run,
     parse,
+    refuse_if_alive,
     setup_logging,
     stop_event,
 )
-from proto.transport import TransportError, close_session, open_session, wait_alive
+from proto.transport import close_session, wait_alive
 
 
 def main(args: list[str] | None = None) -> int:
@@ -28,16 +30,11 @@ def main(args: list[str] | None = None) -> int:
         fail(str(exc), EXIT_BAD_INPUT)
     stop = stop_event()
     keys = Keys(cfg.run)
-    try:
-        session = open_session(cfg, wait_s=cfg.peer_timeout)
-    except TransportError as exc:
-        fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
-             EXIT_PEER_MISSING)
+    session = join_run(cfg)
     learner = None
     token = None
     try:
-        if any(r.ok is not None for r in session.liveliness().get(keys.alive("learner", cfg.id), timeout=2.0)):
-            fail(f"learner {cfg.id} of run {cfg.run} is already running", EXIT_BAD_INPUT)
+        refuse_if_alive(session, keys.alive("learner", cfg.id), f"learner {cfg.id} of run {cfg.run}")
         log.info("waiting up to %.0f s for the chief of run %s", cfg.peer_timeout, cfg.run)
         if not wait_alive(session, keys.alive("chief", 0), cfg.peer_timeout):
             fail(f"the chief of run {cfg.run} did not appear within {cfg.peer_timeout:.0f} s "

@@ -6,7 +6,7 @@ import logging
 import signal
 import sys
 import threading
-from typing import TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import tyro
 
@@ -33,9 +33,26 @@ def parse(cls: type[C], description: str, args: list[str] | None = None) -> C:
     return cfg
 
 
-def fail(message: str, code: int) -> None:
+def fail(message: str, code: int) -> NoReturn:
     print(f"error: {message}", file=sys.stderr, flush=True)
     raise SystemExit(code)
+
+
+def join_run(cfg: Any) -> Any:
+    """Open a client session of the run, waiting up to --peer-timeout for its router (the replay server)."""
+    from proto.transport import TransportError, open_session
+
+    try:
+        return open_session(cfg, wait_s=cfg.peer_timeout)
+    except TransportError as exc:
+        fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
+             EXIT_PEER_MISSING)
+
+
+def refuse_if_alive(session: Any, key: str, what: str) -> None:
+    """Exit 2 if a process already holds the liveliness token `key` (a second chief, or learner i twice)."""
+    if any(r.ok is not None for r in session.liveliness().get(key, timeout=2.0)):
+        fail(f"{what} is already running", EXIT_BAD_INPUT)
 
 
 def setup_logging(role: str) -> logging.Logger:

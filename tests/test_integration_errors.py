@@ -164,3 +164,21 @@ def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factor
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     assert obs.learners[0][-1].phase == "done"
+
+
+def test_a_second_chief_of_the_same_run_is_refused(tmp_path, endpoint, procs):
+    run = "twochiefs"
+    procs.append(module("replay", ["--run", run, "--endpoint", endpoint]))
+    first = module("chief", ["--run", run, "--endpoint", endpoint, "--run-dir", str(tmp_path)])
+    procs.append(first)
+    obs = Observer(run, endpoint)
+    try:
+        wait_until(lambda: len(obs.chief) > 0, 30, "the first chief's status")
+        second = module("chief", ["--run", run, "--endpoint", endpoint, "--run-dir", str(tmp_path)])
+        procs.append(second)
+        rc, out = finish(second, timeout=60)
+        assert rc == EXIT_BAD_INPUT, out
+        assert "a chief of run twochiefs is already running" in out
+        assert first.poll() is None
+    finally:
+        obs.close()

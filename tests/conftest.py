@@ -103,6 +103,20 @@ def local_sh(args: list[str], **kw) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
 
 
+def small_run(tmp_path: Path, run: str, endpoint: str, learners: int, env_steps: int, *extra: str) -> subprocess.Popen:
+    """deploy/local.sh with the cheap SMALL_RUN configuration."""
+    return local_sh(["--learners", str(learners), "--env-steps", str(env_steps), "--run", run, "--endpoint", endpoint,
+                     "--run-dir", str(tmp_path), *SMALL_RUN, *extra])
+
+
+def learner_pid(run: str, i: int) -> int:
+    """The PID of learner i of `run` (exactly one must exist)."""
+    found = [pid for pid in pids_of(run, "-m learner")
+             if f"--id {i} " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+    assert len(found) == 1, found
+    return found[0]
+
+
 def module(name: str, args: list[str]) -> subprocess.Popen:
     return subprocess.Popen([PY, "-m", name, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)

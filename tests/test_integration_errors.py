@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 
 import numpy as np
-from conftest import SMALL_RUN, Observer, finish, local_sh, module, wait_until
+from conftest import Observer, finish, local_sh, module, small_run, wait_until
 
 from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
@@ -147,8 +147,7 @@ def test_chief_survives_garbage(endpoint, procs):
 
 def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factory, procs):
     run = "badguide"
-    p = local_sh(["--learners", "1", "--env-steps", "2000", "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), *SMALL_RUN])
+    p = small_run(tmp_path, run, endpoint, 1, 2000)
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")

@@ -9,18 +9,15 @@ import os
 import signal
 import subprocess
 
-from conftest import ROOT, SMALL_RUN, finish, local_sh, pids_of, wait_until
+from conftest import ROOT, finish, learner_pid, pids_of, small_run, wait_until
 
 from chief.logic import update_beta
-
-SMALL = SMALL_RUN
 
 
 def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
     run = "it-run"
     n, budget = 2, 3000
-    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), *SMALL])
+    p = small_run(tmp_path, run, endpoint, n, budget)
     procs.append(p)
     obs = observer_factory(run, endpoint)
     code, out = finish(p, timeout=300)
@@ -72,16 +69,13 @@ def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
 def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer_factory, procs):
     run = "it-kill"
     n, budget = 3, 4500
-    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), *SMALL])
+    p = small_run(tmp_path, run, endpoint, n, budget)
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
-    victims = pids_of(run, "-m learner")
-    victims = [pid for pid in victims if "--id 2" in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
-    assert len(victims) == 1, victims
+    victim = learner_pid(run, 2)
     killed_at = max(obs.guides)
-    os.kill(victims[0], signal.SIGKILL)
+    os.kill(victim, signal.SIGKILL)
 
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
@@ -105,16 +99,13 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
 def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factory, procs):
     run = "it-rejoin"
     n, budget = 2, 3000
-    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), *SMALL])
+    p = small_run(tmp_path, run, endpoint, n, budget)
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
-    victims = [pid for pid in pids_of(run, "-m learner")
-               if "--id 1" in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
-    assert len(victims) == 1, victims
-    cmd = [a for a in open(f"/proc/{victims[0]}/cmdline").read().split("\0") if a]
-    os.kill(victims[0], signal.SIGKILL)
+    victim = learner_pid(run, 1)
+    cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]
+    os.kill(victim, signal.SIGKILL)
     wait_until(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
     first = obs.learners[1][-1].incarnation
     joined_at = max(obs.guides)
@@ -151,8 +142,7 @@ def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_facto
     """--no-barrier: learners never wait for a guide; the budget is still spent (at most N - 1 over)."""
     run = "it-async"
     n, budget = 2, 2000
-    p = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), "--no-barrier", *SMALL])
+    p = small_run(tmp_path, run, endpoint, n, budget, "--no-barrier")
     procs.append(p)
     obs = observer_factory(run, endpoint)
     code, out = finish(p, timeout=300)
@@ -165,8 +155,7 @@ def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_facto
 
 def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, procs):
     run = "it-sigint"
-    p = local_sh(["--learners", "2", "--env-steps", "1000000", "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), *SMALL])
+    p = small_run(tmp_path, run, endpoint, 2, 1_000_000)
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")

@@ -109,9 +109,9 @@ def small_run(tmp_path: Path, run: str, endpoint: str, learners: int, env_steps:
                      "--run-dir", str(tmp_path), *SMALL_RUN, *extra])
 
 
-def learner_pid(run: str, i: int) -> int:
-    """The PID of learner i of `run` (exactly one must exist)."""
-    found = [pid for pid in pids_of(run, "-m learner")
+def learner_pid(run: str, endpoint: str, i: int) -> int:
+    """The PID of learner i of `run` on `endpoint` (exactly one must exist)."""
+    found = [pid for pid in pids_of(run, endpoint, "-m learner")
              if f"--id {i} " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
     assert len(found) == 1, found
     return found[0]
@@ -132,8 +132,9 @@ def finish(p: subprocess.Popen, timeout: float) -> tuple[int, str]:
     return p.returncode, out
 
 
-def pids_of(run: str, needle: str) -> list[int]:
-    """PIDs whose command line holds `--run <run>` and `needle` (e.g. '-m learner ... --id 2')."""
+def pids_of(run: str, endpoint: str, needle: str) -> list[int]:
+    """PIDs whose command line holds `--run <run>`, `--endpoint <endpoint>` (its port is this test's
+    alone) and `needle` (e.g. '-m learner')."""
     found = []
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -144,7 +145,7 @@ def pids_of(run: str, needle: str) -> list[int]:
             continue
         args = [c.decode(errors="replace") for c in cmd if c]
         line = " ".join(args)
-        if f"--run {run} " in line + " " and needle in line:
+        if f"--run {run} " in line + " " and f"--endpoint {endpoint} " in line + " " and needle in line:
             found.append(int(d.name))
     return found
 

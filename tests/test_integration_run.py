@@ -73,7 +73,7 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
-    victim = learner_pid(run, 2)
+    victim = learner_pid(run, endpoint, 2)
     killed_at = max(obs.guides)
     os.kill(victim, signal.SIGKILL)
 
@@ -103,7 +103,7 @@ def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factor
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
-    victim = learner_pid(run, 1)
+    victim = learner_pid(run, endpoint, 1)
     cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]
     os.kill(victim, signal.SIGKILL)
     wait_until(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
@@ -159,9 +159,9 @@ def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, pro
     procs.append(p)
     obs = observer_factory(run, endpoint)
     wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
-    assert len(pids_of(run, "-m ")) == 4  # replay server, chief, 2 learners
+    assert len(pids_of(run, endpoint, "-m ")) == 4  # replay server, chief, 2 learners
     os.kill(p.pid, signal.SIGINT)  # what Ctrl-C sends to local.sh
     code, out = finish(p, timeout=60)
     assert code == 130, out[-2000:]
     assert "stopping every process" in out
-    wait_until(lambda: not pids_of(run, "-m "), 20, "every process of the run to exit")
+    wait_until(lambda: not pids_of(run, endpoint, "-m "), 20, "every process of the run to exit")

@@ -398,5 +398,4 @@ def test_import_proto_is_this_project():
     assert proto.IS_IPE_PROTO is True
     here = Path(__file__).resolve().parents[1] / "proto"
     assert Path(proto.__file__).resolve().parent == here
-    assert Path(proto.__file__).resolve().is_relative_to(Path("/work/main/proto").resolve())
     assert proto.Transition is Transition and proto.DecodeError is DecodeError

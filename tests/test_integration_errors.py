@@ -120,12 +120,12 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
         obs.close()
 
 
-def test_chief_survives_garbage(endpoint, procs):
+def test_chief_survives_garbage(tmp_path, endpoint, procs):
     run = "garbage2"
     keys = Keys(run)
     procs.append(module("replay", ["--run", run, "--endpoint", endpoint]))
     chief = module("chief", ["--run", run, "--endpoint", endpoint, "--learners", "2", "--status-period", "0.1",
-                             "--run-dir", "/tmp/ipe-test-runs"])
+                             "--run-dir", str(tmp_path)])
     procs.append(chief)
     obs = Observer(run, endpoint)
     try:

@@ -51,6 +51,16 @@ def select_best(recent: Mapping[int, Sequence[float]], candidates: Iterable[int]
     return best
 
 
+def committed_steps(last_heard: Mapping[int, int], at_report: Mapping[int, int], running: set[int]) -> int:
+    """Environment steps as of t = kM, for splitting the rest of the budget among the `running` learners.
+
+    A running learner that reported period k counts what it had at its report (without the barrier it
+    may have run on since); a finished or dead learner, and one that did not report, count what was last
+    heard of them (for a finished one that is final: its steps past kM are spent, not to be shared).
+    """
+    return sum(at_report[i] if i in running and i in at_report else n for i, n in last_heard.items())
+
+
 def stop_time_step(period_t: int, env_steps_done: int, budget: int, alive: int) -> int:
     """The time step at which live learners stop so that the run spends exactly its budget:
     environment steps = sum of every learner's steps, shared equally among the live ones."""

@@ -19,7 +19,7 @@ from typing import Any
 
 import zenoh
 
-from chief.logic import period_distances, select_best, stop_time_step, update_beta
+from chief.logic import committed_steps, period_distances, select_best, stop_time_step, update_beta
 from proto import (
     ChiefStatus,
     Control,
@@ -190,17 +190,10 @@ class Chief:
     def env_steps(self) -> int:
         return sum(v.env_steps for v in self.view.values())
 
-    def steps_at_period_end(self, period_reports: dict[int, DistanceReport]) -> int:
-        """Environment steps as of t = kM: a reporting learner counts what it had at its report (without the
-        barrier it may have run on since), the others what was last heard of them."""
-        total = 0
-        for i, v in self.view.items():
-            r = period_reports.get(i)
-            if r is None:
-                total += v.env_steps
-            else:
-                total += r.env_steps + sum(n for inc, n in v.steps.items() if inc != r.incarnation)
-        return total
+    def steps_at_period_end(self, period_reports: dict[int, DistanceReport], running: set[int]) -> int:
+        at_report = {i: r.env_steps + sum(n for inc, n in self.view[i].steps.items() if inc != r.incarnation)
+                     for i, r in period_reports.items()}
+        return committed_steps({i: v.env_steps for i, v in self.view.items()}, at_report, running)
 
     def fetch_policy(self, i: int, period: int | None, timeout: float = 10.0) -> PolicyReply | None:
         """Ask learner i for phi^i (the snapshot it took at t = period * M when `period` is given)."""
@@ -303,7 +296,7 @@ class Chief:
             params = pol.params
         self.best = b_new
         running = self.running()
-        t_stop = stop_time_step(k * cfg.period, self.steps_at_period_end(period_reports), cfg.env_steps,
+        t_stop = stop_time_step(k * cfg.period, self.steps_at_period_end(period_reports, running), cfg.env_steps,
                                 max(len(running), 1))
         if self.guide is not None and not running:
             t_stop = self.guide.t_stop

@@ -201,3 +201,18 @@ def test_stop_time_step_budget_spent():
     assert stop_time_step(500, 20000, 20000, 4) == 500
     assert stop_time_step(500, 25000, 20000, 4) == 500
     assert stop_time_step(500, 100, 20000, 0) == 500
+
+
+def test_committed_steps_counts_finished_learners_in_full():
+    from chief.logic import committed_steps
+
+    # Asynchronous mode, period 19 of M = 50 processed late: learner 0 already finished at t = 1000,
+    # learner 1 reported 950 and runs on. The rest of a 2000-step budget is learner 1's alone.
+    last_heard = {0: 1000, 1: 980}
+    at_report = {0: 950, 1: 950}
+    done = committed_steps(last_heard, at_report, running={1})
+    assert done == 1950
+    assert stop_time_step(950, done, 2000, alive=1) == 1000
+    # With both running, both count at their report; a learner without a report counts as last heard.
+    assert committed_steps(last_heard, at_report, running={0, 1}) == 1900
+    assert committed_steps(last_heard, {1: 950}, running={0, 1}) == 1950

@@ -40,6 +40,7 @@ def endpoint() -> str:
 
 
 def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
+    """For conditions no message announces (e.g. processes gone): re-check every `poll` s until the deadline."""
     deadline = time.monotonic() + timeout
     while not pred():
         if time.monotonic() > deadline:
@@ -57,6 +58,7 @@ class Observer:
         self.session = open_session(SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint),
                                     wait_s=wait_s)
         self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)  # notified on every message recorded
         self.guides: dict[int, Guide] = {}
         self.guide_order: list[tuple[int, int]] = []  # (period, t_stop) in arrival order
         self.chief: list[ChiefStatus] = []
@@ -77,6 +79,7 @@ class Observer:
             with self.lock:
                 self.guides[g.period] = g
                 self.guide_order.append((g.period, g.t_stop))
+                self.changed.notify_all()
 
     def _mk(self, cls, store):
         def cb(sample):
@@ -84,6 +87,7 @@ class Observer:
             if m is not None:
                 with self.lock:
                     store.append(m)
+                    self.changed.notify_all()
         return cb
 
     def _learner(self, sample):
@@ -91,6 +95,13 @@ class Observer:
         if m is not None:
             with self.lock:
                 self.learners.setdefault(m.learner, []).append(m)
+                self.changed.notify_all()
+
+    def wait(self, pred: Callable[[], bool], timeout: float, what: str) -> None:
+        """Block until `pred()` holds over what was recorded, re-checking on every new message."""
+        with self.changed:
+            if not self.changed.wait_for(pred, timeout):
+                raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
     def close(self) -> None:
         for d in self.decls:

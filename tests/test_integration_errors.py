@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 
 import numpy as np
-from conftest import Observer, finish, local_sh, module, small_run, wait_until
+from conftest import Observer, finish, local_sh, module, small_run
 
 from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
@@ -83,7 +83,7 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
     obs = Observer(run, endpoint)
     try:
         s = obs.session
-        wait_until(lambda: len(obs.replay) > 0, 30, "the replay server's status")
+        obs.wait(lambda: len(obs.replay) > 0, 30, "the replay server's status")
         ok = Transition(learner=0, t=1, obs=np.zeros(3, np.float32), action=np.zeros(1, np.float32), reward=1.0,
                         next_obs=np.ones(3, np.float32), terminated=False, truncated=True)
         pub0 = s.declare_publisher(keys.transitions(0), congestion_control=BLOCK)
@@ -103,7 +103,7 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
                                "next_obs": np.zeros(5, np.float32)}).encode())
         s.put(keys.control, b"\x00garbage", congestion_control=BLOCK)
         pub0.put(Transition(**{**ok.__dict__, "t": 2}).encode())
-        wait_until(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transition", 0) == 7, 30,
+        obs.wait(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transition", 0) == 7, 30,
                    "2 inserts and 7 rejected transitions")
         assert obs.replay[-1].size == 2
         assert obs.replay[-1].rejected.get("control") == 1
@@ -129,7 +129,7 @@ def test_chief_survives_garbage(tmp_path, endpoint, procs):
     procs.append(chief)
     obs = Observer(run, endpoint)
     try:
-        wait_until(lambda: len(obs.chief) > 0, 30, "the chief's status")
+        obs.wait(lambda: len(obs.chief) > 0, 30, "the chief's status")
         s = obs.session
         for key in (keys.episode(0), keys.report(1), keys.evaluation(0), keys.learner_status(1), keys.episode(9)):
             s.put(key, b"\x82\xa1v\x01\xa4kind\xa3bad", congestion_control=BLOCK)
@@ -137,7 +137,7 @@ def test_chief_survives_garbage(tmp_path, endpoint, procs):
               congestion_control=BLOCK)  # learner id does not match the key
         s.put(keys.episode(1), EpisodeReward(learner=1, t=5, episode=1, reward=42.0, length=5).encode(),
               congestion_control=BLOCK)
-        wait_until(lambda: obs.chief[-1].learners[1]["last_reward"] == 42.0, 30, "the valid episode reward")
+        obs.wait(lambda: obs.chief[-1].learners[1]["last_reward"] == 42.0, 30, "the valid episode reward")
         row0 = obs.chief[-1].learners[0]
         assert row0["episodes"] == 0 and row0["last_reward"] is None
         assert chief.poll() is None, "the chief died"
@@ -150,7 +150,7 @@ def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factor
     p = small_run(tmp_path, run, endpoint, 1, 2000)
     procs.append(p)
     obs = observer_factory(run, endpoint)
-    wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
+    obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
     good = obs.guides[max(obs.guides)]
     k = good.period + 1
     wrong_names = Guide(period=k, t=k * 50, best=0, beta=1.0, params={"bad": np.zeros(3, np.float32)}, t_stop=5)
@@ -159,7 +159,7 @@ def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factor
     stray = Guide(period=10**6, t=0, best=0, beta=1.0, params=dict(good.params), t_stop=5)
     for g in (wrong_names, wrong_shapes, stray):
         obs.session.put(Keys(run).guide, g.encode(), congestion_control=BLOCK)
-    wait_until(lambda: obs.learners[0][-1].rejected.get("guide") == 3, 60, "the learner to reject 3 guides")
+    obs.wait(lambda: obs.learners[0][-1].rejected.get("guide") == 3, 60, "the learner to reject 3 guides")
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     assert obs.learners[0][-1].phase == "done"
@@ -172,7 +172,7 @@ def test_a_second_chief_of_the_same_run_is_refused(tmp_path, endpoint, procs):
     procs.append(first)
     obs = Observer(run, endpoint)
     try:
-        wait_until(lambda: len(obs.chief) > 0, 30, "the first chief's status")
+        obs.wait(lambda: len(obs.chief) > 0, 30, "the first chief's status")
         second = module("chief", ["--run", run, "--endpoint", endpoint, "--run-dir", str(tmp_path)])
         procs.append(second)
         rc, out = finish(second, timeout=60)

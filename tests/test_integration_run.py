@@ -23,8 +23,8 @@ def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     # The final replay status is the last thing the server says; wait for it, with a deadline.
-    wait_until(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
-    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    obs.wait(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
 
     # Guides: beta follows eq. (2) from one guide to the next, with the D's the guide carries.
     with obs.lock:
@@ -72,14 +72,14 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
     p = small_run(tmp_path, run, endpoint, n, budget)
     procs.append(p)
     obs = observer_factory(run, endpoint)
-    wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
+    obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
     killed_at = max(obs.guides)
     os.kill(victim, signal.SIGKILL)
 
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
-    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     with obs.lock:
         guides = dict(obs.guides)
         last = obs.chief[-1]
@@ -102,11 +102,11 @@ def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factor
     p = small_run(tmp_path, run, endpoint, n, budget)
     procs.append(p)
     obs = observer_factory(run, endpoint)
-    wait_until(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
+    obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 1)
     cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]
     os.kill(victim, signal.SIGKILL)
-    wait_until(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
+    obs.wait(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
     first = obs.learners[1][-1].incarnation
     joined_at = max(obs.guides)
     again = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -118,8 +118,8 @@ def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factor
     rc, out1 = finish(again, timeout=60)
     assert rc == 0, out1[-3000:]
     assert "joined run it-rejoin at period" in out1
-    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
-    wait_until(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    obs.wait(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
     with obs.lock:
         statuses = list(obs.learners[1])
         final = [r for r in obs.replay if r.phase == "done"][-1]
@@ -147,7 +147,7 @@ def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_facto
     obs = observer_factory(run, endpoint)
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
-    wait_until(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     assert budget <= obs.chief[-1].env_steps <= budget + n - 1
     assert all(obs.learners[i][-1].phase == "done" for i in range(n))
     assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"
@@ -158,7 +158,7 @@ def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, pro
     p = small_run(tmp_path, run, endpoint, 2, 1_000_000)
     procs.append(p)
     obs = observer_factory(run, endpoint)
-    wait_until(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
+    obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
     assert len(pids_of(run, endpoint, "-m ")) == 4  # replay server, chief, 2 learners
     os.kill(p.pid, signal.SIGINT)  # what Ctrl-C sends to local.sh
     code, out = finish(p, timeout=60)

@@ -77,6 +77,7 @@ on_interrupt() {
     (( alive )) || break; sleep 0.1
   done
   stop_all KILL
+  for p in "${pids[@]}"; do wait "$p" 2>/dev/null; done  # reaped: nothing of the run outlives local.sh
   exit 130
 }
 trap on_interrupt INT TERM

@@ -10,7 +10,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
@@ -37,15 +36,6 @@ def free_port() -> int:
 @pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
-
-
-def wait_until(pred: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
-    """For conditions no message announces (e.g. processes gone): re-check every `poll` s until the deadline."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(poll)  # polling interval of a deadline-bounded wait, not synchronisation
 
 
 class Observer:

@@ -9,7 +9,7 @@ import os
 import signal
 import subprocess
 
-from conftest import ROOT, finish, learner_pid, pids_of, small_run, wait_until
+from conftest import ROOT, finish, learner_pid, pids_of, small_run
 
 from chief.logic import update_beta
 
@@ -164,4 +164,4 @@ def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, pro
     code, out = finish(p, timeout=60)
     assert code == 130, out[-2000:]
     assert "stopping every process" in out
-    wait_until(lambda: not pids_of(run, endpoint, "-m "), 20, "every process of the run to exit")
+    assert not pids_of(run, endpoint, "-m "), "a process of the run outlived local.sh"

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import socket
 import threading
 import types
 
@@ -164,22 +163,9 @@ def test_callbacks_keep_the_newest_and_count_garbage():
 
 # --- --once against a real router on loopback ----------------------------------------------------
 
-def loopback_endpoint() -> str:
-    """A free port of 17460-17469 (the range this project's loopback trials keep to)."""
-    for port in range(17469, 17459, -1):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return f"tcp/127.0.0.1:{port}"
-    pytest.skip("no free port in 17460-17469")
-
-
 @pytest.fixture
-def router():
-    """A Zenoh router like the replay server's; yields (session, endpoint)."""
-    endpoint = loopback_endpoint()
+def router(endpoint):
+    """A Zenoh router like the replay server's, on a free loopback port; yields (session, endpoint)."""
     cfg = types.SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint)
     session = proto.transport.open_session(cfg, hub=True)
     yield session, endpoint

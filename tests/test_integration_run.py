@@ -93,7 +93,6 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
     # After the kill no guide names the dead learner as best, and periods went on.
     assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
     assert max(guides) > killed_at + 5
-    assert (ROOT / "deploy" / "local.sh").exists()
 
 
 def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factory, procs):

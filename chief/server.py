@@ -33,6 +33,7 @@ from proto import (
     PolicyReply,
     RejectCounter,
     RunConfig,
+    layout_mismatch,
 )
 from proto.transport import BLOCK, AliveSet
 
@@ -41,11 +42,6 @@ log = logging.getLogger("chief")
 
 class ChiefError(RuntimeError):
     pass
-
-
-def same_layout(a: dict, b: dict) -> bool:
-    """Two policies' parameters have the same names, shapes and dtypes (the chief relays only those)."""
-    return set(a) == set(b) and all(a[k].shape == b[k].shape and a[k].dtype == b[k].dtype for k in a)
 
 
 @dataclass
@@ -205,8 +201,12 @@ class Chief:
                 pol = self.rejects.decode(PolicyReply, reply.ok.payload.to_bytes(), self.keys.policy(i))
                 if pol is None or pol.learner != i:
                     continue
-                if self.guide is not None and not same_layout(pol.params, self.guide.params):
-                    self.rejects.reject(PolicyReply.KIND, f"learner {i}'s policy does not match phi^init's layout")
+                if self.guide is not None:
+                    bad = layout_mismatch(pol.params, {k: v.shape for k, v in self.guide.params.items()})
+                else:
+                    bad = ""
+                if bad:
+                    self.rejects.reject(PolicyReply.KIND, f"learner {i}'s policy does not fit phi^init's layout: {bad}")
                     return None
                 if period is None or pol.period >= period:
                     return pol

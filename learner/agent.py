@@ -35,6 +35,7 @@ from proto import (
     SampleReply,
     SampleRequest,
     Transition,
+    layout_mismatch,
 )
 from proto.transport import BLOCK
 
@@ -48,16 +49,6 @@ class PeerLost(RuntimeError):
 def derived_seed(seed: int, i: int, stream: int) -> int:
     """Learner i's seed for one purpose (env, noise, eval), derived from the run seed."""
     return int(np.random.SeedSequence([seed, i, stream]).generate_state(1)[0])
-
-
-def params_mismatch(params: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]]) -> str:
-    """Why `params` cannot be loaded into a policy with these parameter shapes ('' if it can)."""
-    if set(params) != set(shapes):
-        return f"parameter names {sorted(params)} != {sorted(shapes)}"
-    for k, shape in shapes.items():
-        if tuple(params[k].shape) != shape or params[k].dtype != np.float32:
-            return f"{k}: {params[k].dtype} {tuple(params[k].shape)}, expected float32 {shape}"
-    return ""
 
 
 def to_numpy_params(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -185,7 +176,7 @@ class Learner:
         if not -1 <= g.best < self.cfg.learners:
             self.rejects.reject(Guide.KIND, f"best learner {g.best} outside the run")
             return
-        bad = params_mismatch(g.params, self._param_shapes)
+        bad = layout_mismatch(g.params, self._param_shapes)
         if bad:
             self.rejects.reject(Guide.KIND, f"phi^b does not fit this policy: {bad}")
             return

@@ -20,6 +20,7 @@ from proto.messages import (
     SampleReply,
     SampleRequest,
     Transition,
+    layout_mismatch,
 )
 
 IS_IPE_PROTO = True  # lets a test tell this package from the third-party `proto` (proto-plus)
@@ -28,5 +29,5 @@ __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
     "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
-    "ReplayStatus", "SampleReply", "SampleRequest", "Transition", "IS_IPE_PROTO",
+    "ReplayStatus", "SampleReply", "SampleRequest", "Transition", "layout_mismatch", "IS_IPE_PROTO",
 ]

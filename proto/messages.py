@@ -428,6 +428,16 @@ class ReplayStatus(Message):
 
 # --- receiving side ------------------------------------------------------------------------------
 
+def layout_mismatch(params: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]]) -> str:
+    """Why policy `params` do not fit a policy with these parameter shapes (float32), or '' if they do."""
+    if set(params) != set(shapes):
+        return f"parameter names {sorted(params)} != {sorted(shapes)}"
+    for k, shape in shapes.items():
+        if tuple(params[k].shape) != tuple(shape) or params[k].dtype != np.float32:
+            return f"{k}: {params[k].dtype} {tuple(params[k].shape)}, expected float32 {tuple(shape)}"
+    return ""
+
+
 class RejectCounter:
     """Counts rejected messages per kind and logs the first of each kind once."""
 

@@ -399,3 +399,12 @@ def test_import_proto_is_this_project():
     here = Path(__file__).resolve().parents[1] / "proto"
     assert Path(proto.__file__).resolve().parent == here
     assert proto.Transition is Transition and proto.DecodeError is DecodeError
+
+
+def test_layout_mismatch():
+    shapes = {"w": (2, 3), "b": (2,)}
+    ok = {"w": np.zeros((2, 3), np.float32), "b": np.zeros(2, np.float32)}
+    assert proto.layout_mismatch(ok, shapes) == ""
+    assert "names" in proto.layout_mismatch({"w": ok["w"]}, shapes)
+    assert "expected float32 (2,)" in proto.layout_mismatch({**ok, "b": np.zeros(3, np.float32)}, shapes)
+    assert "float64" in proto.layout_mismatch({**ok, "b": np.zeros(2, np.float64)}, shapes)

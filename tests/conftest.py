@@ -104,12 +104,6 @@ def local_sh(args: list[str], **kw) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
 
 
-def small_run(tmp_path: Path, run: str, endpoint: str, learners: int, env_steps: int, *extra: str) -> subprocess.Popen:
-    """deploy/local.sh with the cheap SMALL_RUN configuration."""
-    return local_sh(["--learners", str(learners), "--env-steps", str(env_steps), "--run", run, "--endpoint", endpoint,
-                     "--run-dir", str(tmp_path), *SMALL_RUN, *extra])
-
-
 def learner_pid(run: str, endpoint: str, i: int) -> int:
     """The PID of learner i of `run` on `endpoint` (exactly one must exist)."""
     found = [pid for pid in pids_of(run, endpoint, "-m learner")
@@ -163,6 +157,20 @@ def observer_factory():
     yield make
     for o in made:
         o.close()
+
+
+@pytest.fixture
+def observed_run(tmp_path, endpoint, observer_factory, procs):
+    """Start deploy/local.sh with the cheap SMALL_RUN configuration under tmp_path on this test's
+    endpoint, with an Observer on it: ``p, obs = observed_run(run, learners, env_steps, *extra)``."""
+
+    def start(run: str, learners: int, env_steps: int, *extra: str) -> tuple[subprocess.Popen, Observer]:
+        p = local_sh(["--learners", str(learners), "--env-steps", str(env_steps), "--run", run,
+                      "--endpoint", endpoint, "--run-dir", str(tmp_path), *SMALL_RUN, *extra])
+        procs.append(p)
+        return p, observer_factory(run, endpoint)
+
+    return start
 
 
 @pytest.fixture

@@ -6,7 +6,7 @@ from __future__ import annotations
 import socket
 
 import numpy as np
-from conftest import Observer, finish, local_sh, module, small_run
+from conftest import Observer, finish, local_sh, module
 
 from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
@@ -145,11 +145,9 @@ def test_chief_survives_garbage(tmp_path, endpoint, procs):
         obs.close()
 
 
-def test_a_bad_guide_does_not_kill_a_learner(tmp_path, endpoint, observer_factory, procs):
+def test_a_bad_guide_does_not_kill_a_learner(observed_run):
     run = "badguide"
-    p = small_run(tmp_path, run, endpoint, 1, 2000)
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, 1, 2000)
     obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
     good = obs.guides[max(obs.guides)]
     k = good.period + 1

@@ -9,17 +9,15 @@ import os
 import signal
 import subprocess
 
-from conftest import ROOT, finish, learner_pid, pids_of, small_run
+from conftest import ROOT, finish, learner_pid, pids_of
 
 from chief.logic import update_beta
 
 
-def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
+def test_local_run_to_completion(tmp_path, observed_run):
     run = "it-run"
     n, budget = 2, 3000
-    p = small_run(tmp_path, run, endpoint, n, budget)
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, n, budget)
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     # The final replay status is the last thing the server says; wait for it, with a deadline.
@@ -66,12 +64,10 @@ def test_local_run_to_completion(tmp_path, endpoint, observer_factory, procs):
     assert "done: 3000 of 3000 env steps" in out
 
 
-def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer_factory, procs):
+def test_killing_a_learner_does_not_stop_the_others(endpoint, observed_run):
     run = "it-kill"
     n, budget = 3, 4500
-    p = small_run(tmp_path, run, endpoint, n, budget)
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, n, budget)
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
     killed_at = max(obs.guides)
@@ -95,12 +91,10 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observer
     assert max(guides) > killed_at + 5
 
 
-def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factory, procs):
+def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
     run = "it-rejoin"
     n, budget = 2, 3000
-    p = small_run(tmp_path, run, endpoint, n, budget)
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, n, budget)
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 1)
     cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]
@@ -137,13 +131,11 @@ def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observer_factor
     assert final.inserts == final.size >= max(sum(sent.values()), budget)
 
 
-def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_factory, procs):
+def test_asynchronous_mode_runs_to_its_budget(observed_run):
     """--no-barrier: learners never wait for a guide; the budget is still spent (at most N - 1 over)."""
     run = "it-async"
     n, budget = 2, 2000
-    p = small_run(tmp_path, run, endpoint, n, budget, "--no-barrier")
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, n, budget, "--no-barrier")
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
@@ -152,11 +144,9 @@ def test_asynchronous_mode_runs_to_its_budget(tmp_path, endpoint, observer_facto
     assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"
 
 
-def test_interrupt_stops_every_process(tmp_path, endpoint, observer_factory, procs):
+def test_interrupt_stops_every_process(endpoint, observed_run):
     run = "it-sigint"
-    p = small_run(tmp_path, run, endpoint, 2, 1_000_000)
-    procs.append(p)
-    obs = observer_factory(run, endpoint)
+    p, obs = observed_run(run, 2, 1_000_000)
     obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
     assert len(pids_of(run, endpoint, "-m ")) == 4  # replay server, chief, 2 learners
     os.kill(p.pid, signal.SIGINT)  # what Ctrl-C sends to local.sh

@@ -338,7 +338,23 @@ class Chief:
         """Every learner that ever ran is done or gone, and none is running."""
         return self.phase == "run" and not self.running() and any(v.ever_alive for v in self.view.values())
 
+    def evals_owed(self) -> int:
+        """Evaluations the learners' statuses say they published that have not arrived yet."""
+        owed = 0
+        for i, v in self.view.items():
+            if v.status is not None:
+                got = sum(1 for idx in self.evals if i in self.evals[idx])
+                owed += max(0, v.status.evals - got)
+        return owed
+
     def finish(self) -> int:
+        # An evaluation published just before a learner's final status can still be on its way:
+        # the curve waits for every one the statuses promise (at most a few seconds).
+        deadline = time.monotonic() + 10.0
+        while self.evals_owed() and time.monotonic() < deadline:
+            self.drain(0.05)
+        if self.evals_owed():
+            log.warning("%d evaluations announced by the learners never arrived", self.evals_owed())
         total = self.env_steps()
         expected = sum(sum(v.sent.values()) for v in self.view.values())
         self.phase = "done"

@@ -5,17 +5,14 @@ from __future__ import annotations
 import sys
 
 from proto import LearnerConfig
-from proto.runtime import EXIT_BAD_INPUT, fail, parse
+from proto.runtime import parse
 
 
 def main() -> int:
     cfg = parse(LearnerConfig, "Check the flags of a run (used by deploy/local.sh).", sys.argv[1:])
-    from learner.envs import EnvError, make_env
+    from learner.checks import refuse_bad_input
 
-    try:
-        make_env(cfg.env).close()
-    except EnvError as exc:
-        fail(str(exc), EXIT_BAD_INPUT)
+    refuse_bad_input(cfg)
     return 0
 
 

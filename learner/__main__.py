@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from proto import Keys, LearnerConfig
 from proto.runtime import (
-    EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_PEER_MISSING,
@@ -21,13 +20,9 @@ from proto.transport import close_session, wait_alive
 def main(args: list[str] | None = None) -> int:
     cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
     log = setup_logging(f"learner{cfg.id}")
-    from learner.envs import EnvError, make_env
+    from learner.checks import refuse_bad_input
 
-    # Bad input is refused before anything is started.
-    try:
-        make_env(cfg.env).close()
-    except EnvError as exc:
-        fail(str(exc), EXIT_BAD_INPUT)
+    refuse_bad_input(cfg)  # before anything is started
     stop = stop_event()
     keys = Keys(cfg.run)
     session = join_run(cfg)
@@ -41,6 +36,7 @@ def main(args: list[str] | None = None) -> int:
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
         from learner.agent import Learner, PeerLost
+        from learner.envproc import EnvProcessError
 
         learner = Learner(cfg, session)
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
@@ -49,11 +45,14 @@ def main(args: list[str] | None = None) -> int:
             learner.run(stop)
         except PeerLost as exc:
             fail(str(exc), EXIT_PEER_MISSING)
+        except EnvProcessError as exc:
+            fail(str(exc), 1)
         if stop.is_set():
             log.info("stopped by signal at t = %d", learner.t)
             return EXIT_INTERRUPTED
-        log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update)", learner.t,
-                 learner.env_steps, learner.td3.updates, learner.mean_update_rate())
+        log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
+                 "at period barriers)", learner.t, learner.env_steps, learner.td3.updates, learner.mean_update_rate(),
+                 learner.barrier_s)
         learner.wait_exit(timeout=60.0)
         return EXIT_OK
     finally:

@@ -8,6 +8,7 @@ from D, and at t = kM the distance report and the period barrier (DESIGN step 3-
 from __future__ import annotations
 
 import collections
+import copy
 import logging
 import threading
 import time
@@ -19,8 +20,10 @@ import numpy as np
 import torch
 import zenoh
 
+from learner.envproc import EnvProcess
 from learner.envs import ActionScale, make_env
-from learner.td3 import TD3, Batch, TD3Params
+from learner.evaluator import EvalDone, EvalJob, Evaluator, run_episodes
+from learner.td3 import TD3, Batch, TD3Params, configure_torch, resolve_device
 from proto import (
     Control,
     DistanceReport,
@@ -49,6 +52,15 @@ class PeerLost(RuntimeError):
 def derived_seed(seed: int, i: int, stream: int) -> int:
     """Learner i's seed for one purpose (env, noise, eval), derived from the run seed."""
     return int(np.random.SeedSequence([seed, i, stream]).generate_state(1)[0])
+
+
+def td3_from_config(cfg: LearnerConfig, obs_dim: int, act_dim: int, device: torch.device) -> TD3:
+    """Learner i's TD3 as the run's flags define it (also the benchmark's tight loop: the same update)."""
+    params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
+                       policy_delay=cfg.policy_delay, target_noise=cfg.target_noise,
+                       noise_clip=cfg.noise_clip, distance=cfg.distance)
+    return TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, cfg.id, 1),
+               device=device)
 
 
 def to_numpy_params(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -101,7 +113,8 @@ class Learner:
         self.session = session
         self.keys = Keys(cfg.run)
         self.rejects = RejectCounter(log)
-        torch.set_num_threads(cfg.torch_threads)
+        configure_torch(cfg.torch_threads)
+        self.device = resolve_device(cfg.device)
 
         self.env = make_env(cfg.env)
         self.eval_env = make_env(cfg.env)
@@ -111,12 +124,9 @@ class Learner:
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
         self.act_dim = act_dim
-        self._center = torch.as_tensor(self.scale.center)
-        self._half = torch.as_tensor(self.scale.half)
-        params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
-                           policy_delay=cfg.policy_delay, target_noise=cfg.target_noise,
-                           noise_clip=cfg.noise_clip, distance=cfg.distance)
-        self.td3 = TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, self.i, 1))
+        self._center = torch.as_tensor(self.scale.center, device=self.device)
+        self._half = torch.as_tensor(self.scale.half, device=self.device)
+        self.td3 = td3_from_config(cfg, obs_dim, act_dim, self.device)
         self._param_shapes = {k: tuple(v.shape) for k, v in self.td3.actor.state_dict().items()}
         self.rng = np.random.default_rng(derived_seed(cfg.seed, self.i, 2))
         self.env.action_space.seed(derived_seed(cfg.seed, self.i, 3))
@@ -165,6 +175,13 @@ class Learner:
         self._next_status = 0.0
         self._first_update_at: float | None = None
         self._last_update_at = 0.0
+        self._ep_return, self._ep_len = 0.0, 0
+        # The env copy steps in a child process (envproc.py); its reset seed is the same either way.
+        self.envproc = EnvProcess(cfg.env, self.env_seed) if cfg.env_process else None
+        self.evals_published = 0
+        self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
+        self.evaluator = (Evaluator(cfg.env, tuple(cfg.hidden), cfg.eval_episodes)
+                          if cfg.eval_every and not cfg.eval_inline else None)
 
     # --- Zenoh callbacks (decode and hand over; no work here) ------------------------------------
     def _on_guide(self, sample: zenoh.Sample) -> None:
@@ -259,7 +276,8 @@ class Learner:
 
     def _wait_for_guide(self, period: int) -> None:
         """The period barrier: wait for guide `period` (or newer), at most --barrier-timeout s."""
-        deadline = time.monotonic() + self.cfg.barrier_timeout
+        t0 = time.monotonic()
+        deadline = t0 + self.cfg.barrier_timeout
         self.phase = "wait"
         with self._cond:
             while (self._newest is None or self._newest.period < period) and not self.exit_requested.is_set():
@@ -272,14 +290,14 @@ class Learner:
                 self._cond.wait(min(left, 0.5))
                 self._maybe_status()
         self.phase = "run"
+        self.barrier_s += time.monotonic() - t0
         self._apply_newest()
 
     def _distance_report(self, period: int) -> None:
         """Eq. (3): E_{s~D}[D(pi^i(s), pi^b(s))] on fresh mini-batches from D."""
         k = max(1, self.cfg.distance_batches // max(self.cfg.n_updates, 1))
-        states = [torch.from_numpy(np.array(self.sampler.next(self._give_up()).obs, dtype=np.float32))
-                  for _ in range(k)]
-        obs = torch.cat([s.reshape(-1, s.shape[-1]) for s in states])
+        states = [self.sampler.next(self._give_up()).obs for _ in range(k)]
+        obs = torch.from_numpy(np.concatenate([s.reshape(-1, s.shape[-1]) for s in states])).to(self.device)
         d = self.td3.distance_to_ref(obs)
         ref_period = self.guide.period if self.guide is not None else 0
         self.pub_report.put(DistanceReport(learner=self.i, period=period, t=self.t, ref_period=ref_period,
@@ -289,41 +307,63 @@ class Learner:
     def _give_up(self) -> float:
         return time.monotonic() + self.cfg.peer_timeout
 
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        # The decoded arrays are read-only views of the reply's bytes; torch wants a writable
+        # buffer, so one copy per field of the reply (all k mini-batches at once), then the device.
+        return torch.from_numpy(a.copy()).to(self.device, non_blocking=True)
+
     def _batches(self, reply: SampleReply):
-        obs = torch.from_numpy(np.array(reply.obs))
-        act = torch.from_numpy(np.array(reply.action))
+        obs = self._tensor(reply.obs)
+        act = self._tensor(reply.action)
         if not self.scale.identity:
             act = (act - self._center) / self._half
-        rew = torch.from_numpy(np.array(reply.reward))
-        nxt = torch.from_numpy(np.array(reply.next_obs))
-        term = torch.from_numpy(np.array(reply.terminated))
+        rew = self._tensor(reply.reward)
+        nxt = self._tensor(reply.next_obs)
+        term = self._tensor(reply.terminated)
         for k in range(reply.reward.shape[0]):
             yield Batch(obs[k], act[k], rew[k], nxt[k], term[k])
 
-    @torch.no_grad()
-    def evaluate(self) -> float:
-        """Section 4.2: the policy as it is now, deterministic, on a separate env copy."""
-        returns = []
-        for ep in range(self.cfg.eval_episodes):
-            obs, _ = self.eval_env.reset(seed=self.eval_seed + 1000 * self.eval_index + ep)
-            done, total = False, 0.0
-            while not done:
-                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
-                obs, r, term, trunc, _ = self.eval_env.step(self.scale.to_env(a))
-                total += float(r)
-                done = term or trunc
-            returns.append(total)
-        mean = float(np.mean(returns))
-        self.pub_eval.put(EvalResult(learner=self.i, index=self.eval_index, t=self.t,
-                                     env_steps=self.cfg.learners * self.t, mean_return=mean,
-                                     returns=returns).encode())
+    def evaluate(self) -> None:
+        """Section 4.2: the policy as it is now, deterministic, on a separate env copy.
+
+        Runs in the evaluation process (learner/evaluator.py) unless --eval-inline or that process
+        is gone; the result is published when it is back.
+        """
+        job = EvalJob(index=self.eval_index, t=self.t, env_steps=self.cfg.learners * self.t,
+                      params=to_numpy_params(self.td3.policy_params()),
+                      seed=self.eval_seed + 1000 * self.eval_index)
+        if self.evaluator is not None and self.evaluator.alive:
+            self.evaluator.submit(job)
+        else:
+            self._evaluate_inline(job)
+
+    def _evaluate_inline(self, job: EvalJob) -> None:
+        actor = copy.deepcopy(self.td3.actor).cpu()  # phi^i as it was at the job's t
+        actor.load_state_dict(to_torch_params(job.params))
+        returns = run_episodes(self.eval_env, actor, self.scale, job.seed, self.cfg.eval_episodes)
+        self._publish_eval(EvalDone(job.index, job.t, job.env_steps, returns))
+
+    def _publish_eval(self, done: EvalDone) -> None:
+        mean = float(np.mean(done.returns))
+        self.pub_eval.put(EvalResult(learner=self.i, index=done.index, t=done.t, env_steps=done.env_steps,
+                                     mean_return=mean, returns=done.returns).encode())
         self.last_eval = mean
-        return mean
+        self.evals_published += 1
+        log.info("evaluation %d at t = %d: mean return %.1f over %d episodes", done.index, done.t, mean,
+                 len(done.returns))
+
+    def _collect_evals(self, wait: float = 0.0) -> None:
+        if self.evaluator is not None:
+            for done in (self.evaluator.drain(wait) if wait else self.evaluator.poll()):
+                self._publish_eval(done)
+            for job in self.evaluator.orphans():
+                self._evaluate_inline(job)
 
     def _maybe_status(self, force: bool = False) -> None:
         now = time.monotonic()
         if not force and now < self._next_status:
             return
+        self._collect_evals()
         t0, u0, s0 = self._rate
         if now - t0 >= 1.0:
             self.updates_per_s = (self.td3.updates - u0) / (now - t0)
@@ -335,7 +375,7 @@ class Learner:
             transitions_sent=self.transitions_sent, guide_period=self.guide.period if self.guide else -1,
             rejected={**self.rejects.counts, **{f"sample/{k}": n for k, n in self.sampler.rejects.counts.items()}},
             last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase,
-            incarnation=self.incarnation).encode())
+            incarnation=self.incarnation, evals=self.evals_published).encode())
         self._next_status = now + self.cfg.status_period
 
     def mean_update_rate(self) -> float:
@@ -344,10 +384,40 @@ class Learner:
         return self.td3.updates / max(self._last_update_at - self._first_update_at, 1e-9)
 
     # --- the time-step loop ----------------------------------------------------------------------
+    def _store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
+               terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
+        """Publish transition t to the shared D (line 11) and keep the episode's books; the next state."""
+        # Both flags travel: the TD target bootstraps through a truncation (eq. 5).
+        self.pub_transition.put(Transition(
+            learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
+            reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
+            truncated=bool(truncated)).encode())
+        self.transitions_sent += 1
+        self.env_steps += 1
+        self._ep_return += float(reward)
+        self._ep_len += 1
+        if terminated or truncated:
+            self.episodes += 1
+            self.last_reward = self._ep_return
+            self.pub_episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._ep_return,
+                                               length=self._ep_len).encode())
+            self._ep_return, self._ep_len = 0.0, 0
+            return reset_obs if reset_obs is not None else self.env.reset()[0]
+        return next_obs
+
+    def _update(self, t: int) -> None:
+        """N updates, each on its own mini-batch from D (lines 16-24)."""
+        guided = self.i != self.best
+        if self._first_update_at is None:
+            self._first_update_at = time.monotonic()
+        for batch in self._batches(self.sampler.next(self._give_up())):
+            self.td3.update(batch, self.beta, guided)
+        self._last_update_at = time.monotonic()
+
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
-        obs, _ = self.env.reset(seed=self.env_seed)
-        ep_return, ep_len = 0.0, 0
+        obs = self.envproc.initial if self.envproc is not None else self.env.reset(seed=self.env_seed)[0]
+        self._ep_return, self._ep_len = 0.0, 0
         self.eval_index = (cfg.learners * self.t) // cfg.eval_every if cfg.eval_every else 0
         self.phase = "run"
         log.info("learner %d of run %s on %s: t_stop %d, %d updates per time step", self.i, cfg.run, cfg.env,
@@ -359,36 +429,21 @@ class Learner:
             if t < cfg.t_initial:
                 env_action = self.env.action_space.sample()
             else:
-                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).cpu().numpy()
                 a = np.clip(a + self.rng.normal(0.0, cfg.expl_noise, size=self.act_dim), -1.0, 1.0)
                 env_action = self.scale.to_env(a.astype(np.float32))
-            next_obs, reward, terminated, truncated, _ = self.env.step(env_action)
-            # Store to the shared D (line 11), with both flags: bootstrap through truncation.
-            self.pub_transition.put(Transition(
-                learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
-                reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
-                truncated=bool(truncated)).encode())
-            self.transitions_sent += 1
-            self.env_steps += 1
-            ep_return += float(reward)
-            ep_len += 1
-            if terminated or truncated:
-                self.episodes += 1
-                self.last_reward = ep_return
-                self.pub_episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=ep_return,
-                                                   length=ep_len).encode())
-                obs, _ = self.env.reset()
-                ep_return, ep_len = 0.0, 0
+            updating = t >= cfg.t_initial and cfg.n_updates > 0
+            if self.envproc is not None:
+                # E^i steps in its process while this one runs the time step's updates (envproc.py).
+                self.envproc.step_async(env_action)
+                if updating:
+                    self._update(t)
+                obs = self._store(t, obs, env_action, *self.envproc.step_wait())
             else:
-                obs = next_obs
-            # N updates, each on its own mini-batch from D (lines 16-24).
-            if t >= cfg.t_initial and cfg.n_updates > 0:
-                guided = self.i != self.best
-                if self._first_update_at is None:
-                    self._first_update_at = time.monotonic()
-                for batch in self._batches(self.sampler.next(self._give_up())):
-                    self.td3.update(batch, self.beta, guided)
-                self._last_update_at = time.monotonic()
+                next_obs, reward, terminated, truncated, _ = self.env.step(env_action)
+                obs = self._store(t, obs, env_action, next_obs, float(reward), terminated, truncated, None)
+                if updating:
+                    self._update(t)
             # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
             if cfg.eval_every and (cfg.learners * t) // cfg.eval_every > self.eval_index:
                 self.eval_index = (cfg.learners * t) // cfg.eval_every
@@ -406,6 +461,7 @@ class Learner:
         if self.t >= self.t_stop and cfg.eval_every and (cfg.learners * self.t) % cfg.eval_every:
             self.eval_index += 1
             self.evaluate()  # the curve's last point is at the end of the budget
+        self._collect_evals(wait=self.cfg.peer_timeout)  # every evaluation owed is published before "done"
         self.phase = "done"
         self._maybe_status(force=True)
 
@@ -420,5 +476,9 @@ class Learner:
     def close(self) -> None:
         for d in self.decls:
             d.undeclare()
+        if self.envproc is not None:
+            self.envproc.close()
         self.env.close()
         self.eval_env.close()
+        if self.evaluator is not None:
+            self.evaluator.close()

@@ -111,6 +111,33 @@ def ipe_policy_loss(actor: Actor, critic: Critic, obs: torch.Tensor, ref_action:
     return loss, dist
 
 
+def configure_torch(threads: int) -> None:
+    """Per-process torch settings of a learner (and of the benchmark's tight loop: same settings).
+
+    One intra-op thread by default, so N learners on a box never oversubscribe its cores.
+    Subnormals flushed to zero: after a few thousand updates Adam's second moments of tiny
+    gradients fall into the subnormal range, where x86 arithmetic is ~100x slower; measured at
+    +10% updates/s in a running learner (bench/NOTES.md). No effect on the values that matter:
+    anything below 1e-38 is zero to an Adam step of lr 1e-3.
+    """
+    torch.set_num_threads(threads)
+    torch.set_flush_denormal(True)
+
+
+def resolve_device(device: str) -> torch.device:
+    """--device auto|cpu|cuda: auto takes CUDA when torch sees a GPU, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda, but torch sees no CUDA device (use --device auto or cpu)")
+    return torch.device(device)
+
+
+def adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (one kernel for every tensor: ~10% of an update here, bench/NOTES.md)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 class TD3:
     """One learner's TD3 networks, targets and optimisers, with the IPE reference policy pi^b."""
 
@@ -127,16 +154,21 @@ class TD3:
         self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
         # The reference pi^b: phi^b of the latest guide (guide 0: the common initialisation).
         self.ref = copy.deepcopy(self.actor).requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=params.lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=params.lr)
+        self.actor_opt = adam(self.actor.parameters(), params.lr)
+        self.critic_opt = adam(self.critic.parameters(), params.lr)
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(noise_seed)
         self.updates = 0
-        self._online: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._actor_params = list(self.actor.parameters())
+        self._online: list[torch.Tensor] = [*self._actor_params, *self.critic.parameters()]
         self._target: list[torch.Tensor] = [*self.actor_t.parameters(), *self.critic_t.parameters()]
 
-    def update(self, batch: Batch, beta: float, guided: bool) -> dict[str, float]:
-        """One gradient update (Algorithm 1, lines 18-23). `guided`: i != b, add the IPE term."""
+    def update(self, batch: Batch, beta: float, guided: bool) -> dict[str, torch.Tensor]:
+        """One gradient update (Algorithm 1, lines 18-23). `guided`: i != b, add the IPE term.
+
+        Returns the losses as 0-d tensors, not floats: reading a value (.item()) would make every
+        update wait for the device; the caller reads them when it reports.
+        """
         self.updates += 1
         # Critics, eq. (5): both Q nets regress onto the clipped double-Q target.
         y = td3_target(batch, self.actor_t, self.critic_t, self.p.gamma, self.p.target_noise,
@@ -146,7 +178,7 @@ class TD3:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        out = {"critic": critic_loss.item()}
+        out = {"critic": critic_loss.detach()}
         # Delayed policy update, eq. (6), and soft target update, eq. (10), every d-th update.
         if self.updates % self.p.policy_delay == 0:
             ref_a = None
@@ -155,16 +187,18 @@ class TD3:
                     ref_a = self.ref(batch.obs)
             actor_loss, _ = ipe_policy_loss(self.actor, self.critic, batch.obs, ref_a, beta, self.p.distance)
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            # Gradients for phi only: the critic is a fixed function in eq. (6), so autograd skips
+            # its weight gradients (a sixth of the policy step's matrix products).
+            actor_loss.backward(inputs=self._actor_params)
             self.actor_opt.step()
             with torch.no_grad():
                 torch._foreach_lerp_(self._target, self._online, self.p.tau)
-            out["actor"] = actor_loss.item()
+            out["actor"] = actor_loss.detach()
         return out
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs)
+        return self.actor(obs.to(self.device))
 
     @torch.no_grad()
     def distance_to_ref(self, obs: torch.Tensor) -> float:

@@ -72,6 +72,10 @@ class RunConfig:
     """Sample queries each learner keeps in flight, so compute never waits on the network."""
     torch_threads: int = 1
     """torch intra-op threads per learner (1 keeps N learners from oversubscribing the cores)."""
+    env_process: bool = True
+    """Step each learner's env copy in a child process, overlapped with the updates (--no-env-process: inline)."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where a learner's networks live: auto = CUDA when torch sees a GPU, else the CPU."""
     distance: Literal["sum", "mean"] = "sum"
     """Policy distance, eq. (4): 'sum' = 1/2 sum over action dims (paper); 'mean' = per-dimension mean (P3S code)."""
     distance_batches: int = 10
@@ -82,6 +86,8 @@ class RunConfig:
     """R_eval: evaluate every this many environment steps (0 disables)."""
     eval_episodes: int = 10
     """Deterministic episodes per evaluation, on a separate env copy."""
+    eval_inline: bool = False
+    """Run evaluations in the learner's own loop instead of its evaluation child process."""
 
     # --- chief (section 3.1) -------------------------------------------------------------------
     period: int = 250

@@ -308,6 +308,8 @@ class LearnerStatus(Message):
     """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
     rejected: dict[str, int] = field(default_factory=dict)
     """Malformed messages this learner dropped, per kind."""
+    evals: int = 0
+    """Evaluation results this process has published: the chief waits for them before it writes the curve."""
 
 
 @dataclass

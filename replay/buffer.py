@@ -22,12 +22,19 @@ class RingBuffer:
     def _allocate(self, obs_dim: int, act_dim: int) -> None:
         c = self.capacity
         self.obs_dim, self.act_dim = obs_dim, act_dim
+        # One row per transition, [obs | action | reward | next_obs | terminated]: a mini-batch is
+        # one gather of whole rows (one numpy call, adjacent cache lines) instead of one per field.
         # np.zeros maps pages lazily: resident memory grows with the data, not the capacity.
-        self.obs = np.zeros((c, obs_dim), np.float32)
-        self.next_obs = np.zeros((c, obs_dim), np.float32)
-        self.action = np.zeros((c, act_dim), np.float32)
-        self.reward = np.zeros(c, np.float32)
-        self.terminated = np.zeros(c, np.float32)
+        self.width = 2 * obs_dim + act_dim + 2
+        self.rows = np.zeros((c, self.width), np.float32)
+        self.obs, self.action, self.reward, self.next_obs, self.terminated = self._fields(self.rows)
+
+    def _fields(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Views of obs, action, reward, next_obs, terminated in rows [..., width]."""
+        o, a = self.obs_dim, self.act_dim
+        assert o is not None and a is not None
+        return (rows[..., :o], rows[..., o:o + a], rows[..., o + a], rows[..., o + a + 1:2 * o + a + 1],
+                rows[..., 2 * o + a + 1])
 
     def accepts(self, obs_dim: int, act_dim: int) -> bool:
         return self.obs_dim is None or (obs_dim == self.obs_dim and act_dim == self.act_dim)
@@ -50,11 +57,7 @@ class RingBuffer:
         """`batches` mini-batches of `batch_size`, drawn uniformly with replacement from D."""
         if self.size == 0:
             raise LookupError("the buffer is empty")
-        idx = self.rng.integers(0, self.size, size=(batches, batch_size))
-        return {
-            "obs": self.obs[idx],
-            "action": self.action[idx],
-            "reward": self.reward[idx],
-            "next_obs": self.next_obs[idx],
-            "terminated": self.terminated[idx],
-        }
+        idx = self.rng.integers(0, self.size, size=batches * batch_size)
+        rows = self.rows.take(idx, axis=0).reshape(batches, batch_size, self.width)
+        # Views of a fresh copy (not of the ring): later inserts do not change a sampled batch.
+        return dict(zip(("obs", "action", "reward", "next_obs", "terminated"), self._fields(rows), strict=True))

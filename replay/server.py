@@ -6,8 +6,10 @@ thread owns the buffer, so inserts and samples need no lock and keep their arriv
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import queue
+import sys
 import time
 from typing import Any
 
@@ -18,10 +20,33 @@ from proto.transport import BLOCK
 from replay.buffer import RingBuffer
 
 log = logging.getLogger("replay")
+MAX_CACHED_REQUESTS = 1024  # distinct (learner, batches, batch_size) requests remembered decoded
+# glibc malloc parameters (mallopt(3)): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory(trim: int = 64 << 20, mmap: int = 32 << 20) -> bool:
+    """Let glibc's malloc keep freed memory for the next request instead of returning it to the kernel.
+
+    A large reply (Ant-v5, B = 256: 225 KB, copied a few times while it is encoded) is allocated and
+    freed on every request. By default glibc hands the freed top of the heap back to the kernel and
+    the next request faults it in again: ~150-200 page faults per request, a third of the server's
+    time per request for such replies. Process-wide; the replay server owns its process. Returns
+    whether the settings took (only glibc has them).
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None)
+        return bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, trim))
+    except (OSError, AttributeError):
+        return False
 
 
 class ReplayServer:
     def __init__(self, cfg: RunConfig, session: zenoh.Session):
+        if not keep_freed_memory():
+            log.debug("malloc settings not applied (not glibc)")
         self.cfg = cfg
         self.session = session
         self.keys = Keys(cfg.run)
@@ -31,6 +56,7 @@ class ReplayServer:
         self.sample_requests = 0
         self.batches_served = 0
         self.exit_msg: Control | None = None
+        self._requests: dict[bytes, SampleRequest] = {}  # valid request bytes -> the decoded request
         self._rate_mark = (time.monotonic(), 0, 0)
         self.insert_rate = 0.0
         self.sample_rate = 0.0
@@ -60,11 +86,16 @@ class ReplayServer:
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
             payload = query.payload
-            req = self.rejects.decode(SampleRequest, payload.to_bytes() if payload is not None else b"",
-                                      str(query.key_expr))
+            raw = payload.to_bytes() if payload is not None else b""
+            # A learner sends the same request bytes every time: decode (and validate) them once.
+            req = self._requests.get(raw)
             if req is None:
-                query.reply_err(b"malformed sample request")
-                return
+                req = self.rejects.decode(SampleRequest, raw, str(query.key_expr))
+                if req is None:
+                    query.reply_err(b"malformed sample request")
+                    return
+                if len(self._requests) < MAX_CACHED_REQUESTS:
+                    self._requests[raw] = req
             if self.buffer.size == 0:
                 query.reply_err(b"empty")
                 return

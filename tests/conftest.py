@@ -112,6 +112,43 @@ def learner_pid(run: str, endpoint: str, i: int) -> int:
     return found[0]
 
 
+def children(pid: int, needle: str = "") -> list[int]:
+    """PIDs whose parent is `pid` and whose command line holds `needle`."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid and needle in cmd:  # ppid: field 4
+                found.append(int(d.name))
+    return found
+
+
+def evaluator_pid(learner: int) -> int:
+    """The evaluation process of a learner (its other children: the env process, multiprocessing's
+    resource tracker)."""
+    found = [pid for pid in children(learner) if Path(f"/proc/{pid}/comm").read_text().strip() == "ipe-evaluator"]
+    assert len(found) == 1, found
+    return found[0]
+
+
+def wait_gone(pid: int, timeout: float) -> None:
+    """Wait until process `pid` has ended (a pidfd becomes readable then), at most `timeout` s."""
+    import select
+
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    try:
+        assert select.select([fd], [], [], timeout)[0], f"process {pid} still runs after {timeout:.0f} s"
+    finally:
+        os.close(fd)
+
+
 def module(name: str, args: list[str]) -> subprocess.Popen:
     return subprocess.Popen([PY, "-m", name, *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)

@@ -6,6 +6,8 @@ from __future__ import annotations
 import socket
 
 import numpy as np
+import pytest
+import torch
 from conftest import Observer, finish, local_sh, module
 
 from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
@@ -28,6 +30,11 @@ def test_unknown_env(tmp_path, endpoint):
 
 def test_discrete_env_for_td3(tmp_path, endpoint):
     _refused(tmp_path, ["--env", "CartPole-v1", "--endpoint", endpoint], EXIT_BAD_INPUT, "continuous")
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA: --device cuda is valid here")
+def test_cuda_without_a_gpu(tmp_path, endpoint):
+    _refused(tmp_path, ["--device", "cuda", "--endpoint", endpoint], EXIT_BAD_INPUT, "sees no CUDA device")
 
 
 def test_zero_learners(tmp_path, endpoint):

@@ -9,7 +9,7 @@ import os
 import signal
 import subprocess
 
-from conftest import ROOT, finish, learner_pid, pids_of
+from conftest import ROOT, children, evaluator_pid, finish, learner_pid, pids_of, wait_gone
 
 from chief.logic import update_beta
 
@@ -70,8 +70,13 @@ def test_killing_a_learner_does_not_stop_the_others(endpoint, observed_run):
     p, obs = observed_run(run, n, budget)
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
+    evaluator_pid(victim)
+    helpers = children(victim)  # its evaluation and env processes (and multiprocessing's tracker)
+    assert len(helpers) >= 2, helpers
     killed_at = max(obs.guides)
     os.kill(victim, signal.SIGKILL)
+    for pid in helpers:
+        wait_gone(pid, 30)  # they die with their learner, even one killed by SIGKILL
 
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
@@ -154,3 +159,19 @@ def test_interrupt_stops_every_process(endpoint, observed_run):
     assert code == 130, out[-2000:]
     assert "stopping every process" in out
     assert not pids_of(run, endpoint, "-m "), "a process of the run outlived local.sh"
+
+
+def test_a_dead_evaluation_process_loses_no_evaluation(tmp_path, endpoint, observed_run):
+    run = "it-evalkill"
+    n, budget = 2, 3000
+    p, obs = observed_run(run, n, budget)
+    obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
+    evaluator = evaluator_pid(learner_pid(run, endpoint, 1))
+    os.kill(evaluator, signal.SIGKILL)
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    # Every evaluation of both learners is in the curve: learner 1 ran the owed ones inline.
+    rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
+    assert [int(r["env_steps"]) for r in rows] == [1000, 2000, 3000]
+    assert all(r["learner0"] != "" and r["learner1"] != "" for r in rows), rows
+    assert "evaluations go inline" in (tmp_path / run / "learner1.log").read_text()

@@ -307,3 +307,60 @@ def test_noise_seed_drives_target_smoothing_noise():
     lc = c.update(batch, 1.0, False)["critic"]
     assert la == lc
     assert la != lb
+
+
+# --- the fast update is the plain one --------------------------------------------------------------
+
+def _plain_td3_steps(agent: TD3, batches: list[Batch], beta: float, guided: bool) -> None:
+    """TD3 + eq. (6) written the plain way: single-tensor Adam, full backward, a loop for eq. (10)."""
+    p = agent.p
+    actor_opt = torch.optim.Adam(agent.actor.parameters(), lr=p.lr, foreach=False)
+    critic_opt = torch.optim.Adam(agent.critic.parameters(), lr=p.lr, foreach=False)
+    for k, batch in enumerate(batches, start=1):
+        y = td3_target(batch, agent.actor_t, agent.critic_t, p.gamma, p.target_noise, p.noise_clip, agent.gen)
+        q1, q2 = agent.critic(batch.obs, batch.action)
+        critic_opt.zero_grad()
+        ((q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()).backward()
+        critic_opt.step()
+        if k % p.policy_delay == 0:
+            ref = agent.ref(batch.obs) if guided else None
+            loss, _ = ipe_policy_loss(agent.actor, agent.critic, batch.obs, ref, beta, p.distance)
+            actor_opt.zero_grad()
+            loss.backward()
+            actor_opt.step()
+            with torch.no_grad():
+                for online, target in zip(agent._online, agent._target, strict=True):
+                    target.mul_(1 - p.tau).add_(p.tau * online)
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_fused_update_matches_the_plain_td3_step(guided):
+    batches = [random_batch(32, seed=s) for s in range(6)]
+    fast = TD3(OBS, ACT, tiny_params(policy_delay=2), init_seed=3, noise_seed=5)
+    plain = TD3(OBS, ACT, tiny_params(policy_delay=2), init_seed=3, noise_seed=5)
+    for agent in (fast, plain):  # a reference policy away from the initialisation
+        agent.set_reference({k: v + 0.1 for k, v in agent.policy_params().items()})
+    for b in batches:
+        fast.update(b, 2.0, guided)
+    _plain_td3_steps(plain, batches, 2.0, guided)
+    for name, mods in (("actor", (fast.actor, plain.actor)), ("critic", (fast.critic, plain.critic)),
+                       ("actor_t", (fast.actor_t, plain.actor_t)), ("critic_t", (fast.critic_t, plain.critic_t))):
+        for a, b in zip(mods[0].parameters(), mods[1].parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+    # and the run changed them (the comparison is not between two untouched copies)
+    fresh = TD3(OBS, ACT, tiny_params(), init_seed=3, noise_seed=5)
+    assert not torch.allclose(fast.actor.net[0].weight, fresh.actor.net[0].weight)
+
+
+def test_devices_resolve_and_cuda_is_never_required():
+    from learner.td3 import resolve_device
+
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="sees no CUDA device"):
+            resolve_device("cuda")
+    dev = resolve_device("auto")
+    agent = TD3(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0, device=dev)
+    out = agent.update(Batch(*(t.to(dev) for t in random_batch(8))), 1.0, True)
+    assert set(out) == {"critic", "actor"} and all(v.dim() == 0 for v in out.values())

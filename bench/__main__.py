@@ -1,0 +1,250 @@
+"""python -m bench: the speed benchmark; prints its tables and writes them to bench/RESULTS.md.
+
+1. learner throughput: one learner inside the running system against the same update in a tight loop;
+2. against a peer: the same measurement for Stable-Baselines3 TD3 (the optional `bench` extra);
+3. the replay server: inserts/s, mini-batches/s and sample latency for 1..32 sampling clients;
+4. scaling with N learners on this box;
+5. the replay server's memory for 10^6 Ant-v5 transitions.
+
+Every figure is a median over --reps runs, and the runs of (1) and (2) are interleaved, so that
+a ratio compares measurements taken side by side. `--quick` is the tiny configuration the tests run.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from bench.learner import ROOT, system_run, tight_loop
+
+
+@dataclass
+class BenchConfig:
+    quick: bool = False
+    """Tiny configuration (seconds, one repetition, N = 1, 2, quick replay bench): checks that every row runs."""
+    out: Path = ROOT / "bench" / "RESULTS.md"
+    """Where the Markdown tables go (also printed)."""
+    json_out: Path | None = ROOT / "bench" / "results.json"
+    """Raw figures of every run, for plots and later comparisons (none: not written)."""
+    env: str = "Hopper-v5"
+    """Env of rows 1, 2 and 4 (its shapes for the tight loop)."""
+    reps: int = 3
+    """Repetitions of rows 1 and 2 (interleaved); medians are reported."""
+    seconds: float = 20.0
+    """Measuring window of each run of rows 1, 2 and 4, after its warm-up."""
+    scaling: tuple[int, ...] = (1, 2, 4, 8)
+    """Learner counts N of row 4."""
+    peer: bool = True
+    """Row 2 (needs stable-baselines3: pip install -c constraints.txt -e '.[bench]')."""
+    replay: bool = True
+    """Rows 3 and 5."""
+
+    def __post_init__(self) -> None:
+        if self.quick:
+            self.reps, self.seconds, self.scaling = 1, 3.0, (1, 2)
+
+
+def machine() -> str:
+    import torch
+
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+        mem = next(int(x.split()[1]) for x in open("/proc/meminfo") if x.startswith("MemTotal")) / 2**20
+    except OSError:
+        mem = float("nan")
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                                text=True).stdout.strip() or "?"
+    except OSError:
+        commit = "?"
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return (f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB RAM, {gpu}; Linux {platform.release()}, "
+            f"Python {platform.python_version()}, torch {torch.__version__}; commit {commit}")
+
+
+def med(xs: list[float]) -> float:
+    return statistics.median(xs) if xs else float("nan")
+
+
+def fmt_runs(xs: list[float]) -> str:
+    return ", ".join(f"{x:.1f}" for x in xs)
+
+
+def learner_rows(cfg: BenchConfig, log) -> dict:
+    """Rows 1 and 2, interleaved repetition by repetition."""
+    from bench import peer
+
+    # Row 1's configurations: one learner process, so it has a core to itself as the tight loop has.
+    # "paper load": 4 updates per time step, what each learner of the paper's N = 4 run does
+    # (Algorithm 1: N updates per time step); "1 update per step": TD3's own ratio, also SB3's.
+    configs = {"paper load (4 updates per time step)": ["--updates-per-step", "4"],
+               "1 update per time step": ["--updates-per-step", "1"]}
+    runs: dict[str, dict[str, list[float]]] = {k: {"tight": [], "system": []} for k in configs}
+    sb3: dict[str, list[float]] = {"learn": [], "train": []}
+    use_peer = cfg.peer and peer.sb3_available()
+    n_peer = max(200, int(cfg.seconds * 100))
+    raw: list[dict] = []
+    for rep in range(cfg.reps):
+        # One tight loop serves both configurations: the update does not know how often it is called.
+        t = tight_loop(cfg.env, cfg.seconds, guided=False)
+        raw.append({"what": "tight", "rep": rep, **t})
+        log(f"[rep {rep + 1}/{cfg.reps}] tight loop: {t['updates_per_s']:.1f} updates/s")
+        for name, extra in configs.items():
+            runs[name]["tight"].append(t["updates_per_s"])
+            s = system_run(1, cfg.seconds, cfg.env, extra, log=log)
+            raw.append({"what": "system", "config": name, "rep": rep, **s})
+            runs[name]["system"].append(s["updates_per_s"])
+            log(f"[rep {rep + 1}/{cfg.reps}] system, {name}: {s['updates_per_s']:.1f} updates/s")
+        if use_peer:
+            for loop, fn in (("learn", peer.sb3_td3_rate), ("train", peer.sb3_train_rate)):
+                r = fn(env_id=cfg.env, measure_updates=n_peer)
+                raw.append({"what": f"sb3-{loop}", "rep": rep, **r})
+                sb3[loop].append(r["updates_per_s"])
+                log(f"[rep {rep + 1}/{cfg.reps}] SB3 TD3 {loop}: {r['updates_per_s']:.1f} updates/s")
+    return {"runs": runs, "sb3": sb3, "peer": use_peer, "raw": raw,
+            "sb3_version": next((r.get("sb3_version") for r in raw if r["what"].startswith("sb3")), None)}
+
+
+def scaling_rows(cfg: BenchConfig, log) -> list[dict]:
+    rows = []
+    cores = os.cpu_count() or 1
+    for n in cfg.scaling:
+        s = system_run(n, cfg.seconds, cfg.env, log=log, start_timeout=300.0 + 30 * n)
+        per = [p["updates_per_s"] for p in s["per_learner"].values()]
+        rows.append({"learners": n, "env_steps_per_s": s["env_steps_per_s"], "updates_per_s": s["updates_per_s"],
+                     "per_learner_updates_per_s": med(per), "updates_per_s_per_core": s["updates_per_s"] / cores,
+                     "cores": cores})
+        log(f"scaling N = {n}: {s['env_steps_per_s']:.1f} env steps/s, {s['updates_per_s']:.1f} updates/s")
+    return rows
+
+
+def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
+    lr = res["learner"]
+    out = [f"# Benchmark results{' (quick configuration)' if cfg.quick else ''}", "",
+           f"Machine: {res['machine']}.  ",
+           f"Command: `{res['command']}`, {datetime.date.today().isoformat()}, {elapsed / 60:.1f} min.  ",
+           f"Every figure is the median of {cfg.reps} run(s) of {cfg.seconds:.0f} s each (all runs in "
+           f"bench/results.json); rows 1 and 2 were measured interleaved, one repetition after the other.",
+           "", "## 1. Learner throughput: in the running system against a tight loop", "",
+           f"One learner of a real run on {cfg.env} (`deploy/local.sh --learners 1`: replay server, chief and "
+           "learner processes, mini-batches over loopback Zenoh, distance reports, the period barrier and "
+           "evaluations all live) against `TD3.update` of the same code (`learner.agent.td3_from_config`, "
+           "the learner's torch settings: 1 thread, the paper's networks, B = 100) called back to back on "
+           "random mini-batches of the same shapes. With N = 1 the learner is always the best one, so "
+           "neither side has the IPE term.", "",
+           "| configuration | tight loop, updates/s | in the system, updates/s | ratio | goal |",
+           "|---|---:|---:|---:|---|"]
+    ratios = {}
+    for name, r in lr["runs"].items():
+        ratio = med(r["system"]) / med(r["tight"])
+        ratios[name] = ratio
+        out.append(f"| {name} | {med(r['tight']):.1f} ({fmt_runs(r['tight'])}) | {med(r['system']):.1f} "
+                   f"({fmt_runs(r['system'])}) | **{ratio:.3f}** | >= 0.95: {'met' if ratio >= 0.95 else 'MISSED'} |")
+    out += ["", "## 2. Against a peer: Stable-Baselines3 TD3", ""]
+    ours = med(lr["runs"]["1 update per time step"]["system"])
+    if lr["peer"]:
+        learn, train = med(lr["sb3"]["learn"]), med(lr["sb3"]["train"])
+        out += [f"SB3 {lr['sb3_version']} TD3 with the same networks (net_arch 400-300, two critics), B = 100, "
+                "lr 1e-3, policy delay 2, one gradient step per env step (train_freq 1, gradient_steps 1), "
+                f"1 torch thread, on {cfg.env}, in the same benchmark run. `model.learn` is SB3's whole "
+                "training loop, the counterpart of our learner in the system; `model.train` alone on a "
+                "pre-filled buffer is its tight loop.", "",
+                "| measurement | SB3 updates/s | ours, updates/s | ours / SB3 | goal |", "|---|---:|---:|---:|---|",
+                f"| full loop: SB3 `learn` vs our learner in the system (1 update per time step) | {learn:.1f} "
+                f"({fmt_runs(lr['sb3']['learn'])}) | {ours:.1f} | **{ours / learn:.2f}** | > 1: "
+                f"{'met' if ours > learn else 'MISSED'} |",
+                f"| tight loop: SB3 `train` vs our `TD3.update` | {train:.1f} ({fmt_runs(lr['sb3']['train'])}) | "
+                f"{med(lr['runs']['1 update per time step']['tight']):.1f} | "
+                f"{med(lr['runs']['1 update per time step']['tight']) / train:.2f} | |"]
+    else:
+        out.append("Not measured: stable-baselines3 is not installed (`pip install -c constraints.txt -e '.[bench]'`, "
+                   "which `bench/run.sh` does).")
+    if "replay" in res:
+        from bench.replay import replay_markdown
+
+        rp = res["replay"]
+        paced16 = [r for r in rp["sampling"] if r["mode"] == "paced" and r["clients"] == 16]
+        sat = [r for r in rp["sampling"] if r["mode"] == "saturating" and r["batch_size"] == 100
+               and r["clients"] == max(x["clients"] for x in rp["sampling"])]
+        need = 32 * ours
+        sampling_md = replay_markdown(rp).split("### Replay server: memory")[0]  # memory: section 5
+        out += ["", "## 3. Replay server", "", sampling_md.strip(), "", "Goals:"]
+        if paced16:
+            worst = max(r["p99_ms"] for r in paced16)
+            out.append(f"- p99 sample latency at 16 paced clients: worst {worst:.2f} ms over the envs and batch "
+                       f"sizes (goal <= 2 ms: {'met' if worst <= 2.0 else 'MISSED'}).")
+        else:
+            out.append("- p99 at 16 clients: not measured in this configuration.")
+        if sat:
+            got = min(r["batches_per_s"] for r in sat)
+            out.append(f"- mini-batches/s for 32 learners at the rate of row 1 (32 x {ours:.0f} = {need:.0f}/s at "
+                       f"B = 100): the server sustains {got:.0f}/s with {sat[0]['clients']} saturating clients "
+                       f"(the lower of the two envs): {'met' if got >= need else 'MISSED'}.")
+    if res.get("scaling"):
+        rows = res["scaling"]
+        out += ["", "## 4. Scaling with N learners on this box", "",
+                f"`deploy/local.sh --learners N` on {cfg.env}, paper defaults (N updates per time step per learner), "
+                f"measured over {cfg.seconds:.0f} s after every learner's warm-up.", "",
+                "| N | env steps/s (all learners) | updates/s (all learners) | updates/s per learner | "
+                "updates/s per core |", "|---:|---:|---:|---:|---:|"]
+        for r in rows:
+            out.append(f"| {r['learners']} | {r['env_steps_per_s']:.1f} | {r['updates_per_s']:.1f} | "
+                       f"{r['per_learner_updates_per_s']:.1f} | {r['updates_per_s_per_core']:.1f} |")
+        cores = rows[0]["cores"]
+        out += ["", f"Why the curve looks like this: every learner does N updates per time step (Algorithm 1), so a "
+                f"run of N learners needs N^2 updates per N environment steps: env steps/s = total updates/s / N. "
+                f"Total updates/s rises while learners find free cores ({cores} here; the replay server and the "
+                f"chief take little) and is flat once the cores are full, so from N = {cores} on env steps/s falls "
+                f"roughly as 1/N and each learner's update rate as {cores}/N of a core. A bigger N buys exploration "
+                f"(and, on more cores or machines, throughput), not speed on a fixed box."]
+    if "replay" in res:
+        from bench.replay import replay_markdown
+
+        m = res["replay"]["memory"]
+        memory_md = "### Replay server: memory" + replay_markdown(res["replay"]).split("### Replay server: memory")[1]
+        out += ["", "## 5. Replay server memory", "", memory_md.split("\n", 1)[1].strip(), "",
+                f"{m['transitions']:,} {m['env']} transitions: resident {m['rss_bytes'] / 2**20:,.0f} MiB against "
+                f"{m['data_bytes'] / 2**20:,.0f} MiB of data; the server before any insert (the interpreter, numpy "
+                f"and Zenoh) was {m['rss_empty_bytes'] / 2**20:,.0f} MiB, so the data costs "
+                f"{(m['rss_bytes'] - m['rss_empty_bytes']) / m['data_bytes']:.2f} bytes per byte it needs."]
+    return "\n".join(out) + "\n"
+
+
+def main() -> int:
+    cfg = tyro.cli(BenchConfig, description=__doc__)
+    t0 = time.monotonic()
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    res: dict = {"machine": machine(), "command": "python -m bench" + (" --quick" if cfg.quick else "")}
+    log(f"benchmark on {res['machine']}")
+    res["learner"] = learner_rows(cfg, log)
+    if cfg.replay:
+        from bench.replay import run_replay_bench
+
+        ours = med(res["learner"]["runs"]["1 update per time step"]["system"])
+        res["replay"] = run_replay_bench(cfg.quick, rate=ours, log=log)
+    res["scaling"] = scaling_rows(cfg, log)
+    md = markdown(cfg, res, time.monotonic() - t0)
+    print(md, end="")
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    cfg.out.write_text(md)
+    if cfg.json_out is not None:
+        cfg.json_out.write_text(json.dumps(res, indent=1, default=str) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,18 @@
+"""The learner's input checks, shared by `python -m learner` and deploy/preflight.py."""
+
+from __future__ import annotations
+
+from proto import RunConfig
+from proto.runtime import EXIT_BAD_INPUT, fail
+
+
+def refuse_bad_input(cfg: RunConfig) -> None:
+    """One clear message and exit 2 for an env or a device this learner cannot use."""
+    from learner.envs import EnvError, make_env
+    from learner.td3 import resolve_device
+
+    try:
+        make_env(cfg.env).close()
+        resolve_device(cfg.device)
+    except (EnvError, ValueError) as exc:
+        fail(str(exc), EXIT_BAD_INPUT)

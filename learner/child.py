@@ -1,0 +1,30 @@
+"""What a learner's child processes (evaluation, env) share: dying with the learner, stopping."""
+
+from __future__ import annotations
+
+
+def child_setup(name: str) -> None:
+    """Linux, in a learner's child process: the kernel kills it when the learner dies (even by
+    SIGKILL), and `name` is its name in ps/top (/proc/PID/comm)."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+        libc.prctl(15, ctypes.c_char_p(name.encode()[:15]))  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass  # elsewhere the pipe's EOF ends the process after its current job
+
+
+def stop_child(proc, conn, timeout: float = 5.0) -> None:
+    """Ask the child to end (None down the pipe), wait, kill it if it does not, close the pipe."""
+    try:
+        conn.send(None)
+    except (OSError, ValueError):
+        pass
+    proc.join(timeout=timeout)
+    if proc.is_alive():
+        proc.kill()
+        proc.join(timeout=timeout)
+    conn.close()

@@ -1,0 +1,158 @@
+"""Evaluation (section 4.2) off the learner's critical path: a child process runs the episodes.
+
+An evaluation of Hopper with a good policy is 10 episodes of 1000 steps, ~3 s of env stepping,
+while the learner would otherwise stand still (bench/NOTES.md: ~8% of a learner's time late in a
+run). The learner hands a copy of phi^i to the child and goes on updating; the result comes back
+through a pipe and the learner publishes it. Where no spare core exists this moves the work rather
+than saving it, and it never changes the result: the same policy, seeds and episodes as inline.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from learner.child import child_setup, stop_child
+
+log = logging.getLogger("learner")
+
+
+@dataclass
+class EvalJob:
+    index: int
+    t: int
+    env_steps: int
+    params: dict[str, np.ndarray]
+    seed: int  # first episode's reset seed; episode e uses seed + e
+
+
+@dataclass
+class EvalDone:
+    index: int
+    t: int
+    env_steps: int
+    returns: list[float]
+
+
+def run_episodes(env, policy, scale, seed: int, episodes: int) -> list[float]:
+    """The policy as it is, deterministic (no exploration noise), one reset seed per episode.
+
+    `policy` maps a float32 state tensor to an action tensor on the CPU in [-1, 1]."""
+    import torch
+
+    returns = []
+    with torch.inference_mode():
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=seed + ep)
+            done, total = False, 0.0
+            while not done:
+                a = policy(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                obs, r, term, trunc, _ = env.step(scale.to_env(a))
+                total += float(r)
+                done = term or trunc
+            returns.append(total)
+    return returns
+
+
+def _child(conn, env_id: str, hidden: tuple[int, ...], episodes: int) -> None:
+    child_setup("ipe-evaluator")
+    import torch
+
+    from learner.envs import ActionScale, make_env
+    from learner.td3 import Actor, configure_torch
+
+    configure_torch(1)
+    import gymnasium as gym
+
+    env = make_env(env_id)
+    assert isinstance(env.action_space, gym.spaces.Box) and isinstance(env.observation_space, gym.spaces.Box)
+    scale = ActionScale(env.action_space)
+    actor = Actor(env.observation_space.shape[0], env.action_space.shape[0], hidden)
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        if job is None:
+            return
+        actor.load_state_dict({k: torch.from_numpy(v) for k, v in job.params.items()})
+        returns = run_episodes(env, actor, scale, job.seed, episodes)
+        conn.send(EvalDone(job.index, job.t, job.env_steps, returns))
+
+
+class Evaluator:
+    """One evaluation process per learner; jobs run in the order given, results come back in order.
+
+    The jobs not yet answered are kept: if the process dies they are handed back (`orphans`) so
+    the learner evaluates them inline and no promised evaluation is lost.
+    """
+
+    def __init__(self, env_id: str, hidden: tuple[int, ...], episodes: int):
+        ctx = mp.get_context("spawn")  # a fresh interpreter: no copy of the learner's torch or Zenoh state
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_child, args=(child, env_id, tuple(hidden), episodes), daemon=True,
+                                name="evaluator")
+        self.proc.start()
+        child.close()
+        self.owed: collections.deque[EvalJob] = collections.deque()
+        self.dead = False
+
+    @property
+    def alive(self) -> bool:
+        self._check()
+        return not self.dead
+
+    def _check(self) -> None:
+        if not self.dead and not self.proc.is_alive():
+            self._died()
+
+    def submit(self, job: EvalJob) -> None:
+        self.owed.append(job)
+        try:
+            self.conn.send(job)
+        except (OSError, ValueError):
+            self._died()
+
+    def _died(self) -> None:
+        if not self.dead:
+            log.warning("the evaluation process ended (exit code %s); %d evaluations go inline",
+                        self.proc.exitcode, len(self.owed))
+        self.dead = True
+
+    def poll(self) -> list[EvalDone]:
+        done = []
+        try:
+            while self.owed and self.conn.poll():
+                done.append(self.conn.recv())
+                self.owed.popleft()
+        except (EOFError, OSError):
+            self._died()
+        self._check()  # notices a process that ended without a word
+        return done
+
+    def orphans(self) -> list[EvalJob]:
+        """Jobs a dead evaluation process will never answer (empty while it lives)."""
+        if not self.dead:
+            return []
+        jobs = list(self.owed)
+        self.owed.clear()
+        return jobs
+
+    def drain(self, timeout: float) -> list[EvalDone]:
+        """Every result still owed, waiting at most `timeout` s (the end of a run)."""
+        deadline = time.monotonic() + timeout
+        done = self.poll()
+        while self.owed and not self.dead and time.monotonic() < deadline:
+            if self.conn.poll(min(0.5, max(deadline - time.monotonic(), 0.0))) or not self.alive:
+                done += self.poll()
+        if self.owed and not self.dead:
+            log.warning("%d evaluations did not finish within %.0f s", len(self.owed), timeout)
+        return done
+
+    def close(self) -> None:
+        stop_child(self.proc, self.conn)

@@ -1,0 +1,55 @@
+"""The benchmark runs end to end in its tiny configuration and its table has every row.
+
+No timing is asserted: only that every measurement produced a finite, positive figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+
+from conftest import PY, ROOT
+
+
+def test_quick_benchmark_writes_every_row(tmp_path):
+    out, raw = tmp_path / "RESULTS.md", tmp_path / "results.json"
+    p = subprocess.run([PY, "-m", "bench", "--quick", "--out", str(out), "--json-out", str(raw)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-4000:]
+    md = out.read_text()
+    assert md == p.stdout  # what it prints is what it writes
+    res = json.loads(raw.read_text())
+
+    def positive(x) -> bool:
+        return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+    # 1. in-system against tight loop, both configurations, with a ratio.
+    for name in ("paper load (4 updates per time step)", "1 update per time step"):
+        r = res["learner"]["runs"][name]
+        assert len(r["tight"]) == len(r["system"]) == 1 and all(map(positive, r["tight"] + r["system"]))
+        assert f"| {name} |" in md
+    assert md.count("| >= 0.95: ") == 2
+    # 2. the peer: SB3 is part of the set-up, so it is measured, full loop and train-only.
+    assert res["learner"]["peer"] is True
+    assert all(map(positive, res["learner"]["sb3"]["learn"] + res["learner"]["sb3"]["train"]))
+    assert "| full loop: SB3 `learn`" in md and "| tight loop: SB3 `train`" in md
+    # 3. the replay server: inserts for both shapes, sampling for every env x B x mode.
+    rp = res["replay"]
+    assert {r["env"] for r in rp["inserts"]} == {"Hopper-v5", "Ant-v5"}
+    assert all(r["lost"] == 0 and positive(r["inserts_per_s"]) for r in rp["inserts"])
+    combos = {(r["env"], r["batch_size"], r["mode"]) for r in rp["sampling"]}
+    assert combos == {(e, b, m) for e in ("Hopper-v5", "Ant-v5") for b in (100, 256)
+                      for m in ("paced", "saturating")}
+    assert all(positive(r["batches_per_s"]) and positive(r["p99_ms"]) and r["p50_ms"] <= r["p99_ms"]
+               for r in rp["sampling"])
+    assert "## 3. Replay server" in md
+    # 4. scaling, one row per N of the quick configuration.
+    assert [r["learners"] for r in res["scaling"]] == [1, 2]
+    assert all(positive(r["env_steps_per_s"]) and positive(r["updates_per_s"]) for r in res["scaling"])
+    assert "| 1 |" in md and "| 2 |" in md
+    # 5. memory against the data's bytes.
+    m = rp["memory"]
+    assert m["env"] == "Ant-v5" and m["transitions"] > 0 and m["rss_bytes"] > m["rss_empty_bytes"] > 0
+    assert m["data_bytes"] == m["transitions"] * (2 * 105 + 8 + 2) * 4
+    assert "## 5. Replay server memory" in md

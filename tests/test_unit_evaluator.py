@@ -1,0 +1,65 @@
+"""The evaluation process (learner/evaluator.py): the same returns as inline, nothing lost if it dies."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from learner.envs import ActionScale, make_env
+from learner.evaluator import EvalJob, Evaluator, run_episodes
+from learner.td3 import Actor
+
+ENV, HIDDEN, EPISODES = "InvertedPendulum-v5", (16, 16), 2
+
+
+def _policy(seed: int) -> Actor:
+    torch.manual_seed(seed)
+    return Actor(4, 1, HIDDEN)
+
+
+def _job(index: int, actor: Actor) -> EvalJob:
+    return EvalJob(index=index, t=100 * index, env_steps=200 * index,
+                   params={k: v.numpy().copy() for k, v in actor.state_dict().items()}, seed=1000 + index)
+
+
+def _inline(actor: Actor, seed: int) -> list[float]:
+    env = make_env(ENV)
+    return run_episodes(env, actor, ActionScale(env.action_space), seed, EPISODES)
+
+
+def test_the_process_returns_what_an_inline_evaluation_returns_in_order():
+    actors = [_policy(s) for s in (1, 2, 3)]
+    ev = Evaluator(ENV, HIDDEN, EPISODES)
+    try:
+        for k, a in enumerate(actors):
+            ev.submit(_job(k, a))
+        done = ev.drain(timeout=120.0)
+    finally:
+        ev.close()
+    assert [d.index for d in done] == [0, 1, 2]
+    assert [(d.t, d.env_steps) for d in done] == [(0, 0), (100, 200), (200, 400)]
+    for d, a in zip(done, actors, strict=True):
+        assert d.returns == _inline(a, 1000 + d.index)
+        assert len(d.returns) == EPISODES and all(np.isfinite(d.returns))
+    assert not ev.owed
+
+
+def test_jobs_owed_by_a_dead_process_come_back_as_orphans():
+    ev = Evaluator(ENV, HIDDEN, EPISODES)
+    try:
+        ev.proc.kill()
+        ev.proc.join(timeout=30)
+        job = _job(5, _policy(4))
+        ev.submit(job)
+        deadline = time.monotonic() + 30
+        while ev.alive and time.monotonic() < deadline:
+            ev.poll()
+        assert not ev.alive
+        assert ev.poll() == []
+        orphans = ev.orphans()
+        assert [j.index for j in orphans] == [5]
+        assert ev.orphans() == []
+    finally:
+        ev.close()

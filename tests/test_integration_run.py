@@ -71,7 +71,7 @@ def test_killing_a_learner_does_not_stop_the_others(endpoint, observed_run):
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
     evaluator_pid(victim)
-    helpers = children(victim)  # its evaluation and env processes (and multiprocessing's tracker)
+    helpers = children(victim)  # its evaluation process and multiprocessing's resource tracker
     assert len(helpers) >= 2, helpers
     killed_at = max(obs.guides)
     os.kill(victim, signal.SIGKILL)
@@ -137,16 +137,20 @@ def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
 
 
 def test_asynchronous_mode_runs_to_its_budget(observed_run):
-    """--no-barrier: learners never wait for a guide; the budget is still spent (at most N - 1 over)."""
+    """--no-barrier: learners never wait for a guide; the budget is still spent (at most N - 1 over).
+    With --env-process: the env copies step in child processes, and every transition still arrives."""
     run = "it-async"
     n, budget = 2, 2000
-    p, obs = observed_run(run, n, budget, "--no-barrier")
+    p, obs = observed_run(run, n, budget, "--no-barrier", "--env-process")
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     assert budget <= obs.chief[-1].env_steps <= budget + n - 1
     assert all(obs.learners[i][-1].phase == "done" for i in range(n))
     assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"
+    obs.wait(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
+    final = [r for r in obs.replay if r.phase == "done"][-1]
+    assert final.inserts == final.size == obs.chief[-1].env_steps and final.rejected == {}
 
 
 def test_interrupt_stops_every_process(endpoint, observed_run):

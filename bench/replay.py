@@ -33,6 +33,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -53,6 +54,8 @@ MODES = ("paced", "saturating")
 STATUS_PERIOD_S = 0.1  # finer than a run's 0.5 s: the insert rate is read off the status
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 10.0
+DISTURBED_CORES = 0.1  # a window in which other processes used more CPU than this is run again
+MAX_TRIES = 3
 # Memory: transitions published at a time, each batch once the server has counted the previous one.
 # A learner publishes far slower than the server inserts; a flood would measure the server's queue.
 MEMORY_CHUNK = 20_000
@@ -326,14 +329,25 @@ def measure_sampling(target: Server | Floor, clients: list[Client], env: str, ba
             "other_cpu": max(0.0, busy - server_cpu - clients_cpu)}
 
 
-def sampling_grid(target: Server | Floor, procs: list[subprocess.Popen], logdir: Path, env: str,
-                  client_counts: tuple[int, ...], rate: float, duration: float, warmup: float,
+@dataclass
+class Plan:
+    """What the sampling part runs."""
+
+    rate: float
+    client_counts: tuple[int, ...]
+    warmup: float
+    duration: float
+    retries: int
+    """Windows that may be run again, in all, because other processes disturbed them."""
+
+
+def sampling_grid(target: Server | Floor, procs: list[subprocess.Popen], logdir: Path, env: str, plan: Plan,
                   log: Log) -> list[dict]:
     """Every (clients, B, mode) window against `target`, growing one pool of sampling clients."""
     clients: list[Client] = []
     rows = []
     try:
-        for c in client_counts:
+        for c in plan.client_counts:
             new = [Client(procs, logdir, f"sample-{target.run}-{k}", ["--role", "sample", *target.client_args(),
                                                                       "--id", str(k % LEARNERS)])
                    for k in range(len(clients), c)]
@@ -342,7 +356,17 @@ def sampling_grid(target: Server | Floor, procs: list[subprocess.Popen], logdir:
                 cl.recv(START_TIMEOUT_S)
             for b in BATCH_SIZES:
                 for mode in MODES:
-                    row = measure_sampling(target, clients, env, b, mode, rate, duration, warmup)
+                    row = measure_sampling(target, clients, env, b, mode, plan.rate, plan.duration, plan.warmup)
+                    row["tries"] = 1
+                    # On a shared machine someone else's work can land in a window: run it again (a
+                    # few times, within the plan's budget) and keep the least disturbed one.
+                    while row["other_cpu"] > DISTURBED_CORES and plan.retries > 0 and row["tries"] < MAX_TRIES:
+                        log(f"  (other processes used {row['other_cpu']:.2f} cores: once more)")
+                        plan.retries -= 1
+                        again = measure_sampling(target, clients, env, b, mode, plan.rate, plan.duration,
+                                                 plan.warmup)
+                        again["tries"] = row["tries"] + 1
+                        row = again if again["other_cpu"] < row["other_cpu"] else {**row, "tries": again["tries"]}
                     rows.append(row)
                     errors = f", {row['errors']} errors: {row['first_error']}" if row["errors"] else ""
                     log(f"  {'floor ' if isinstance(target, Floor) else ''}{env} B={b} C={c} {mode}: "
@@ -357,23 +381,22 @@ def sampling_grid(target: Server | Floor, procs: list[subprocess.Popen], logdir:
             cl.finish()
 
 
-def bench_env(procs: list[subprocess.Popen], logdir: Path, env: str, prefill: int, client_counts: tuple[int, ...],
-              rate: float, duration: float, warmup: float, log: Log) -> tuple[dict, list[dict]]:
+def bench_env(procs: list[subprocess.Popen], logdir: Path, env: str, prefill: int, plan: Plan,
+              log: Log) -> tuple[dict, list[dict]]:
     """Inserts/s on a fresh server (which also pre-fills its buffer), then every sampling configuration."""
     server = Server(procs, logdir, env, capacity=max(prefill, 1))
     try:
         ins = insert(server, procs, logdir, env, prefill)
         log(f"  {env}: {ins['inserts_per_s']:,.0f} inserts/s ({ins['sent']} sent, {ins['lost']} lost)")
-        return ins, sampling_grid(server, procs, logdir, env, client_counts, rate, duration, warmup, log)
+        return ins, sampling_grid(server, procs, logdir, env, plan, log)
     finally:
         server.close()
 
 
-def bench_floor(procs: list[subprocess.Popen], logdir: Path, env: str, client_counts: tuple[int, ...],
-                rate: float, duration: float, warmup: float, log: Log) -> list[dict]:
+def bench_floor(procs: list[subprocess.Popen], logdir: Path, env: str, plan: Plan, log: Log) -> list[dict]:
     floor = Floor(procs, logdir, env)
     try:
-        return sampling_grid(floor, procs, logdir, env, client_counts, rate, duration, warmup, log)
+        return sampling_grid(floor, procs, logdir, env, plan, log)
     finally:
         floor.close()
 
@@ -399,13 +422,14 @@ def bench_memory(procs: list[subprocess.Popen], logdir: Path, transitions: int, 
 
 def run_replay_bench(quick: bool, rate: float = 150.0, log=print) -> dict:
     """Run the whole replay benchmark; `quick`: a tiny configuration with every row type (< ~1 min)."""
-    counts: tuple[int, ...]
     floor_envs: tuple[str, ...]
-    if quick:  # every row type, the floor on one env only
-        prefill, counts, warmup, duration, memory_n, floor_envs = 10_000, (1, 4), 0.2, 1.0, 10_000, ("Hopper-v5",)
+    if quick:  # every row type, the floor on one env only, no window run twice
+        prefill, memory_n, floor_envs = 10_000, 10_000, ("Hopper-v5",)
+        plan = Plan(rate, (1, 4), warmup=0.2, duration=1.0, retries=0)
     else:
-        prefill, counts, warmup, duration, memory_n, floor_envs = (100_000, (1, 4, 16, 32), 0.5, 4.0, 1_000_000,
-                                                                   tuple(SHAPES))
+        prefill, memory_n, floor_envs = 100_000, 1_000_000, tuple(SHAPES)
+        plan = Plan(rate, (1, 4, 16, 32), warmup=0.5, duration=4.0, retries=24)
+    counts, duration, warmup = plan.client_counts, plan.duration, plan.warmup
     procs: list[subprocess.Popen] = []
     result: dict = {"inserts": [], "sampling": [], "floor": [], "memory": {}, "rate": rate, "duration_s": duration,
                     "warmup_s": warmup}
@@ -418,12 +442,12 @@ def run_replay_bench(quick: bool, rate: float = 150.0, log=print) -> dict:
             logdir = Path(tmp)
             for env in SHAPES:
                 log(f"replay bench: {env}, buffer {prefill:,}, clients {counts}, {duration:g} s windows")
-                ins, rows = bench_env(procs, logdir, env, prefill, counts, rate, duration, warmup, log)
+                ins, rows = bench_env(procs, logdir, env, prefill, plan, log)
                 result["inserts"].append(ins)
                 result["sampling"] += rows
             log(f"replay bench: floor (minimal queryable), clients {counts}")
             for env in floor_envs:
-                result["floor"] += bench_floor(procs, logdir, env, counts, rate, duration, warmup, log)
+                result["floor"] += bench_floor(procs, logdir, env, plan, log)
             log(f"replay bench: memory, {memory_n:,} Ant-v5 transitions")
             result["memory"] = bench_memory(procs, logdir, memory_n, log)
     finally:
@@ -470,7 +494,9 @@ def replay_markdown(result: dict) -> str:
             f"- Each client is its own process and Zenoh session. After a {result.get('warmup_s', 0):g} s warm-up, "
             f"a {result.get('duration_s', 0):g} s window: latency runs from the query to the reply's bytes in the "
             "client, mini-batches/s are summed over the clients, cores are the CPU used in the window by the server, "
-            "by all clients, and by anything else on the machine (other people's work disturbs the figures).", ""]
+            "by all clients, and by anything else on the machine (other people's work disturbs the figures: a "
+            f"window with other cores > {DISTURBED_CORES:g} is run again, up to {MAX_TRIES} times within a budget, "
+            "and the least disturbed one kept).", ""]
     out += _sampling_table(result["sampling"])
     if result.get("floor"):
         out += ["", "### Floor: the same clients against a minimal queryable", "",

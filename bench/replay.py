@@ -26,7 +26,6 @@ import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
+from bench.learner import free_port
 from proto import Keys, ReplayStatus
 from proto.transport import close_session, open_session, wait_alive
 
@@ -63,11 +63,6 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 Log = Callable[[str], Any]
 
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_bytes(pid: int, field: str = "VmRSS") -> int:

@@ -6,8 +6,10 @@
 4. scaling with N learners on this box;
 5. the replay server's memory for 10^6 Ant-v5 transitions.
 
-Every figure is a median over --reps runs, and the runs of (1) and (2) are interleaved, so that
-a ratio compares measurements taken side by side. `--quick` is the tiny configuration the tests run.
+Every figure is a median over --reps runs. In (1) each system window sits between two windows of
+one long-lived tight-loop process, and its ratio is against their mean, so a ratio compares
+measurements taken a minute apart; a repetition in which the hypervisor stole CPU time (another
+guest's work) is run again. `--quick` is the tiny configuration the tests run.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import tyro
 
-from bench.learner import ROOT, system_run, tight_loop
+from bench.learner import ROOT, TightLoop, steal_seconds, system_run
 
 
 @dataclass
@@ -38,9 +40,9 @@ class BenchConfig:
     """Raw figures of every run, for plots and later comparisons (none: not written)."""
     env: str = "Hopper-v5"
     """Env of rows 1, 2 and 4 (its shapes for the tight loop)."""
-    reps: int = 3
+    reps: int = 5
     """Repetitions of rows 1 and 2 (interleaved); medians are reported."""
-    seconds: float = 20.0
+    seconds: float = 15.0
     """Measuring window of each run of rows 1, 2 and 4, after its warm-up."""
     scaling: tuple[int, ...] = (1, 2, 4, 8)
     """Learner counts N of row 4."""
@@ -48,10 +50,15 @@ class BenchConfig:
     """Row 2 (needs stable-baselines3: pip install -c constraints.txt -e '.[bench]')."""
     replay: bool = True
     """Rows 3 and 5."""
+    max_steal: float = 0.02
+    """A repetition of rows 1 and 2 in which the hypervisor took more than this many cores from the
+    machine (steal time, /proc/stat) in any window is run again (another tenant's work, not ours)."""
+    retries: int = 6
+    """Repetitions that may be run again, in all, because of steal time."""
 
     def __post_init__(self) -> None:
         if self.quick:
-            self.reps, self.seconds, self.scaling = 1, 3.0, (1, 2)
+            self.reps, self.seconds, self.scaling, self.retries = 1, 3.0, (1, 2), 0
 
 
 def machine() -> str:
@@ -93,29 +100,64 @@ def learner_rows(cfg: BenchConfig, log) -> dict:
     # (Algorithm 1: N updates per time step); "1 update per step": TD3's own ratio, also SB3's.
     configs = {"paper load (4 updates per time step)": ["--updates-per-step", "4"],
                "1 update per time step": ["--updates-per-step", "1"]}
-    runs: dict[str, dict[str, list[float]]] = {k: {"tight": [], "system": []} for k in configs}
+    runs: dict[str, dict[str, list[float]]] = {k: {"tight": [], "system": [], "share": [], "update_ms": []}
+                                               for k in configs}
     sb3: dict[str, list[float]] = {"learn": [], "train": []}
     use_peer = cfg.peer and peer.sb3_available()
     n_peer = max(200, int(cfg.seconds * 100))
     raw: list[dict] = []
-    for rep in range(cfg.reps):
-        # One tight loop serves both configurations: the update does not know how often it is called.
-        t = tight_loop(cfg.env, cfg.seconds, guided=False)
-        raw.append({"what": "tight", "rep": rep, **t})
-        log(f"[rep {rep + 1}/{cfg.reps}] tight loop: {t['updates_per_s']:.1f} updates/s")
-        for name, extra in configs.items():
-            runs[name]["tight"].append(t["updates_per_s"])
-            s = system_run(1, cfg.seconds, cfg.env, extra, log=log)
-            raw.append({"what": "system", "config": name, "rep": rep, **s})
-            runs[name]["system"].append(s["updates_per_s"])
-            log(f"[rep {rep + 1}/{cfg.reps}] system, {name}: {s['updates_per_s']:.1f} updates/s")
-        if use_peer:
-            for loop, fn in (("learn", peer.sb3_td3_rate), ("train", peer.sb3_train_rate)):
-                r = fn(env_id=cfg.env, measure_updates=n_peer)
-                raw.append({"what": f"sb3-{loop}", "rep": rep, **r})
-                sb3[loop].append(r["updates_per_s"])
-                log(f"[rep {rep + 1}/{cfg.reps}] SB3 TD3 {loop}: {r['updates_per_s']:.1f} updates/s")
-    return {"runs": runs, "sb3": sb3, "peer": use_peer, "raw": raw,
+    rep, retries, rerun = 0, cfg.retries, 0
+    # One tight-loop process serves every window: the update does not know how often it is called.
+    # Each system window sits between two tight windows (T S T S T): its ratio is against their
+    # mean, which cancels a drift of the machine's speed over the minutes a repetition takes.
+    with TightLoop(cfg.env) as loop:
+        while rep < cfg.reps:
+            rows: list[dict] = []
+
+            def tight(rows: list[dict] = rows, rep: int = rep) -> dict:
+                t = loop.window(cfg.seconds)
+                rows.append({"what": "tight", "rep": rep, **t})
+                log(f"[rep {rep + 1}/{cfg.reps}] tight loop: {t['updates_per_s']:.1f} updates/s")
+                return t
+
+            before = tight()
+            pairs = {}
+            for name, extra in configs.items():
+                s = system_run(1, cfg.seconds, cfg.env, extra, log=log)
+                rows.append({"what": "system", "config": name, "rep": rep, **s})
+                after = tight()
+                pairs[name] = (s["updates_per_s"], (before["updates_per_s"] + after["updates_per_s"]) / 2,
+                               s["per_learner"][0]["update_share"], s["per_learner"][0]["update_ms"])
+                log(f"[rep {rep + 1}/{cfg.reps}] system, {name}: {s['updates_per_s']:.1f} updates/s, "
+                    f"{pairs[name][0] / pairs[name][1]:.3f} of the tight loop around it")
+                before = after
+            if use_peer:
+                for loop_name, fn in (("learn", peer.sb3_td3_rate), ("train", peer.sb3_train_rate)):
+                    st0, w0 = steal_seconds(), time.monotonic()
+                    r = fn(env_id=cfg.env, measure_updates=n_peer)
+                    rows.append({"what": f"sb3-{loop_name}", "rep": rep, **r,
+                                 "steal_cores": (steal_seconds() - st0) / (time.monotonic() - w0)})
+                    log(f"[rep {rep + 1}/{cfg.reps}] SB3 TD3 {loop_name}: {r['updates_per_s']:.1f} updates/s")
+            worst = max(r["steal_cores"] for r in rows)
+            if worst > cfg.max_steal and retries > 0:
+                # Another guest of the host took CPU time in this repetition: its ratios compare a
+                # disturbed window with an undisturbed one. Keep it in the raw file, measure it again.
+                log(f"[rep {rep + 1}/{cfg.reps}] steal time {worst:.3f} cores (> {cfg.max_steal}): once more")
+                raw += [{**r, "discarded": "steal"} for r in rows]
+                retries, rerun = retries - 1, rerun + 1
+                continue
+            raw += rows
+            for name in configs:
+                runs[name]["system"].append(pairs[name][0])
+                runs[name]["tight"].append(pairs[name][1])
+                runs[name]["share"].append(pairs[name][2])
+                runs[name]["update_ms"].append(pairs[name][3])
+            for k in sb3:
+                sb3[k] += [r["updates_per_s"] for r in rows if r["what"] == f"sb3-{k}"]
+            rep += 1
+    kept = [r for r in raw if "discarded" not in r]
+    return {"runs": runs, "sb3": sb3, "peer": use_peer, "raw": raw, "rerun": rerun,
+            "max_steal": max((r["steal_cores"] for r in kept), default=0.0),
             "sb3_version": next((r.get("sb3_version") for r in raw if r["what"].startswith("sb3")), None)}
 
 
@@ -138,7 +180,8 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
            f"Machine: {res['machine']}.  ",
            f"Command: `{res['command']}`, {datetime.date.today().isoformat()}, {elapsed / 60:.1f} min.  ",
            f"Every figure is the median of {cfg.reps} run(s) of {cfg.seconds:.0f} s each (all runs in "
-           f"bench/results.json); rows 1 and 2 were measured interleaved, one repetition after the other.",
+           f"bench/results.json); rows 1 and 2 were measured interleaved, one repetition after the other. "
+           f"Learners act through `--env-process auto` (on here for N = 1: {os.cpu_count()} cores).",
            "", "## 1. Learner throughput: in the running system against a tight loop", "",
            f"One learner of a real run on {cfg.env} (`deploy/local.sh --learners 1`: replay server, chief and "
            "learner processes, mini-batches over loopback Zenoh, distance reports, the period barrier and "
@@ -148,12 +191,28 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
            "neither side has the IPE term.", "",
            "| configuration | tight loop, updates/s | in the system, updates/s | ratio | goal |",
            "|---|---:|---:|---:|---|"]
-    ratios = {}
     for name, r in lr["runs"].items():
-        ratio = med(r["system"]) / med(r["tight"])
-        ratios[name] = ratio
+        # Each system window against the mean of the tight windows just before and after it.
+        ratio = med([s / t for s, t in zip(r["system"], r["tight"], strict=True)])
         out.append(f"| {name} | {med(r['tight']):.1f} ({fmt_runs(r['tight'])}) | {med(r['system']):.1f} "
                    f"({fmt_runs(r['system'])}) | **{ratio:.3f}** | >= 0.95: {'met' if ratio >= 0.95 else 'MISSED'} |")
+    out += ["", f"Ratio: the median over repetitions of in-system / the mean of the tight-loop windows just before "
+            f"and after that system window (the tight column lists those means). Steal time "
+            f"(CPU the hypervisor gave other guests) was at most {lr.get('max_steal', 0.0):.3f} cores in any kept "
+            f"window; {lr.get('rerun', 0)} repetition(s) with more than {cfg.max_steal} were run again "
+            "(bench/results.json keeps them, marked discarded).", "",
+            "Where the rest of the learner's time goes: the ratio is (share of the learner's wall time inside "
+            "`TD3.update`) x (one update in the tight loop / one update in the system). The first factor is the "
+            "learner's own work besides updating (sampling, publishing, acting: with `--env-process` the "
+            "acting half runs in a child process); the second is the update itself slowed by what else runs "
+            "on the machine (the replay server, the chief, the env process, Zenoh's threads).", "",
+            "| configuration | share of time in updates | one update in the system, ms "
+            "| one update in the tight loop, ms |",
+            "|---|---:|---:|---:|"]
+    for name, r in lr["runs"].items():
+        if r.get("share"):
+            out.append(f"| {name} | {med(r['share']):.3f} | {med(r['update_ms']):.2f} | "
+                       f"{med([1e3 / t for t in r['tight']]):.2f} |")
     out += ["", "## 2. Against a peer: Stable-Baselines3 TD3", ""]
     ours = med(lr["runs"]["1 update per time step"]["system"])
     if lr["peer"]:

@@ -32,6 +32,18 @@ ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
 
+def steal_seconds() -> float:
+    """CPU time the hypervisor gave to other guests while this one wanted it (/proc/stat, all cores).
+
+    On a shared host this is how another tenant's work shows up inside the VM: the benchmark
+    measures it over every window and runs a disturbed repetition again."""
+    try:
+        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(f[8]) / os.sysconf("SC_CLK_TCK") if len(f) > 8 else 0.0
+    except (OSError, ValueError):
+        return 0.0
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -39,7 +51,8 @@ def free_port() -> int:
 
 
 # --- the tight loop ------------------------------------------------------------------------------
-def _tight_worker(args: list[str]) -> dict:
+def _tight_setup(args: list[str]):
+    """The tight loop's process: the learner's TD3 and torch settings; returns `run(seconds) -> dict`."""
     import torch
 
     from learner.envs import make_env
@@ -53,11 +66,8 @@ def _tight_worker(args: list[str]) -> dict:
     except ImportError:  # an older checkout (bench.compare's "before"): its learner's own construction
         td3_from_config, configure_torch, resolve_device = _older_checkout()
 
-    seconds = float(args[args.index("--seconds") + 1]) if "--seconds" in args else 10.0
     guided = "--guided" in args
-    cfg_args = [a for k, a in enumerate(args) if a not in ("--seconds", "--guided")
-                and (k == 0 or args[k - 1] != "--seconds")]
-    cfg = parse(LearnerConfig, "tight loop", cfg_args)
+    cfg = parse(LearnerConfig, "tight loop", [a for a in args if a != "--guided"])
     configure_torch(cfg.torch_threads)  # the learner's own settings (learner/agent.py)
     device = resolve_device(getattr(cfg, "device", "cpu"))
     env = make_env(cfg.env)
@@ -75,16 +85,76 @@ def _tight_worker(args: list[str]) -> dict:
     batches = [batch() for _ in range(64)]
     for k in range(100):  # warm-up: allocator, optimiser state
         td3.update(batches[k % 64], cfg.beta_init, guided)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        for _ in range(20):
-            td3.update(batches[n % 64], cfg.beta_init, guided)
-            n += 1
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    secs = time.perf_counter() - t0
-    return {"updates": n, "seconds": secs, "updates_per_s": n / secs, "threads": torch.get_num_threads(),
-            "device": str(device), "guided": guided}
+
+    def run(seconds: float) -> dict:
+        n, t0, st0 = 0, time.perf_counter(), steal_seconds()
+        while time.perf_counter() - t0 < seconds:
+            for _ in range(20):
+                td3.update(batches[n % 64], cfg.beta_init, guided)
+                n += 1
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        secs = time.perf_counter() - t0
+        return {"updates": n, "seconds": secs, "updates_per_s": n / secs,
+                "steal_cores": (steal_seconds() - st0) / secs, "threads": torch.get_num_threads(),
+                "device": str(device), "guided": guided}
+
+    return run
+
+
+def _tight_worker(args: list[str]) -> dict:
+    seconds = float(args[args.index("--seconds") + 1]) if "--seconds" in args else 10.0
+    k = args.index("--seconds") if "--seconds" in args else len(args)
+    return _tight_setup(args[:k] + args[k + 2:])(seconds)
+
+
+def _tight_serve(args: list[str]) -> None:
+    """One window per line of stdin (its length in seconds), one JSON line back; EOF ends it."""
+    run = _tight_setup(args)
+    print("ready", flush=True)
+    for line in sys.stdin:
+        print(json.dumps(run(float(line))), flush=True)
+
+
+class TightLoop:
+    """The tight loop in a process that lives across windows, idle (blocked on a pipe) between
+    them: windows can alternate with the system's runs minutes apart at most, without paying
+    the process's start-up each time. `rate = loop.window(seconds)["updates_per_s"]`."""
+
+    def __init__(self, env: str, guided: bool = False, extra: Sequence[str] = (), root: Path = ROOT,
+                 python: str = PY):
+        cmd = [python, str(Path(__file__).resolve()), "serve", "--env", env, *extra, *(["--guided"] if guided else [])]
+        self.p = subprocess.Popen(cmd, cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        if self._line() != "ready":
+            raise RuntimeError("the tight-loop process did not start")
+
+    def _line(self) -> str:
+        assert self.p.stdout is not None
+        line = self.p.stdout.readline().strip()
+        if not line:
+            raise RuntimeError(f"the tight-loop process ended ({self.p.wait()})")
+        return line
+
+    def window(self, seconds: float) -> dict:
+        assert self.p.stdin is not None
+        self.p.stdin.write(f"{seconds}\n")
+        self.p.stdin.flush()
+        return json.loads(self._line())
+
+    def close(self) -> None:
+        if self.p.stdin is not None:
+            self.p.stdin.close()
+        try:
+            self.p.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait()
+
+    def __enter__(self) -> TightLoop:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def _older_checkout():
@@ -122,6 +192,7 @@ class Sample:
     updates: int
     env_steps: int
     phase: str
+    update_s: float = 0.0
 
 
 class StatusRecorder:
@@ -147,7 +218,7 @@ class StatusRecorder:
             return
         with self.cond:
             self.samples.setdefault(st.learner, []).append(
-                Sample(time.monotonic(), st.updates, st.env_steps, st.phase))
+                Sample(time.monotonic(), st.updates, st.env_steps, st.phase, getattr(st, "update_s", 0.0)))
             self.cond.notify_all()
 
     def wait(self, pred, timeout: float) -> bool:
@@ -170,8 +241,11 @@ def window_rates(samples: dict[int, list[Sample]], start: float, end: float) -> 
         if len(w) < 2 or w[-1].at - w[0].at <= 0:
             continue
         dt = w[-1].at - w[0].at
-        per[i] = {"updates_per_s": (w[-1].updates - w[0].updates) / dt,
-                  "env_steps_per_s": (w[-1].env_steps - w[0].env_steps) / dt, "seconds": dt}
+        n = w[-1].updates - w[0].updates
+        busy = w[-1].update_s - w[0].update_s
+        per[i] = {"updates_per_s": n / dt, "env_steps_per_s": (w[-1].env_steps - w[0].env_steps) / dt, "seconds": dt,
+                  # how the learner's time splits: the share inside TD3.update, and one update's mean time
+                  "update_share": busy / dt, "update_ms": 1e3 * busy / n if n else float("nan")}
     return per
 
 
@@ -201,9 +275,9 @@ def system_run(learners: int, seconds: float, env: str = "Hopper-v5", extra: Seq
         if not warm:
             raise RuntimeError(f"the run did not reach {warmup_updates} updates per learner within "
                                f"{start_timeout:.0f} s; its output:\n{''.join(out_lines[-30:])}")
-        start = time.monotonic()
+        start, st0 = time.monotonic(), steal_seconds()
         rec.wait(lambda s: False, seconds)  # the measuring window: the run goes on meanwhile
-        end = time.monotonic()
+        end, steal = time.monotonic(), steal_seconds() - st0
         if proc.poll() is not None:
             raise RuntimeError(f"the run ended early ({proc.returncode}):\n{''.join(out_lines[-30:])}")
     finally:
@@ -223,7 +297,8 @@ def system_run(learners: int, seconds: float, env: str = "Hopper-v5", extra: Seq
     return {"learners": learners, "per_learner": per,
             "updates_per_s": sum(p["updates_per_s"] for p in per.values()),
             "env_steps_per_s": sum(p["env_steps_per_s"] for p in per.values()),
-            "seconds": min(p["seconds"] for p in per.values()), "exit_code": proc.returncode}
+            "seconds": min(p["seconds"] for p in per.values()), "steal_cores": steal / max(end - start, 1e-9),
+            "exit_code": proc.returncode}
 
 
 def completed_run(learners: int, env_steps: int, env: str = "Hopper-v5", extra: Sequence[str] = (),
@@ -250,9 +325,12 @@ def completed_run(learners: int, env_steps: int, env: str = "Hopper-v5", extra: 
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "tight":
+    if len(sys.argv) > 1 and sys.argv[1] in ("tight", "serve"):
         sys.path[0] = os.getcwd()  # the checkout to measure (see tight_loop), not this file's folder
-        print(json.dumps(_tight_worker(sys.argv[2:])))
+        if sys.argv[1] == "serve":
+            _tight_serve(sys.argv[2:])
+        else:
+            print(json.dumps(_tight_worker(sys.argv[2:])))
     else:
         print(__doc__)
         raise SystemExit(2)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import collections
 import copy
 import logging
+import os
 import threading
 import time
 import uuid
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 import zenoh
 
-from learner.envproc import EnvProcess
+from learner.envproc import ActingSpec, EnvProcess, choose_action
 from learner.envs import ActionScale, make_env
 from learner.evaluator import EvalDone, EvalJob, Evaluator, run_episodes
 from learner.td3 import TD3, Batch, TD3Params, configure_torch, resolve_device
@@ -45,6 +46,9 @@ from proto.transport import BLOCK
 log = logging.getLogger("learner")
 
 
+MIN_REPLY_BATCHES = 4
+
+
 class PeerLost(RuntimeError):
     """The replay server or the chief is gone for longer than --peer-timeout."""
 
@@ -61,6 +65,19 @@ def td3_from_config(cfg: LearnerConfig, obs_dim: int, act_dim: int, device: torc
                        noise_clip=cfg.noise_clip, distance=cfg.distance)
     return TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, cfg.id, 1),
                device=device)
+
+
+def env_process_wanted(cfg: LearnerConfig) -> bool:
+    """--env-process auto: on where this machine has two cores for every learner of the run (the
+    learner's updates and its acting half each get one); on a box that already runs more learners
+    than that, a second process per learner only adds switches (bench/NOTES.md)."""
+    if cfg.env_process != "auto":
+        return cfg.env_process == "on"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return cores >= 2 * cfg.learners
 
 
 def to_numpy_params(params: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
@@ -167,8 +184,13 @@ class Learner:
             session.declare_queryable(self.keys.policy(self.i), self._on_policy_query),
             session.liveliness().declare_subscriber(self.keys.alive("chief", 0), self._on_chief_alive, history=True),
         ]
-        self.sampler = Sampler(session, self.keys, self.i, max(cfg.n_updates, 1), cfg.batch_size,
+        # A reply carries the mini-batches of at least MIN_REPLY_BATCHES updates: at 1 update per
+        # time step a query per step cost ~5% of the step (bench/NOTES.md). Each is still drawn
+        # uniformly from D when the server answers, a few time steps before it is used.
+        self.per_reply = max(cfg.n_updates, MIN_REPLY_BATCHES)
+        self.sampler = Sampler(session, self.keys, self.i, self.per_reply, cfg.batch_size,
                                cfg.prefetch, timeout=10.0)
+        self._queued: collections.deque[Batch] = collections.deque()
         self._rate = (time.monotonic(), 0, 0)
         self.updates_per_s = 0.0
         self.steps_per_s = 0.0
@@ -176,9 +198,12 @@ class Learner:
         self._first_update_at: float | None = None
         self._last_update_at = 0.0
         self._ep_return, self._ep_len = 0.0, 0
-        # The env copy steps in a child process (envproc.py); its reset seed is the same either way.
-        self.envproc = EnvProcess(cfg.env, self.env_seed) if cfg.env_process else None
+        # Acting and the env copy in a child process (envproc.py); seeds and streams are the same.
+        self.envproc = EnvProcess(ActingSpec(cfg.env, self.env_seed, derived_seed(cfg.seed, self.i, 3),
+                                             derived_seed(cfg.seed, self.i, 2), tuple(cfg.hidden), cfg.expl_noise),
+                                  self.td3.actor) if env_process_wanted(cfg) else None
         self.evals_published = 0
+        self.update_s = 0.0  # wall time inside TD3.update (status: the learner's busy share)
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
         self.evaluator = (Evaluator(cfg.env, tuple(cfg.hidden), cfg.eval_episodes)
                           if cfg.eval_every and not cfg.eval_inline else None)
@@ -262,6 +287,7 @@ class Learner:
             self.t = g.t
             self.td3.actor.load_state_dict(to_torch_params(g.params))
             self.td3.actor_t.load_state_dict(self.td3.actor.state_dict())
+            self.td3.policy_steps += 1
             log.info("joined run %s at period %d (t = %d), policy initialised from learner %d",
                      self.cfg.run, g.period, g.t, g.best)
         self._apply_newest()
@@ -295,9 +321,10 @@ class Learner:
 
     def _distance_report(self, period: int) -> None:
         """Eq. (3): E_{s~D}[D(pi^i(s), pi^b(s))] on fresh mini-batches from D."""
-        k = max(1, self.cfg.distance_batches // max(self.cfg.n_updates, 1))
-        states = [self.sampler.next(self._give_up()).obs for _ in range(k)]
-        obs = torch.from_numpy(np.concatenate([s.reshape(-1, s.shape[-1]) for s in states])).to(self.device)
+        k = -(-self.cfg.distance_batches // self.per_reply)  # replies for --distance-batches mini-batches
+        states = np.concatenate([self.sampler.next(self._give_up()).obs for _ in range(k)])
+        states = states[:self.cfg.distance_batches]
+        obs = torch.from_numpy(states.reshape(-1, states.shape[-1])).to(self.device)
         d = self.td3.distance_to_ref(obs)
         ref_period = self.guide.period if self.guide is not None else 0
         self.pub_report.put(DistanceReport(learner=self.i, period=period, t=self.t, ref_period=ref_period,
@@ -375,7 +402,7 @@ class Learner:
             transitions_sent=self.transitions_sent, guide_period=self.guide.period if self.guide else -1,
             rejected={**self.rejects.counts, **{f"sample/{k}": n for k, n in self.sampler.rejects.counts.items()}},
             last_reward=self.last_reward, last_eval=self.last_eval, phase=self.phase,
-            incarnation=self.incarnation, evals=self.evals_published).encode())
+            incarnation=self.incarnation, evals=self.evals_published, update_s=self.update_s).encode())
         self._next_status = now + self.cfg.status_period
 
     def mean_update_rate(self) -> float:
@@ -410,8 +437,13 @@ class Learner:
         guided = self.i != self.best
         if self._first_update_at is None:
             self._first_update_at = time.monotonic()
-        for batch in self._batches(self.sampler.next(self._give_up())):
+        for _ in range(self.cfg.n_updates):
+            if not self._queued:
+                self._queued.extend(self._batches(self.sampler.next(self._give_up())))
+            batch = self._queued.popleft()
+            t0 = time.perf_counter()
             self.td3.update(batch, self.beta, guided)
+            self.update_s += time.perf_counter() - t0
         self._last_update_at = time.monotonic()
 
     def run(self, stop: threading.Event) -> None:
@@ -425,21 +457,17 @@ class Learner:
         while self.t < self.t_stop and not stop.is_set() and not self.exit_requested.is_set():
             self.t += 1
             t = self.t
-            # Act (Algorithm 1, lines 6-10).
-            if t < cfg.t_initial:
-                env_action = self.env.action_space.sample()
-            else:
-                a = self.td3.act(torch.as_tensor(obs, dtype=torch.float32)).cpu().numpy()
-                a = np.clip(a + self.rng.normal(0.0, cfg.expl_noise, size=self.act_dim), -1.0, 1.0)
-                env_action = self.scale.to_env(a.astype(np.float32))
             updating = t >= cfg.t_initial and cfg.n_updates > 0
             if self.envproc is not None:
-                # E^i steps in its process while this one runs the time step's updates (envproc.py).
-                self.envproc.step_async(env_action)
+                # Lines 6-10 in the env process while this one runs the time step's updates (envproc.py).
+                self.envproc.act(explore=t < cfg.t_initial, version=self.td3.policy_steps)
                 if updating:
                     self._update(t)
-                obs = self._store(t, obs, env_action, *self.envproc.step_wait())
+                env_action, s_next, r, term, trunc, reset_obs = self.envproc.collect()
+                obs = self._store(t, obs, env_action, s_next, r, term, trunc, reset_obs)
             else:
+                env_action = choose_action(self.td3.act, obs, t < cfg.t_initial, self.env.action_space, self.rng,
+                                           cfg.expl_noise, self.scale)
                 next_obs, reward, terminated, truncated, _ = self.env.step(env_action)
                 obs = self._store(t, obs, env_action, next_obs, float(reward), terminated, truncated, None)
                 if updating:

@@ -1,18 +1,29 @@
-"""The learner's env copy E^i stepped in a child process, so the step overlaps the updates.
+"""The learner's acting half (Algorithm 1, lines 6-10) in a child process, overlapped with the updates.
 
-A Hopper step is ~0.25 ms of Python and MuJoCo plus the policy's forward pass; next to one
-~6 ms update per time step (N = 1) that is most of what keeps a learner below its tight-loop rate
-(bench/NOTES.md). A thread cannot take it off the critical path (the GIL: measured slower), a
-process can: the learner sends a_t, runs the time step's updates, then collects s_{t+1}. The
-updates' mini-batches were drawn from D before a_t existed (the sampler's prefetch), so they are
-the same either way. Same env, same seeds, same transitions as stepping in-process.
+Next to a time step's updates (~6 ms each here) a learner also picks a_t (the policy's forward
+pass, the exploration noise) and steps its env copy E^i: ~0.8 ms of Python, torch and MuJoCo, and
+the caches it leaves cold for the update after it. With a spare core that is the difference between
+a learner and its tight loop (bench/NOTES.md). A thread cannot take it off the critical path (the
+GIL: measured slower); a process can:
+
+    learner:  write phi^i to shared memory -> act(t) -> N updates ............ -> collect, publish
+    child:                                    a_t = pi^i(s_t) + N(0, sigma^2); s_{t+1} = E^i(a_t)
+
+The child reads phi^i only between `act` and the reply, and the learner writes it only outside
+that window, so a_t comes from the policy as it stood after step t-1's updates: the same a_t as
+acting in-process. The updates' mini-batches were drawn from D before a_t existed (the sampler's
+prefetch), so they are the same either way. Same env, seeds, noise stream and transitions as the
+in-process path (tests/test_unit_envproc.py).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+from dataclasses import dataclass
 
 import numpy as np
+import torch
+import torch.multiprocessing  # noqa: F401  (registers the reductions that share a CPU tensor's memory)
 
 from learner.child import child_setup, stop_child
 
@@ -21,21 +32,56 @@ class EnvProcessError(RuntimeError):
     """The env process died or failed; the message says why."""
 
 
-def _child(conn, env_id: str, seed: int) -> None:
-    child_setup("ipe-env")
-    from learner.envs import make_env
+@dataclass(frozen=True)
+class ActingSpec:
+    """What the child needs to act exactly as the learner would (learner/agent.py, Learner.run)."""
 
-    env = make_env(env_id)
+    env_id: str
+    env_seed: int  # first reset
+    action_seed: int  # env.action_space.seed: the uniform actions before T_initial
+    noise_seed: int  # the exploration noise stream
+    hidden: tuple[int, ...]
+    expl_noise: float
+
+
+def choose_action(policy, obs: np.ndarray, explore: bool, space, rng: np.random.Generator, expl_noise: float,
+                  scale) -> np.ndarray:
+    """a_t in env units (Algorithm 1, lines 6-10): uniform while t < T_initial (`explore`), else
+    clip(pi(s_t) + N(0, sigma^2), -1, 1) mapped to the env's range. Both acting paths call this."""
+    if explore:
+        return space.sample()
+    with torch.inference_mode():
+        a = policy(torch.as_tensor(obs, dtype=torch.float32)).cpu().numpy()
+    a = np.clip(a + rng.normal(0.0, expl_noise, size=a.shape[-1]), -1.0, 1.0)
+    return scale.to_env(a.astype(np.float32))
+
+
+def _child(conn, spec: ActingSpec, flat: torch.Tensor) -> None:
+    child_setup("ipe-env")
+    from learner.envs import ActionScale, make_env
+    from learner.td3 import Actor, configure_torch
+
+    configure_torch(1)
+    env = make_env(spec.env_id)
     try:
-        conn.send(env.reset(seed=seed)[0])
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
+        actor = Actor(obs_dim, act_dim, spec.hidden)
+        bind_params(actor, flat)  # phi^i lives in the learner's shared memory
+        scale = ActionScale(env.action_space)  # type: ignore[arg-type]
+        env.action_space.seed(spec.action_seed)
+        rng = np.random.default_rng(spec.noise_seed)
+        obs = env.reset(seed=spec.env_seed)[0]
+        conn.send(obs)
         while True:
-            action = conn.recv()
-            if action is None:
+            explore = conn.recv()
+            if explore is None:
                 return
-            next_obs, reward, terminated, truncated, _ = env.step(action)
+            env_action = choose_action(actor, obs, explore, env.action_space, rng, spec.expl_noise, scale)
+            next_obs, reward, terminated, truncated, _ = env.step(env_action)
             # At an episode's end the reset state travels with the final one: one round trip a step.
             reset_obs = env.reset()[0] if terminated or truncated else None
-            conn.send((next_obs, float(reward), bool(terminated), bool(truncated), reset_obs))
+            conn.send((env_action, next_obs, float(reward), bool(terminated), bool(truncated), reset_obs))
+            obs = reset_obs if reset_obs is not None else next_obs
     except (EOFError, OSError):
         return
     except Exception as exc:  # an env error: the learner reports it
@@ -44,13 +90,33 @@ def _child(conn, env_id: str, seed: int) -> None:
         env.close()
 
 
-class EnvProcess:
-    """`first = EnvProcess(env_id, seed).initial`; then `step_async(a)` ... `step_wait()`."""
+def param_count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
 
-    def __init__(self, env_id: str, seed: int):
+
+def bind_params(module: torch.nn.Module, flat: torch.Tensor) -> None:
+    """Make `module`'s parameters views of `flat` (in parameters() order)."""
+    off = 0
+    with torch.no_grad():
+        for p in module.parameters():
+            p.data = flat[off:off + p.numel()].view_as(p)
+            off += p.numel()
+
+
+class EnvProcess:
+    """`s_0 = EnvProcess(spec, actor).initial`; then per time step `act(explore)` ... `collect()`."""
+
+    def __init__(self, spec: ActingSpec, actor: torch.nn.Module):
+        self.actor = actor
+        self._copied: int | None = None  # version of phi^i in shared memory (act)
+        self.flat = torch.zeros(param_count(actor), dtype=torch.float32).share_memory_()
+        off, self.views = 0, []
+        for p in actor.parameters():
+            self.views.append(self.flat[off:off + p.numel()].view(p.shape))
+            off += p.numel()
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child, args=(child, env_id, seed), daemon=True, name="env")
+        self.proc = ctx.Process(target=_child, args=(child, spec, self.flat), daemon=True, name="env")
         self.proc.start()
         child.close()
         self.initial: np.ndarray = self._recv()
@@ -64,14 +130,27 @@ class EnvProcess:
             raise EnvProcessError(f"the env failed: {got!r}") from got
         return got
 
-    def step_async(self, action: np.ndarray) -> None:
+    def act(self, explore: bool, version: int | None = None) -> None:
+        """Start time step t: a_t from phi^i as it is now (or uniform if `explore`), then E^i steps.
+
+        `version`: a number that changes whenever phi^i does (the learner's count of policy steps);
+        phi^i is copied to the child only when it differs from the last copy's. None: always copy."""
+        if not explore and (version is None or version != self._copied):
+            self._copied = version
+            with torch.no_grad():  # phi^i -> the child's copy; the child is idle until the send below
+                params = [p.detach() for p in self.actor.parameters()]
+                if params[0].device.type == "cpu":
+                    torch._foreach_copy_(self.views, params)
+                else:  # a GPU learner: one device-to-host copy per tensor
+                    for v, p in zip(self.views, params, strict=True):
+                        v.copy_(p)
         try:
-            self.conn.send(action)
+            self.conn.send(explore)
         except (OSError, ValueError):
             raise EnvProcessError(f"the env process ended (exit code {self.proc.exitcode})") from None
 
-    def step_wait(self) -> tuple[np.ndarray, float, bool, bool, np.ndarray | None]:
-        """(s_{t+1}, r_t, terminated, truncated, the next episode's first state or None)."""
+    def collect(self) -> tuple[np.ndarray, np.ndarray, float, bool, bool, np.ndarray | None]:
+        """(a_t in env units, s_{t+1}, r_t, terminated, truncated, the next episode's first state or None)."""
         return self._recv()
 
     def close(self) -> None:

@@ -159,6 +159,7 @@ class TD3:
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(noise_seed)
         self.updates = 0
+        self.policy_steps = 0  # changes whenever phi does (bump it when loading phi from outside)
         self._actor_params = list(self.actor.parameters())
         self._online: list[torch.Tensor] = [*self._actor_params, *self.critic.parameters()]
         self._target: list[torch.Tensor] = [*self.actor_t.parameters(), *self.critic_t.parameters()]
@@ -191,6 +192,7 @@ class TD3:
             # its weight gradients (a sixth of the policy step's matrix products).
             actor_loss.backward(inputs=self._actor_params)
             self.actor_opt.step()
+            self.policy_steps += 1
             with torch.no_grad():
                 torch._foreach_lerp_(self._target, self._online, self.p.tau)
             out["actor"] = actor_loss.detach()

@@ -72,8 +72,9 @@ class RunConfig:
     """Sample queries each learner keeps in flight, so compute never waits on the network."""
     torch_threads: int = 1
     """torch intra-op threads per learner (1 keeps N learners from oversubscribing the cores)."""
-    env_process: bool = False
-    """Step each learner's env copy in a child process, overlapped with the updates (for spare cores or a GPU)."""
+    env_process: Literal["auto", "on", "off"] = "auto"
+    """Act and step each learner's env copy in a child process, overlapped with the updates.
+    auto: on where the machine has 2 cores per learner of the run."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where a learner's networks live: auto = CUDA when torch sees a GPU, else the CPU."""
     distance: Literal["sum", "mean"] = "sum"

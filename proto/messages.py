@@ -310,6 +310,8 @@ class LearnerStatus(Message):
     """Malformed messages this learner dropped, per kind."""
     evals: int = 0
     """Evaluation results this process has published: the chief waits for them before it writes the curve."""
+    update_s: float = 0.0
+    """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
 
 
 @dataclass

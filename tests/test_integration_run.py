@@ -141,13 +141,15 @@ def test_asynchronous_mode_runs_to_its_budget(observed_run):
     With --env-process: the env copies step in child processes, and every transition still arrives."""
     run = "it-async"
     n, budget = 2, 2000
-    p, obs = observed_run(run, n, budget, "--no-barrier", "--env-process")
+    p, obs = observed_run(run, n, budget, "--no-barrier", "--env-process", "on")
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     assert budget <= obs.chief[-1].env_steps <= budget + n - 1
     assert all(obs.learners[i][-1].phase == "done" for i in range(n))
     assert all(s.phase != "wait" for i in range(n) for s in obs.learners[i][5:]), "a learner waited"
+    # Each learner's time inside its updates: at least 0.1 ms an update, and at most 10 min in all.
+    assert all(1e-4 * s.updates < s.update_s < 600 for s in (obs.learners[i][-1] for i in range(n)))
     obs.wait(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
     final = [r for r in obs.replay if r.phase == "done"][-1]
     assert final.inserts == final.size == obs.chief[-1].env_steps and final.rejected == {}

@@ -32,14 +32,20 @@ ROOT = Path(__file__).resolve().parent.parent
 PY = sys.executable
 
 
+def cpu_ticks() -> list[int]:
+    """The machine's CPU time by state, summed over cores, in clock ticks (/proc/stat's cpu line:
+    user, nice, system, idle, iowait, irq, softirq, steal, ...)."""
+    return [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+
+
 def steal_seconds() -> float:
     """CPU time the hypervisor gave to other guests while this one wanted it (/proc/stat, all cores).
 
     On a shared host this is how another tenant's work shows up inside the VM: the benchmark
     measures it over every window and runs a disturbed repetition again."""
     try:
-        f = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(f[8]) / os.sysconf("SC_CLK_TCK") if len(f) > 8 else 0.0
+        f = cpu_ticks()
+        return f[7] / os.sysconf("SC_CLK_TCK") if len(f) > 7 else 0.0
     except (OSError, ValueError):
         return 0.0
 

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from bench.learner import free_port
+from bench.learner import cpu_ticks, free_port
 from proto import Keys, ReplayStatus
 from proto.transport import close_session, open_session, wait_alive
 
@@ -80,7 +80,7 @@ def cpu_seconds(pid: int) -> float:
 
 def machine_busy_seconds() -> float:
     """CPU time the whole machine spent busy (user, nice, system, irq, softirq), summed over cores."""
-    f = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    f = cpu_ticks()
     return (f[0] + f[1] + f[2] + f[5] + f[6]) / TICK
 
 

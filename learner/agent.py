@@ -140,13 +140,15 @@ class Learner:
         self.scale = ActionScale(self.env.action_space)
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
-        self.act_dim = act_dim
         self._center = torch.as_tensor(self.scale.center, device=self.device)
         self._half = torch.as_tensor(self.scale.half, device=self.device)
         self.td3 = td3_from_config(cfg, obs_dim, act_dim, self.device)
         self._param_shapes = {k: tuple(v.shape) for k, v in self.td3.actor.state_dict().items()}
-        self.rng = np.random.default_rng(derived_seed(cfg.seed, self.i, 2))
-        self.env.action_space.seed(derived_seed(cfg.seed, self.i, 3))
+        # The acting streams (here, or in the env process: the same seeds, envproc.py).
+        self.noise_seed = derived_seed(cfg.seed, self.i, 2)
+        self.action_seed = derived_seed(cfg.seed, self.i, 3)
+        self.rng = np.random.default_rng(self.noise_seed)
+        self.env.action_space.seed(self.action_seed)
         self.env_seed = derived_seed(cfg.seed, self.i, 0) % (2**31)
         self.eval_seed = derived_seed(cfg.seed, self.i, 4) % (2**31)
 
@@ -199,8 +201,8 @@ class Learner:
         self._last_update_at = 0.0
         self._ep_return, self._ep_len = 0.0, 0
         # Acting and the env copy in a child process (envproc.py); seeds and streams are the same.
-        self.envproc = EnvProcess(ActingSpec(cfg.env, self.env_seed, derived_seed(cfg.seed, self.i, 3),
-                                             derived_seed(cfg.seed, self.i, 2), tuple(cfg.hidden), cfg.expl_noise),
+        self.envproc = EnvProcess(ActingSpec(cfg.env, self.env_seed, self.action_seed, self.noise_seed,
+                                             tuple(cfg.hidden), cfg.expl_noise),
                                   self.td3.actor) if env_process_wanted(cfg) else None
         self.evals_published = 0
         self.update_s = 0.0  # wall time inside TD3.update (status: the learner's busy share)

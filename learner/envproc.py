@@ -94,13 +94,20 @@ def param_count(module: torch.nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
 
 
+def flat_views(module: torch.nn.Module, flat: torch.Tensor) -> list[torch.Tensor]:
+    """Views of `flat`, one per parameter of `module` (parameters() order) with its shape."""
+    views, off = [], 0
+    for p in module.parameters():
+        views.append(flat[off:off + p.numel()].view(p.shape))
+        off += p.numel()
+    return views
+
+
 def bind_params(module: torch.nn.Module, flat: torch.Tensor) -> None:
     """Make `module`'s parameters views of `flat` (in parameters() order)."""
-    off = 0
     with torch.no_grad():
-        for p in module.parameters():
-            p.data = flat[off:off + p.numel()].view_as(p)
-            off += p.numel()
+        for p, v in zip(module.parameters(), flat_views(module, flat), strict=True):
+            p.data = v
 
 
 class EnvProcess:
@@ -110,10 +117,7 @@ class EnvProcess:
         self.actor = actor
         self._copied: int | None = None  # version of phi^i in shared memory (act)
         self.flat = torch.zeros(param_count(actor), dtype=torch.float32).share_memory_()
-        off, self.views = 0, []
-        for p in actor.parameters():
-            self.views.append(self.flat[off:off + p.numel()].view(p.shape))
-            off += p.numel()
+        self.views = flat_views(actor, self.flat)
         ctx = mp.get_context("spawn")
         self.conn, child = ctx.Pipe()
         self.proc = ctx.Process(target=_child, args=(child, spec, self.flat), daemon=True, name="env")

@@ -9,8 +9,6 @@ guide k = (k, b_new, beta, phi^{b_new}) published.
 from __future__ import annotations
 
 import collections
-import csv
-import json
 import logging
 import queue
 import time
@@ -20,6 +18,7 @@ from typing import Any
 import zenoh
 
 from chief.logic import committed_steps, period_distances, select_best, stop_time_step, update_beta
+from chief.records import RunRecords
 from proto import (
     ChiefStatus,
     Control,
@@ -56,6 +55,8 @@ class LearnerView:
     # Per process incarnation (a learner restarted with the same id is a new one): steps and transitions.
     steps: dict[str, int] = field(default_factory=dict)
     sent: dict[str, int] = field(default_factory=dict)
+    # Per incarnation: the time step its count of steps began at (t - env_steps: 0, or a late joiner's t).
+    starts: dict[str, int] = field(default_factory=dict)
     t: int = 0
     ever_alive: bool = False
     evals: dict[int, float] = field(default_factory=dict)
@@ -64,8 +65,19 @@ class LearnerView:
     def env_steps(self) -> int:
         return sum(self.steps.values())
 
-    def count(self, incarnation: str, env_steps: int) -> None:
+    def count(self, incarnation: str, env_steps: int, t: int) -> None:
         self.steps[incarnation] = max(self.steps.get(incarnation, 0), env_steps)
+        self.starts[incarnation] = min(self.starts.get(incarnation, t - env_steps), t - env_steps)
+
+    def steps_at(self, t: int, running: str | None) -> int:
+        """Environment steps this learner had taken by time step t, over all its incarnations: one a
+        time step from its start; an incarnation that is over (dead, done) stops at its last count.
+        `running`: the incarnation still taking steps, if any."""
+        n = 0
+        for inc, start in self.starts.items():
+            k = max(0, t - start)
+            n += k if inc == running else min(k, self.steps[inc])
+        return n
 
 
 class Chief:
@@ -91,7 +103,10 @@ class Chief:
         self.phase = "start"
         self.started_at = time.monotonic()
         self.t0_run: float | None = None
-        self.period_log: list[dict] = []
+        self.records = RunRecords(cfg.run_path(), n)
+        self.curve_written: set[int] = set()
+        # drl: one policy, evaluated by learner 0 only; every other method evaluates all N.
+        self.evaluators = {0} if cfg.method == "drl" else set(range(n))
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
@@ -147,11 +162,11 @@ class Chief:
             if msg.period not in self.reports or i not in self.reports[msg.period]:
                 self.report_first_seen.setdefault(msg.period, time.monotonic())
             self.reports[msg.period][i] = msg
-            v.count(msg.incarnation, msg.env_steps)
+            v.count(msg.incarnation, msg.env_steps, msg.t)
             v.t = max(v.t, msg.t)
         elif kind is LearnerStatus:
             v.status = msg
-            v.count(msg.incarnation, msg.env_steps)
+            v.count(msg.incarnation, msg.env_steps, msg.t)
             v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
             v.t = max(v.t, msg.t)
         elif kind is EvalResult:
@@ -312,7 +327,7 @@ class Chief:
         means = {i: (sum(v.recent) / len(v.recent) if v.recent else None) for i, v in self.view.items()}
         row = {"period": k, "t": k * cfg.period, "env_steps": self.env_steps(), "beta": self.beta, "best": b_new,
                "d_best": d_best, "d_change": d_change, "reports": reports, "mean_rewards": means}
-        self.period_log.append(row)
+        self.records.period_row(row)
         fmt = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
         self.out(f"period {k:5d} t {k * cfg.period:7d} env_steps {self.env_steps():8d} beta {self.beta:8.4g} "
                  f"b {b_new} D_best {fmt(d_best)} D_change {fmt(d_change)} "
@@ -386,31 +401,55 @@ class Chief:
             return 1
         return 0
 
+    def _running_incarnation(self, i: int, live: set[int]) -> str | None:
+        st = self.view[i].status
+        return st.incarnation if i in live and st is not None and st.phase != "done" else None
+
+    def _curve_row_ready(self, idx: int, live: set[int]) -> bool:
+        """Every evaluating learner has published evaluation idx, gone past it, or cannot publish it:
+        gone, or done with every evaluation its status promised delivered."""
+        for i in self.evaluators:
+            v = self.view[i]
+            if i not in live or (v.evals and max(v.evals) >= idx):
+                continue
+            st = v.status
+            if st is None or st.phase != "done" or len(v.evals) < st.evals:
+                return False
+        return True
+
+    def write_curve(self, final: bool = False) -> None:
+        """Append the curve rows that are complete (all rows when `final`), in index order.
+
+        The row's environment steps are those the run had actually taken at the evaluation's time
+        step: the sum over learners and their incarnations (LearnerView.steps_at), so after a learner
+        dies or joins late the x-axis still counts real interactions, not N t.
+        """
+        live = self.live()
+        for idx in sorted(set(self.evals) - self.curve_written):
+            if not final and not self._curve_row_ready(idx, live):
+                return
+            ev = self.evals[idx]
+            t = max(e.t for e in ev.values())
+            steps = sum(v.steps_at(t, self._running_incarnation(i, live)) for i, v in self.view.items())
+            self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})
+            self.curve_written.add(idx)
+
     def write_results(self) -> None:
-        """The learning curve (section 4.2: max over learners of the 10-episode means) and the periods."""
-        out = self.cfg.run_path()
-        out.mkdir(parents=True, exist_ok=True)
-        n = self.cfg.learners
-        with open(out / "curve.csv", "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(n)])
-            for idx in sorted(self.evals):
-                ev = self.evals[idx]
-                w.writerow([idx, max(e.env_steps for e in ev.values()), max(e.mean_return for e in ev.values())]
-                           + [ev[i].mean_return if i in ev else "" for i in range(n)])
-        with open(out / "periods.jsonl", "w") as f:
-            for row in self.period_log:
-                f.write(json.dumps(row) + "\n")
+        """At the end (or a signal): the curve rows still waiting for a learner."""
+        self.write_curve(final=True)
 
     def serve(self, stop) -> int:
         next_status = 0.0
         last_running = time.monotonic()
         while not stop.is_set():
             self.drain(0.02)
+            self.write_curve()
             if self.phase == "start":
                 self.start()
             elif self.phase == "run":
-                k = self.period + 1
+                # Periods ending before T_initial take no step (Algorithm 1, line 13): guide 0 holds
+                # until the first kM >= T_initial.
+                k = max(self.period + 1, self.cfg.first_period)
                 while self.period_ready(k):
                     self.end_period(k)
                     k += 1
@@ -428,6 +467,7 @@ class Chief:
         return 130
 
     def close(self) -> None:
+        self.records.close()
         self.alive.undeclare()
         for d in self.decls:
             d.undeclare()

@@ -545,7 +545,9 @@ class Learner:
             if t % cfg.period == 0:
                 k = t // cfg.period
                 self._policy_reply = self._snapshot_policy()
-                if cfg.guided:  # eso, drl, single: no interaction with the chief until the end
+                # eso, drl, single: no interaction with the chief until the end; no period step
+                # before the first kM >= T_initial (Algorithm 1, line 13: RunConfig.first_period).
+                if cfg.guided and k >= cfg.first_period:
                     self._distance_report(k)
                     if cfg.barrier:
                         self._wait_for_guide(k)

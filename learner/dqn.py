@@ -21,7 +21,7 @@ from torch import nn
 from learner.td3 import Batch, adam, mlp
 
 # The run's DQN defaults (batch size, f, T_initial, the epsilon schedule, capacity) are in
-# proto/config.py ALGO_DEFAULTS["dqn"], with where each comes from; the paper gives none for DQN.
+# proto/config.py PRESETS (algo="dqn"), with where each comes from; the paper gives none for DQN.
 
 
 @dataclass

@@ -9,6 +9,7 @@ docstrings are the `--help` text.
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +33,7 @@ class RunConfig:
     """Run seed: networks are initialised identically from it; learner i derives its own."""
     algo: Literal["td3", "sac", "dqn"] = "td3"
     """Base algorithm: td3 (eq. 5-6), sac (Appendix C, eq. 16-18), dqn (Appendix E, eq. 19; discrete envs).
-    Its defaults (networks, lr, B, T_initial, M, d_search) are the paper's for that algorithm (ALGO_DEFAULTS)."""
+    Its defaults (networks, lr, B, T_initial, M, d_search) are the paper's for that algorithm (PRESETS)."""
     method: Literal["ipe", "reload", "eso", "drl", "single"] = "ipe"
     """Parallel method (section 4.3): ipe (guide + IPE term), reload (copy phi^b into every learner every M
     time steps; default M = 5000), eso (shared buffer only), drl (learner 0 updates, the others act with
@@ -50,7 +51,7 @@ class RunConfig:
     zenoh_config: str | None = None
     """A Zenoh JSON5 config file applied first; --listen/--connect, when given, override its endpoints."""
 
-    # --- networks and updates: TD3's values (section 4.1); --algo sac|dqn has its own (ALGO_DEFAULTS) ---
+    # --- networks and updates: TD3's values (section 4.1); --algo, --method and --env presets (PRESETS) ---
     hidden: tuple[int, ...] = (400, 300)
     """Hidden layer sizes of the Q networks and the policy (ReLU; tanh on the policy output)."""
     lr: float = 1e-3
@@ -70,7 +71,8 @@ class RunConfig:
     noise_clip: float = 0.5
     """c: clip of the target policy smoothing noise."""
     t_initial: int = 250
-    """T_initial: time steps of random actions before any update (paper: 250 Hopper/Walker, 2500 HalfCheetah/Ant)."""
+    """T_initial: time steps of random actions before any update and the first period step (presets: 250;
+    2500 on HalfCheetah and Ant, section 4.1; TD3 alone 1000 and 10000, SAC alone 1000)."""
     updates_per_step: int | None = None
     """Gradient updates per time step per learner (default: N, as in Algorithm 1)."""
     prefetch: int = 2
@@ -198,6 +200,16 @@ class RunConfig:
         return self.learners if self.updates_per_step is None else self.updates_per_step
 
     @property
+    def first_period(self) -> int:
+        """The first period k whose end t = kM takes the period step (report, best learner, beta).
+
+        Algorithm 1-3, line 13: while t < T_initial the loop `continue`s before lines 25-29, so no
+        best learner is selected and beta is not adapted in the random phase. The first period step
+        is at the first t = kM >= T_initial: k = max(1, ceil(T_initial / M)); guide 0 holds until then.
+        """
+        return max(1, -(-self.t_initial // self.period))
+
+    @property
     def time_steps(self) -> int:
         """T: the time-step budget when all N learners run (environment steps = N * t)."""
         return -(-self.env_steps // self.learners)
@@ -213,23 +225,67 @@ class RunConfig:
         path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
 
-# Where the paper gives an algorithm other values than TD3's (section 4.1), they are that algorithm's
-# defaults; a flag given on the command line still wins. parse() applies them (proto/runtime.py).
-ALGO_DEFAULTS: dict[str, dict] = {
-    "td3": {},
+@dataclass(frozen=True)
+class Preset:
+    """Defaults for the runs an (algo, method, env) pattern matches; `env` is an fnmatch pattern."""
+
+    values: dict
+    source: str
+    algo: str = "*"
+    method: str = "*"
+    env: str = "*"
+
+    def matches(self, algo: str, method: str, env: str) -> bool:
+        return (fnmatch.fnmatchcase(algo, self.algo) and fnmatch.fnmatchcase(method, self.method)
+                and fnmatch.fnmatchcase(env, self.env))
+
+
+# Every default that is not RunConfig's own (the paper's IPE-TD3, section 4.1), and its source. Every
+# preset that matches a run applies, later rows over earlier ones; a flag given on the command line
+# still wins (proto/runtime.py). README "Presets" shows this table.
+#
+# T_initial: the paper gives IPE-TD3 250 time steps on Hopper and Walker2d and 2500 on HalfCheetah and
+# Ant (section 4.1). With N = 4 that is 1,000 and 10,000 random environment steps: exactly TD3's own
+# start-up (Fujimoto et al. 2018, section 6.1: 10,000 on HalfCheetah and Ant, 1,000 on the others),
+# which the single-learner baseline takes. The other multi-learner methods take IPE's time steps, so
+# every TD3 method of a comparison starts from the same number of random environment steps. Any other
+# env gets the Hopper/Walker2d value (TD3's rule for "the remaining environments").
+_HEAVY = ("HalfCheetah-v*", "Ant-v*")
+PRESETS: tuple[Preset, ...] = (
     # Appendix D.1: 256-256 ReLU nets, Adam 3e-4, tau 5e-3, B = 256; IPE-SAC: T_initial = 250, M = 500,
     # d_search = 0.01 (rho = 2, E_r = 10, N = 4 as for TD3).
-    "sac": {"hidden": (256, 256), "lr": 3e-4, "tau": 5e-3, "batch_size": 256, "t_initial": 250, "period": 500,
-            "d_search": 0.01},
+    Preset({"hidden": (256, 256), "lr": 3e-4, "tau": 5e-3, "batch_size": 256, "t_initial": 250, "period": 500,
+            "d_search": 0.01}, "Appendix D.1 (SAC; IPE-SAC's T_initial, M, d_search)", algo="sac"),
     # Appendix E gives no values. These make single-learner DQN solve CartPole-v1 (greedy return >= 475)
     # within 8k-22k env steps over six seeds: 64-64 (SB3's DQN net_arch); lr 1e-3 and d = 100 time
     # steps (tuned here; 500 and 200 were slower); B = 128 (CleanRL; rl-zoo's 64 learnt slower here);
     # f = 1 (tuned here); T_initial = 1000, eps 1 -> 0.04 over 8000 steps, a 10^5 buffer (SB3 rl-zoo).
-    "dqn": {"env": "CartPole-v1", "hidden": (64, 64), "lr": 1e-3, "batch_size": 128, "t_initial": 1000,
+    Preset({"env": "CartPole-v1", "hidden": (64, 64), "lr": 1e-3, "batch_size": 128, "t_initial": 1000,
             "train_freq": 1, "target_update": 100, "eps_end": 0.04, "eps_decay": 8000, "capacity": 100_000},
-}
-# Section 4.3: M' = 5000 for Re-TD3 (tuned in the paper, against M = 250 for IPE-TD3).
-METHOD_DEFAULTS: dict[str, dict] = {"reload": {"period": 5000}, "single": {"learners": 1}}
+           "Appendix E gives none: tuned on CartPole-v1 (SB3 rl-zoo, CleanRL where they fit)", algo="dqn"),
+    Preset({"period": 5000}, "section 4.3: M' = 5000 for Re-TD3", method="reload"),
+    Preset({"learners": 1}, "section 4.3: TD3 with one learner", method="single"),
+    *(Preset({"t_initial": 2500}, "section 4.1: T_initial = 2500 for HalfCheetah and Ant", algo="td3", env=e)
+      for e in _HEAVY),
+    Preset({"t_initial": 1000}, "Fujimoto et al. 2018, section 6.1: 1,000 random steps", algo="td3",
+           method="single"),
+    *(Preset({"t_initial": 10000}, "Fujimoto et al. 2018, section 6.1: 10,000 random steps on HalfCheetah "
+             "and Ant", algo="td3", method="single", env=e) for e in _HEAVY),
+    Preset({"t_initial": 1000}, "Appendix D.1: SAC's T_initial = 1000", algo="sac", method="single"),
+)
+
+
+def preset_values(algo: str, method: str, env: str | None) -> dict:
+    """The defaults of a run of `algo` and `method` on `env` (None: the algorithm's default env)."""
+    out: dict = {}
+    for p in PRESETS:
+        if p.matches(algo, method, "*") and p.env == "*" and "env" in p.values:
+            out["env"] = p.values["env"]
+    env = env or out.get("env") or RunConfig.env
+    for p in PRESETS:
+        if p.matches(algo, method, env):
+            out.update(p.values)
+    return out
 
 
 @dataclass

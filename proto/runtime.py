@@ -6,6 +6,7 @@ import logging
 import signal
 import sys
 import threading
+import typing
 from typing import Any, NoReturn, TypeVar, cast
 
 import tyro
@@ -23,7 +24,7 @@ C = TypeVar("C")
 
 def parse(cls: type[C], description: str, args: list[str] | None = None) -> C:
     """Parse flags into `cls`; a bad value gets one clear message and exit code 2."""
-    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=algorithm_defaults(cls, args)))
+    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=preset_defaults(cls, args)))
     validate = getattr(cfg, "validate", None)
     if validate is not None:
         try:
@@ -42,19 +43,20 @@ def _flag(args: list[str], name: str) -> str | None:
     return None
 
 
-def algorithm_defaults(cls: type[C], args: list[str] | None) -> C | None:
-    """A run config whose defaults are those of its --algo and --method (proto/config.py ALGO_DEFAULTS,
-    METHOD_DEFAULTS); flags given still override them. None for other configs or unknown names
-    (tyro then reports the bad choice)."""
-    from proto.config import ALGO_DEFAULTS, METHOD_DEFAULTS, RunConfig
+def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
+    """A run config whose defaults are the presets of its --algo, --method and --env (proto/config.py
+    PRESETS); flags given still override them. None for other configs or unknown names (tyro then
+    reports the bad choice)."""
+    from proto.config import RunConfig, preset_values
 
     if not (isinstance(cls, type) and issubclass(cls, RunConfig)):
         return None
     argv = sys.argv[1:] if args is None else list(args)
-    algo, method = _flag(argv, "--algo") or "td3", _flag(argv, "--method") or "ipe"
-    if algo not in ALGO_DEFAULTS:
+    algo, method = _flag(argv, "--algo") or RunConfig.algo, _flag(argv, "--method") or RunConfig.method
+    hints = typing.get_type_hints(RunConfig)
+    if algo not in typing.get_args(hints["algo"]) or method not in typing.get_args(hints["method"]):
         return None
-    return cls(**{**ALGO_DEFAULTS[algo], **METHOD_DEFAULTS.get(method, {})})
+    return cls(**preset_values(algo, method, _flag(argv, "--env")))
 
 
 def fail(message: str, code: int) -> NoReturn:

@@ -64,7 +64,7 @@ def test_local_run_to_completion(tmp_path, observed_run):
     assert "done: 3000 of 3000 env steps" in out
 
 
-def test_killing_a_learner_does_not_stop_the_others(endpoint, observed_run):
+def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed_run):
     run = "it-kill"
     n, budget = 3, 4500
     p, obs = observed_run(run, n, budget)
@@ -94,6 +94,13 @@ def test_killing_a_learner_does_not_stop_the_others(endpoint, observed_run):
     # After the kill no guide names the dead learner as best, and periods went on.
     assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
     assert max(guides) > killed_at + 5
+    # The curve counts the environment steps actually taken: after the death two learners step, not
+    # three, so its x-axis ends at the run's total, not at N t_stop.
+    rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
+    steps = [int(r["env_steps"]) for r in rows]
+    assert steps == sorted(set(steps)), steps
+    assert steps[-1] == last.env_steps < n * max(g.t_stop for g in guides.values())
+    assert all(r["learner2"] == "" for r in rows if int(r["index"]) > killed_at * 50 * n // 1000 + 1)
 
 
 def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
@@ -181,3 +188,26 @@ def test_a_dead_evaluation_process_loses_no_evaluation(tmp_path, endpoint, obser
     assert [int(r["env_steps"]) for r in rows] == [1000, 2000, 3000]
     assert all(r["learner0"] != "" and r["learner1"] != "" for r in rows), rows
     assert "evaluations go inline" in (tmp_path / run / "learner1.log").read_text()
+
+
+def test_no_period_step_before_t_initial(tmp_path, observed_run):
+    """Algorithm 1, line 13: with T_initial = 3M the periods ending at M and 2M take no step (no
+    report, no best learner, beta not adapted); the first is period 3, on the first real distances."""
+    run = "it-tinit"
+    n, budget = 2, 1000
+    p, obs = observed_run(run, n, budget, "--t-initial", "150")
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]
+    with obs.lock:
+        guides = dict(obs.guides)
+    assert sorted(guides)[:2] == [0, 3], sorted(guides)
+    assert (guides[0].best, guides[0].beta) == (-1, 1.0)
+    periods = [json.loads(line) for line in open(tmp_path / run / "periods.jsonl")]
+    assert [r["period"] for r in periods] == list(range(3, budget // n // 50 + 1))
+    first = periods[0]
+    # Guide 0's reference (phi^init) has no best learner: D_best is the mean over both reports, and
+    # beta moves once from its initial 1 by eq. (2) with D_change counted as 0.
+    assert first["d_change"] is None and set(first["reports"]) == {"0", "1"}
+    assert first["d_best"] == sum(first["reports"].values()) / n > 0
+    assert first["beta"] == update_beta(1.0, first["d_best"], 0.0, 0.04, 2.0)
+    assert guides[3].beta == first["beta"] and guides[3].best in (0, 1)

@@ -141,3 +141,23 @@ def test_every_algorithm_has_the_interface_the_learner_uses(algo, env, extra):
     x = e.reset(seed=0)[0]
     assert acting.greedy(m, x).shape == (act_dim,)
     e.close()
+
+
+@pytest.mark.parametrize("t_initial, period, first", [(250, 250, 1), (2500, 250, 10), (0, 250, 1), (251, 250, 2),
+                                                      (150, 50, 3), (250, 5000, 1)])
+def test_the_first_period_step_is_the_first_kM_at_or_after_t_initial(t_initial, period, first):
+    assert cfg("--t-initial", str(t_initial), "--period", str(period)).first_period == first
+
+
+@pytest.mark.parametrize("args, t_initial", [
+    ([], 250), (["--env", "Walker2d-v5"], 250), (["--env", "Ant-v5"], 2500), (["--env=HalfCheetah-v5"], 2500),
+    (["--env", "HalfCheetah-v5", "--method", "eso"], 2500), (["--env", "Ant-v5", "--method", "drl"], 2500),
+    (["--env", "InvertedPendulum-v5"], 250),  # any other env: the Hopper/Walker2d value
+    (["--method", "single"], 1000), (["--method", "single", "--env", "Ant-v5"], 10000),  # TD3's own start-up
+    (["--method", "single", "--env", "Ant-v5", "--t-initial", "7"], 7),  # a flag still wins
+    (["--algo", "sac"], 250), (["--algo", "sac", "--method", "single"], 1000), (["--algo", "sac", "--env", "Ant-v5"], 250),
+    (["--algo", "dqn"], 1000),
+])
+def test_t_initial_presets_follow_algo_method_and_env(args, t_initial):
+    """Section 4.1 (IPE-TD3 per env), Fujimoto et al. 2018 (TD3 alone), Appendix D.1 (SAC)."""
+    assert cfg(*args).t_initial == t_initial

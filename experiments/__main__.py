@@ -1,0 +1,60 @@
+"""python -m experiments: run a grid of runs, resumably, and report on it.
+
+    python -m experiments run experiments/hopper-100k.toml [--jobs J] [--out DIR]
+    python -m experiments report [results/hopper-100k ...]
+
+`run` runs every run of the grid not yet complete (see experiments/runner.py) under
+results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
+grid folder's plots and table from its CSVs alone (every results/*/ with a grid.toml by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from experiments.grid import GridError, load_grid
+
+RESULTS = Path(__file__).resolve().parent.parent / "results"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run every run of a grid that is not complete yet")
+    run.add_argument("grid", help="the grid's TOML file")
+    run.add_argument("--out", type=Path, help="the grid's folder (default results/<grid name>)")
+    run.add_argument("--jobs", type=int, help="at most this many runs at once (default: the machine's cores; "
+                     "runs start only while their learners' cores fit)")
+    run.add_argument("--retries", type=int, default=1, help="start a failed run again this many times (default 1)")
+    rep = sub.add_parser("report", help="plots and a Table-1 table from a grid folder's CSVs")
+    rep.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
+    args = ap.parse_args(argv)
+    try:
+        if args.command == "run":
+            if args.jobs is not None and args.jobs < 1:
+                raise GridError("--jobs must be at least 1")
+            if args.retries < 0:
+                raise GridError("--retries must be >= 0")
+            from experiments.runner import main_run
+
+            grid = load_grid(args.grid)
+            return main_run(grid, args.out or RESULTS / grid.name, args.jobs, args.retries)
+        from experiments.report import report
+
+        folders = args.folders or sorted(p.parent for p in RESULTS.glob("*/grid.toml"))
+        if not folders:
+            raise GridError(f"no grid folder under {RESULTS} (a folder with a grid.toml)")
+        for folder in folders:
+            for path in report(folder):
+                print(f"wrote {path}")
+        return 0
+    except GridError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,165 @@
+"""A grid of runs from a TOML file: envs x seeds x named variants, each variant a set of run flags.
+
+    name = "hopper-100k"          # results/<name>/ holds the runs, the plots and the table
+    envs = ["Hopper-v5"]
+    seeds = [0, 1, 2]
+    env_steps = 100_000
+    flags = {}                    # flags every run gets (optional)
+
+    [variants.ipe]                # one table per variant: its flags, as deploy/local.sh takes them
+    method = "ipe"
+    [variants.single-x4]
+    method = "single"
+    updates-per-step = 4
+    label = "TD3, 4 updates per env step"   # optional: the name in plots and tables
+
+A flag's value becomes `--key value`; a list `--key v1 v2`; true `--key`, false `--no-key`.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+# Flags the runner sets itself for every run.
+_RESERVED = {"run", "run-dir", "endpoint", "env", "seed", "env-steps", "id"}
+
+
+class GridError(ValueError):
+    """A grid file that cannot be run; the message names the key."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    flags: dict[str, Any]
+    label: str
+
+    @property
+    def method(self) -> str:
+        return str(self.flags.get("method", "ipe"))
+
+    @property
+    def learners(self) -> int:
+        if "learners" in self.flags:
+            return int(self.flags["learners"])
+        return 1 if self.method == "single" else 4
+
+    @property
+    def updating_learners(self) -> int:
+        """Processes of a run that do gradient updates: what it needs of the machine's cores."""
+        return 1 if self.method in ("single", "drl") else self.learners
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    variant: Variant
+    env: str
+    seed: int
+    env_steps: int
+    common: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        """The run's name and folder: <variant>__<env>__s<seed>."""
+        return f"{self.variant.name}__{self.env}__s{self.seed}"
+
+    def args(self) -> list[str]:
+        """deploy/local.sh's flags for this run (the runner adds --run, --run-dir and --endpoint)."""
+        out = ["--env", self.env, "--seed", str(self.seed), "--env-steps", str(self.env_steps)]
+        for key, value in {**self.common, **self.variant.flags}.items():
+            out += flag_args(key, value)
+        return out
+
+
+def flag_args(key: str, value: Any) -> list[str]:
+    if isinstance(value, bool):
+        return [f"--{key}" if value else f"--no-{key}"]
+    if isinstance(value, list):
+        return [f"--{key}", *(str(v) for v in value)]
+    return [f"--{key}", str(value)]
+
+
+@dataclass(frozen=True)
+class Grid:
+    name: str
+    envs: list[str]
+    seeds: list[int]
+    env_steps: int
+    variants: list[Variant]
+    common: dict[str, Any]
+    source: str  # the TOML text, copied into the results folder
+
+    def runs(self) -> list[RunSpec]:
+        """Seed by seed, so that a grid cut short still has every variant on its first seeds."""
+        return [RunSpec(v, env, seed, self.env_steps, self.common)
+                for seed in self.seeds for env in self.envs for v in self.variants]
+
+
+def _check_flags(where: str, flags: Any) -> dict[str, Any]:
+    if not isinstance(flags, dict):
+        raise GridError(f"{where} must be a table of flags")
+    for key, value in flags.items():
+        if key in _RESERVED:
+            raise GridError(f"{where}.{key}: set by the grid itself (envs, seeds, env_steps) or the runner")
+        if not re.fullmatch(r"[a-z][a-z0-9-]*", key):
+            raise GridError(f"{where}.{key}: a flag name is lower-case words joined by '-'")
+        if isinstance(value, dict) or value is None:
+            raise GridError(f"{where}.{key}: a flag's value is a number, string, bool or list")
+    return dict(flags)
+
+
+def parse_grid(text: str, origin: str = "<grid>") -> Grid:
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise GridError(f"{origin}: not valid TOML: {exc}") from None
+    known = {"name", "envs", "seeds", "env_steps", "flags", "variants"}
+    for key in raw:
+        if key not in known:
+            raise GridError(f"{origin}: unknown key {key!r} (known: {', '.join(sorted(known))})")
+    name = raw.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise GridError(f"{origin}: name must be a folder name of letters, digits, '.', '_' and '-'")
+    envs, seeds, steps = raw.get("envs"), raw.get("seeds"), raw.get("env_steps")
+    if not isinstance(envs, list) or not envs or not all(isinstance(e, str) and _NAME.match(e) for e in envs):
+        raise GridError(f"{origin}: envs must be a non-empty list of env ids")
+    if (not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)):
+        raise GridError(f"{origin}: seeds must be a non-empty list of distinct whole numbers >= 0")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise GridError(f"{origin}: env_steps must be a whole number >= 1")
+    common = _check_flags("flags", raw.get("flags", {}))
+    table = raw.get("variants")
+    if not isinstance(table, dict) or not table:
+        raise GridError(f"{origin}: needs at least one [variants.NAME] table")
+    variants = []
+    for vname, body in table.items():
+        if not _NAME.match(vname) or "__" in vname:
+            raise GridError(f"variants.{vname}: a variant name is letters, digits, '.', '_', '-' (no '__')")
+        if not isinstance(body, dict):
+            raise GridError(f"variants.{vname} must be a table of flags")
+        body = dict(body)
+        label = body.pop("label", vname)
+        if not isinstance(label, str):
+            raise GridError(f"variants.{vname}.label must be a string")
+        variants.append(Variant(vname, _check_flags(f"variants.{vname}", body), label))
+    return Grid(name, list(envs), list(seeds), steps, variants, common, text)
+
+
+def load_grid(path: str | Path) -> Grid:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise GridError(f"cannot read grid file {p}: {exc.strerror}") from None
+    return parse_grid(text, str(p))

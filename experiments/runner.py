@@ -129,7 +129,8 @@ class Runner:
             dest = self.out / "attempts" / f"{spec.name}.{time.strftime('%Y%m%d-%H%M%S')}"
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(folder), str(dest))
-            self.say(f"{spec.name}: an earlier attempt did not complete; its files moved to {dest.relative_to(self.out)}")
+            self.say(f"{spec.name}: an earlier attempt did not complete; its files moved to "
+                     f"{dest.relative_to(self.out)}")
 
     def start(self, spec: RunSpec) -> Active:
         self._clear_interrupted(spec)

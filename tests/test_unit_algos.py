@@ -155,7 +155,8 @@ def test_the_first_period_step_is_the_first_kM_at_or_after_t_initial(t_initial, 
     (["--env", "InvertedPendulum-v5"], 250),  # any other env: the Hopper/Walker2d value
     (["--method", "single"], 1000), (["--method", "single", "--env", "Ant-v5"], 10000),  # TD3's own start-up
     (["--method", "single", "--env", "Ant-v5", "--t-initial", "7"], 7),  # a flag still wins
-    (["--algo", "sac"], 250), (["--algo", "sac", "--method", "single"], 1000), (["--algo", "sac", "--env", "Ant-v5"], 250),
+    (["--algo", "sac"], 250), (["--algo", "sac", "--method", "single"], 1000),
+    (["--algo", "sac", "--env", "Ant-v5"], 250),
     (["--algo", "dqn"], 1000),
 ])
 def test_t_initial_presets_follow_algo_method_and_env(args, t_initial):

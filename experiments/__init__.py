@@ -1,0 +1,1 @@
+"""Experiments: grids of runs, run resumably, and their report (python -m experiments)."""

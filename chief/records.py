@@ -1,7 +1,9 @@
-"""What a run leaves in its folder, written as it happens: curve.csv and periods.jsonl.
+"""What a run leaves in its folder, written as it happens: curve.csv, periods.jsonl and TensorBoard.
 
 Each row is appended, flushed and synced as soon as it is known, so a chief that is killed after
-hours leaves the curve and the periods up to its last evaluation and period.
+hours leaves the curve and the periods up to its last evaluation and period. The same values, and
+every learner's training statistics, go to a TensorBoard event file in the run folder
+(`tensorboard --logdir runs` shows every run, live); its x-axis is environment steps.
 """
 
 from __future__ import annotations
@@ -19,11 +21,15 @@ def _sync(f: IO[str]) -> None:
 
 
 class RunRecords:
-    """curve.csv (index, env_steps, max_return, learner0..N-1) and periods.jsonl (one JSON row a period)."""
+    """curve.csv (index, env_steps, max_return, learner0..N-1), periods.jsonl (one JSON row a period)
+    and the TensorBoard scalars."""
 
     def __init__(self, folder: Path, learners: int):
+        from torch.utils.tensorboard import SummaryWriter
+
         folder.mkdir(parents=True, exist_ok=True)
         self.learners = learners
+        self.tb = SummaryWriter(str(folder), flush_secs=5)
         self._curve = open(folder / "curve.csv", "w", newline="")
         self._csv = csv.writer(self._curve)
         self._csv.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(learners)])
@@ -35,11 +41,30 @@ class RunRecords:
         self._csv.writerow([index, env_steps, max(returns.values())]
                            + [returns[i] if i in returns else "" for i in range(self.learners)])
         _sync(self._curve)
+        self.tb.add_scalar("eval/max_return", max(returns.values()), env_steps)
+        self.tb.add_scalar("eval/mean_return", sum(returns.values()) / len(returns), env_steps)
+        for i, r in returns.items():
+            self.tb.add_scalar(f"eval/learner{i}", r, env_steps)
 
     def period_row(self, row: dict) -> None:
+        """One period step: beta, b, D_best, D_change of eq. (2)-(3) and each learner's mean reward."""
         self._periods.write(json.dumps(row) + "\n")
         _sync(self._periods)
+        step = row["env_steps"]
+        for key in ("beta", "best", "d_best", "d_change"):
+            if row.get(key) is not None:
+                self.tb.add_scalar(f"guide/{key}", row[key], step)
+        for i, r in row.get("mean_rewards", {}).items():
+            if r is not None:
+                self.tb.add_scalar(f"reward/learner{i}", r, step)
+
+    def train_stats(self, learner: int, means: dict[str, float], updates_per_s: float, env_steps: int) -> None:
+        """A learner's means over its last period's updates (losses, Q, the IPE term, SAC's alpha)."""
+        for key, value in means.items():
+            self.tb.add_scalar(f"learner{learner}/{key}", value, env_steps)
+        self.tb.add_scalar(f"learner{learner}/updates_per_s", updates_per_s, env_steps)
 
     def close(self) -> None:
+        self.tb.close()
         self._curve.close()
         self._periods.close()

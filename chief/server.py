@@ -32,6 +32,7 @@ from proto import (
     PolicyReply,
     RejectCounter,
     RunConfig,
+    TrainStats,
     layout_mismatch,
     params_digest,
 )
@@ -116,6 +117,7 @@ class Chief:
             session.declare_subscriber(self.keys.report("*"), lambda s: put((DistanceReport, s))),
             session.declare_subscriber(self.keys.evaluation("*"), lambda s: put((EvalResult, s))),
             session.declare_subscriber(self.keys.learner_status("*"), lambda s: put((LearnerStatus, s))),
+            session.declare_subscriber(self.keys.train_stats("*"), lambda s: put((TrainStats, s))),
             session.declare_queryable(self.keys.guide, self._on_guide_query),
         ]
         self.alive = AliveSet(session, self.keys.alive_all("learner"), self._on_alive_change)
@@ -172,6 +174,8 @@ class Chief:
         elif kind is EvalResult:
             self.evals[msg.index][i] = msg
             v.evals[msg.index] = msg.mean_return
+        elif kind is TrainStats:
+            self.records.train_stats(i, msg.means, msg.updates_per_s, self.run_steps_at(msg.t))
 
     def drain(self, timeout: float) -> None:
         try:
@@ -401,6 +405,11 @@ class Chief:
             return 1
         return 0
 
+    def run_steps_at(self, t: int, live: set[int] | None = None) -> int:
+        """The run's environment steps at time step t: the sum over learners (LearnerView.steps_at)."""
+        live = self.live() if live is None else live
+        return sum(v.steps_at(t, self._running_incarnation(i, live)) for i, v in self.view.items())
+
     def _running_incarnation(self, i: int, live: set[int]) -> str | None:
         st = self.view[i].status
         return st.incarnation if i in live and st is not None and st.phase != "done" else None
@@ -429,8 +438,7 @@ class Chief:
             if not final and not self._curve_row_ready(idx, live):
                 return
             ev = self.evals[idx]
-            t = max(e.t for e in ev.values())
-            steps = sum(v.steps_at(t, self._running_incarnation(i, live)) for i, v in self.view.items())
+            steps = self.run_steps_at(max(e.t for e in ev.values()), live)
             self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})
             self.curve_written.add(idx)
 

@@ -39,6 +39,7 @@ from proto import (
     RejectCounter,
     SampleReply,
     SampleRequest,
+    TrainStats,
     Transition,
     layout_mismatch,
     params_digest,
@@ -187,6 +188,11 @@ class Learner:
         self.pub_report = session.declare_publisher(self.keys.report(self.i), congestion_control=BLOCK)
         self.pub_eval = session.declare_publisher(self.keys.evaluation(self.i), congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.learner_status(self.i), congestion_control=BLOCK)
+        self.pub_stats = session.declare_publisher(self.keys.train_stats(self.i), congestion_control=BLOCK)
+        # Sums and counts of what each update returns (0-d tensors: no device sync per update),
+        # read and sent once a period as TrainStats (the chief's TensorBoard scalars).
+        self._stat_sum: dict[str, torch.Tensor] = {}
+        self._stat_n: dict[str, int] = {}
         self._policy_reply = self._snapshot_policy()
         self.decls: list[Any] = [
             session.declare_subscriber(self.keys.guide, self._on_guide),
@@ -407,6 +413,16 @@ class Learner:
         for k in range(reply.reward.shape[0]):
             yield Batch(obs[k], act[k], rew[k], nxt[k], term[k])
 
+    def _publish_stats(self) -> None:
+        """The means of the update's values since the last call (nothing if no update ran)."""
+        if not self._stat_n:
+            return
+        means = {k: float(v.item()) / self._stat_n[k] for k, v in self._stat_sum.items()}
+        self._stat_sum, self._stat_n = {}, {}
+        self.pub_stats.put(TrainStats(learner=self.i, t=self.t, updates=self.algo.updates,
+                                      updates_per_s=self.updates_per_s, means=means,
+                                      incarnation=self.incarnation).encode())
+
     def evaluate(self) -> None:
         """Section 4.2: the policy as it is now, deterministic, on a separate env copy.
 
@@ -500,8 +516,14 @@ class Learner:
                 self._queued.extend(self._batches(self.sampler.next(self._give_up())))
             batch = self._queued.popleft()
             t0 = time.perf_counter()
-            self.algo.update(batch, self.beta, guided)
+            out = self.algo.update(batch, self.beta, guided)
             self.update_s += time.perf_counter() - t0
+            for k, v in out.items():
+                if k in self._stat_sum:
+                    self._stat_sum[k].add_(v)
+                    self._stat_n[k] += 1
+                else:
+                    self._stat_sum[k], self._stat_n[k] = v.clone(), 1
         self.algo.end_of_step(t)
         self._last_update_at = time.monotonic()
 
@@ -545,6 +567,7 @@ class Learner:
             if t % cfg.period == 0:
                 k = t // cfg.period
                 self._policy_reply = self._snapshot_policy()
+                self._publish_stats()
                 # eso, drl, single: no interaction with the chief until the end; no period step
                 # before the first kM >= T_initial (Algorithm 1, line 13: RunConfig.first_period).
                 if cfg.guided and k >= cfg.first_period:

@@ -120,7 +120,8 @@ class DQN:
         """One gradient step of eq. (19) (Algorithm 3, line 20). `guided`: i != b, add the KL term.
 
         Returns the losses as 0-d tensors, not floats (reading a value would make every update wait
-        for the device): "q", the whole loss of eq. (19), and for a guided update "kl", its mean KL.
+        for the device): "loss/q", the whole loss of eq. (19), and for a guided update "ipe/distance",
+        its mean KL (the D of Appendix E).
         """
         self.updates += 1
         y = double_dqn_target(batch, self.policy, self.target, self.p.gamma)
@@ -133,9 +134,9 @@ class DQN:
         loss.backward()
         self.opt.step()
         self.policy_steps += 1
-        out = {"q": loss.detach()}
+        out = {"loss/q": loss.detach()}
         if kl is not None:
-            out["kl"] = kl.detach()
+            out["ipe/distance"] = kl.detach()
         return out
 
     @torch.no_grad()

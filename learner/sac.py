@@ -257,7 +257,7 @@ class SAC(_PolicySide):
         if guided:
             with torch.no_grad():
                 ref_mean = self.ref.mean_action(obs)
-        policy_loss, _ = _policy_loss(mean, log_pi, q_min, ref_mean, beta, self.p.distance)
+        policy_loss, dist = _policy_loss(mean, log_pi, q_min, ref_mean, beta, self.p.distance)
         self.value_opt.zero_grad(set_to_none=True)
         self.critic_opt.zero_grad(set_to_none=True)
         self.policy_opt.zero_grad(set_to_none=True)
@@ -272,7 +272,11 @@ class SAC(_PolicySide):
         self.policy_steps += 1
         with torch.no_grad():  # eq. (15)
             torch._foreach_lerp_(self._target, self._online, self.p.tau)
-        return {"value": value_loss.detach(), "q": q_loss.detach(), "policy": policy_loss.detach()}
+        out = {"loss/value": value_loss.detach(), "loss/q": q_loss.detach(), "loss/policy": policy_loss.detach(),
+               "q": q_min.detach().mean()}
+        if dist is not None:
+            out["ipe/distance"] = dist.detach()
+        return out
 
 
 @dataclass
@@ -403,8 +407,8 @@ class SAC2(_PolicySide):
         if guided:
             with torch.no_grad():
                 ref_mean = self.ref.mean_action(obs)
-        policy_loss, _, log_pi = sac2_policy_loss(self.policy, self.critic, obs, eps, alpha, ref_mean, beta,
-                                                  self.p.distance)
+        policy_loss, dist, log_pi = sac2_policy_loss(self.policy, self.critic, obs, eps, alpha, ref_mean, beta,
+                                                     self.p.distance)
         alpha_loss = sac2_alpha_loss(self.log_alpha, log_pi, self.target_entropy)
         self.critic_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
@@ -420,8 +424,11 @@ class SAC2(_PolicySide):
         self.policy_steps += 1
         with torch.no_grad():  # theta-bar <- (1 - tau) theta-bar + tau theta
             torch._foreach_lerp_(self._target, self._online, self.p.tau)
-        return {"q": q_loss.detach(), "policy": policy_loss.detach(), "alpha_loss": alpha_loss.detach(),
-                "alpha": alpha}
+        out = {"loss/q": q_loss.detach(), "loss/policy": policy_loss.detach(), "loss/alpha": alpha_loss.detach(),
+               "alpha": alpha}
+        if dist is not None:
+            out["ipe/distance"] = dist.detach()
+        return out
 
 
 def _module_device(module: nn.Module) -> torch.device:

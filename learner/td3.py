@@ -168,8 +168,10 @@ class TD3:
     def update(self, batch: Batch, beta: float, guided: bool) -> dict[str, torch.Tensor]:
         """One gradient update (Algorithm 1, lines 18-23). `guided`: i != b, add the IPE term.
 
-        Returns the losses as 0-d tensors, not floats: reading a value (.item()) would make every
-        update wait for the device; the caller reads them when it reports.
+        Returns 0-d tensors, not floats: reading a value (.item()) would make every update wait for
+        the device; the learner averages them over a period and reads them once. Keys: loss/critic
+        (eq. 5), q (mean Q_theta1(s, a) of the batch), and on a policy step loss/policy (eq. 6) and,
+        when guided, ipe/distance (the mean D(pi^i, pi^b) of eq. 4 inside the IPE term).
         """
         self.updates += 1
         # Critics, eq. (5): both Q nets regress onto the clipped double-Q target.
@@ -180,14 +182,14 @@ class TD3:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
-        out = {"critic": critic_loss.detach()}
+        out = {"loss/critic": critic_loss.detach(), "q": q1.detach().mean()}
         # Delayed policy update, eq. (6), and soft target update, eq. (10), every d-th update.
         if self.updates % self.p.policy_delay == 0:
             ref_a = None
             if guided:
                 with torch.no_grad():
                     ref_a = self.ref(batch.obs)
-            actor_loss, _ = ipe_policy_loss(self.actor, self.critic, batch.obs, ref_a, beta, self.p.distance)
+            actor_loss, dist = ipe_policy_loss(self.actor, self.critic, batch.obs, ref_a, beta, self.p.distance)
             self.actor_opt.zero_grad(set_to_none=True)
             # Gradients for phi only: the critic is a fixed function in eq. (6), so autograd skips
             # its weight gradients (a sixth of the policy step's matrix products).
@@ -196,7 +198,9 @@ class TD3:
             self.policy_steps += 1
             with torch.no_grad():
                 torch._foreach_lerp_(self._target, self._online, self.p.tau)
-            out["actor"] = actor_loss.detach()
+            out["loss/policy"] = actor_loss.detach()
+            if dist is not None:
+                out["ipe/distance"] = dist.detach()
         return out
 
     @torch.inference_mode()

@@ -19,6 +19,7 @@ from proto.messages import (
     ReplayStatus,
     SampleReply,
     SampleRequest,
+    TrainStats,
     Transition,
     layout_mismatch,
     params_digest,
@@ -30,5 +31,6 @@ __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
     "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
-    "ReplayStatus", "SampleReply", "SampleRequest", "Transition", "layout_mismatch", "params_digest", "IS_IPE_PROTO",
+    "ReplayStatus", "SampleReply", "SampleRequest", "TrainStats", "Transition", "layout_mismatch", "params_digest",
+    "IS_IPE_PROTO",
 ]

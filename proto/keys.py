@@ -42,6 +42,9 @@ class Keys:
     def learner_status(self, i: int | str = "*") -> str:
         return f"{self.prefix}/learner/{i}/status"
 
+    def train_stats(self, i: int | str = "*") -> str:
+        return f"{self.prefix}/learner/{i}/stats"
+
     def policy(self, i: int | str) -> str:
         return f"{self.prefix}/learner/{i}/policy"
 

@@ -315,6 +315,22 @@ class LearnerStatus(Message):
 
 
 @dataclass
+class TrainStats(Message):
+    """Learner `learner`'s training statistics over the updates since its previous TrainStats, sent at
+    every t = kM after updates began: the mean of each value its algorithm's update returns."""
+
+    KIND: ClassVar[str] = "train_stats"
+    learner: int
+    t: int
+    updates: int
+    """Updates this process has done in all (the statistics cover those since the previous message)."""
+    updates_per_s: float
+    means: dict[str, float]
+    """Slash-named means, e.g. loss/critic, loss/policy, q, ipe/distance (TD3); alpha (SAC v2)."""
+    incarnation: str = ""
+
+
+@dataclass
 class PolicyReply(Message):
     """Learner `learner`'s policy parameters phi^i (state-dict order), snapshotted at time step `t`."""
 

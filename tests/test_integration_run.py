@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 
+import pytest
 from conftest import ROOT, children, evaluator_pid, finish, learner_pid, pids_of, wait_gone
 
 from chief.logic import update_beta
@@ -18,6 +19,11 @@ def test_local_run_to_completion(tmp_path, observed_run):
     run = "it-run"
     n, budget = 2, 3000
     p, obs = observed_run(run, n, budget)
+    # The curve is written while the run is alive: its first row (1000 env steps) before the end.
+    curve = tmp_path / run / "curve.csv"
+    obs.wait(lambda: curve.is_file() and len(curve.read_text().splitlines()) >= 2 or p.poll() is not None, 300,
+             "the first curve row")
+    assert p.poll() is None, "the run ended before its first curve row was on disk"
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     # The final replay status is the last thing the server says; wait for it, with a deadline.
@@ -62,6 +68,24 @@ def test_local_run_to_completion(tmp_path, observed_run):
     periods_logged = [json.loads(line) for line in open(folder / "periods.jsonl")]
     assert [r["period"] for r in periods_logged] == list(range(1, budget // n // 50 + 1))
     assert "done: 3000 of 3000 env steps" in out
+
+    # TensorBoard: tensorboard's own reader finds the chief's scalars, on the environment-step axis.
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(folder))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    expected = {"eval/max_return", "eval/mean_return", "guide/beta", "guide/best", "guide/d_best", "guide/d_change"}
+    for i in range(n):
+        expected |= {f"eval/learner{i}", f"reward/learner{i}", f"learner{i}/updates_per_s"}
+        expected |= {f"learner{i}/{k}" for k in ("loss/critic", "loss/policy", "q", "ipe/distance")}
+    assert expected <= tags, expected - tags
+    # (TensorBoard keeps float32.)
+    assert [e.step for e in ea.Scalars("eval/max_return")] == [int(r["env_steps"]) for r in rows]
+    assert [e.value for e in ea.Scalars("eval/max_return")] == pytest.approx([float(r["max_return"]) for r in rows])
+    assert [e.value for e in ea.Scalars("guide/beta")] == pytest.approx([r["beta"] for r in periods_logged])
+    # One statistics point per learner and period with updates (T_initial = M: every period has some).
+    assert len(ea.Scalars("learner0/loss/critic")) == budget // n // 50
 
 
 def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed_run):

@@ -269,7 +269,7 @@ def test_update_returns_detached_losses():
     out = ag.update(random_batch(), beta=1.0, guided=True)
     assert set(out) == {"q", "kl"}
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad for v in out.values())
-    assert out["kl"].item() > 0
+    assert out["ipe/distance"].item() > 0
 
 
 def test_update_is_the_plain_double_dqn_step():

@@ -65,3 +65,41 @@ def test_jobs_owed_by_a_dead_process_come_back_as_orphans():
         assert ev.orphans() == []
     finally:
         ev.close()
+
+
+def test_an_evaluation_is_the_policy_frozen_at_its_instant_acting_deterministically():
+    """Section 4.2: the policy as it is at the evaluation instant (later updates do not reach it),
+    deterministic actions (a = pi(s), no noise), 10 episodes by default."""
+    from proto import RunConfig
+
+    assert (RunConfig().eval_episodes, RunConfig().eval_every) == (10, 4000)
+    actor = _policy(7)
+    frozen = {k: v.clone() for k, v in actor.state_dict().items()}
+    job = _job(0, actor)
+    with torch.no_grad():  # an update after the instant: the job holds its own copy
+        for p in actor.parameters():
+            p.add_(0.5)
+    ev = Evaluator(ENV, ACTING, EPISODES)
+    try:
+        ev.submit(job)
+        (done,) = ev.drain(timeout=120.0)
+    finally:
+        ev.close()
+    ref = _policy(0)
+    ref.load_state_dict(frozen)
+    # The same returns by hand: a = pi(s) with no exploration noise (mapped from [-1, 1] to the env's
+    # action range), reset seeds job.seed + e.
+    env = make_env(ENV)
+    scale = ActionScale(env.action_space)
+    by_hand = []
+    for e in range(EPISODES):
+        obs, _ = env.reset(seed=job.seed + e)
+        total, over = 0.0, False
+        while not over:
+            with torch.no_grad():
+                a = ref(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            obs, r, term, trunc, _ = env.step(scale.to_env(a))
+            total, over = total + float(r), term or trunc
+        by_hand.append(total)
+    assert done.returns == by_hand
+    assert done.returns != _inline(actor, job.seed)  # the updated policy would have scored otherwise

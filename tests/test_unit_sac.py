@@ -434,9 +434,9 @@ def test_update_gradients_are_each_losses_own():
     out = agent.update(batch, beta, True)
     eps = torch.randn((16, ACT), generator=torch.Generator().manual_seed(seed))
     lv, lq, lp = pure_losses(plain, batch, eps, beta, True)
-    assert out["value"].item() == pytest.approx(lv.item(), rel=1e-6)
-    assert out["q"].item() == pytest.approx(lq.item(), rel=1e-6)
-    assert out["policy"].item() == pytest.approx(lp.item(), rel=1e-6)
+    assert out["loss/value"].item() == pytest.approx(lv.item(), rel=1e-6)
+    assert out["loss/q"].item() == pytest.approx(lq.item(), rel=1e-6)
+    assert out["loss/policy"].item() == pytest.approx(lp.item(), rel=1e-6)
     for loss, mod_agent, mod_plain in ((lv, agent.value, plain.value), (lq, agent.critic, plain.critic),
                                        (lp, agent.policy, plain.policy)):
         expected = torch.autograd.grad(loss, list(mod_plain.parameters()), retain_graph=True)
@@ -871,9 +871,9 @@ def test_sac2_update_losses_and_gradients_are_each_losses_own():
     g = torch.Generator().manual_seed(seed)
     eps_next, eps = torch.randn((16, ACT), generator=g), torch.randn((16, ACT), generator=g)
     lq, lp, la, log_pi = pure_losses2(plain, batch, eps_next, eps, beta, True)
-    assert out["q"].item() == pytest.approx(lq.item(), rel=1e-6)
-    assert out["policy"].item() == pytest.approx(lp.item(), rel=1e-6)
-    assert out["alpha_loss"].item() == pytest.approx(la.item(), rel=1e-6)
+    assert out["loss/q"].item() == pytest.approx(lq.item(), rel=1e-6)
+    assert out["loss/policy"].item() == pytest.approx(lp.item(), rel=1e-6)
+    assert out["loss/alpha"].item() == pytest.approx(la.item(), rel=1e-6)
     for loss, mod_agent, mod_plain in ((lq, agent.critic, plain.critic), (lp, agent.policy, plain.policy)):
         expected = torch.autograd.grad(loss, list(mod_plain.parameters()), retain_graph=True)
         for p, gr in zip(mod_agent.parameters(), expected, strict=True):

@@ -302,9 +302,9 @@ def test_noise_seed_drives_target_smoothing_noise():
     a = TD3(OBS, ACT, tiny_params(), init_seed=7, noise_seed=1)
     b = TD3(OBS, ACT, tiny_params(), init_seed=7, noise_seed=2)
     c = TD3(OBS, ACT, tiny_params(), init_seed=7, noise_seed=1)
-    la = a.update(batch, 1.0, False)["critic"]
-    lb = b.update(batch, 1.0, False)["critic"]
-    lc = c.update(batch, 1.0, False)["critic"]
+    la = a.update(batch, 1.0, False)["loss/critic"]
+    lb = b.update(batch, 1.0, False)["loss/critic"]
+    lc = c.update(batch, 1.0, False)["loss/critic"]
     assert la == lc
     assert la != lb
 

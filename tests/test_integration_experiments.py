@@ -1,0 +1,85 @@
+"""python -m experiments run on a tiny grid of real runs: two at a time on distinct ports, complete
+runs skipped, an interrupted one started again, a stopped runner leaving no process behind."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+
+import pytest
+from conftest import PY, ROOT, finish, pids_of
+
+TINY = """
+name = "tiny"
+envs = ["InvertedPendulum-v5"]
+seeds = [0, 1, 2]
+env_steps = 600
+flags = {period = 50, eval-every = 300, eval-episodes = 2, hidden = [32, 32], status-period = 0.2}
+[variants.single]
+method = "single"
+t-initial = 50
+"""
+
+
+def _runner(grid, out) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-m", "experiments", "run", str(grid), "--out", str(out), "--jobs", "2"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+
+
+def _wait_for(pred, timeout: float, what: str) -> None:
+    """Poll the grid's files (nothing to block on) until `pred()` holds, at most `timeout` s."""
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out after {timeout:.0f} s waiting for {what}"
+        time.sleep(0.1)
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="two runs at a time need two cores")
+def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrupted_ones(tmp_path):
+    grid, out = tmp_path / "tiny.toml", tmp_path / "out"
+    grid.write_text(TINY)
+    names = [f"single__InvertedPendulum-v5__s{s}" for s in range(3)]
+
+    code, text = finish(_runner(grid, out), timeout=600)
+    assert code == 0, text[-3000:]
+    markers = {n: json.loads((out / "runs" / n / "complete.json").read_text()) for n in names}
+    assert all(m["exit"] == 0 and m["env_steps"] == 600 for m in markers.values())
+    ports = [json.loads((out / "runs" / n / "attempt.json").read_text())["port"] for n in names]
+    assert len(set(ports)) == 3
+    log = (out / "runner.log").read_text().splitlines()
+    started = [k for k, line in enumerate(log) if "started" in line]
+    completed = [k for k, line in enumerate(log) if "complete in" in line]
+    assert started[1] < completed[0], "the first two runs did not run side by side"
+    rows = (out / "runs" / names[2] / "curve.csv").read_text().splitlines()
+    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600"]
+
+    # Run 1 loses its marker (as if cut off): the next pass runs it alone, the others stay as they are.
+    (out / "runs" / names[1] / "complete.json").unlink()
+    kept = {n: (out / "runs" / n / "curve.csv").stat().st_mtime_ns for n in (names[0], names[2])}
+    p = _runner(grid, out)
+    # Stopped while it runs: no process of the run outlives the runner, and the run stays incomplete.
+    def new_port() -> int | None:
+        try:
+            port = json.loads((out / "runs" / names[1] / "attempt.json").read_text())["port"]
+        except (OSError, ValueError):
+            return None
+        return port if port != ports[1] else None
+
+    _wait_for(lambda: new_port() is not None, 120, "the restarted run")
+    endpoint = f"tcp/127.0.0.1:{new_port()}"
+    _wait_for(lambda: len(pids_of(names[1], endpoint, "-m ")) >= 2, 120, "the run's processes")
+    os.killpg(p.pid, signal.SIGINT)
+    code, text = finish(p, timeout=60)
+    assert code == 130, text[-3000:]
+    assert not pids_of(names[1], endpoint, "-m "), "a process of the run outlived the runner"
+    assert not (out / "runs" / names[1] / "complete.json").exists()
+
+    code, text = finish(_runner(grid, out), timeout=600)
+    assert code == 0, text[-3000:]
+    assert (out / "runs" / names[1] / "complete.json").is_file()
+    assert {n: (out / "runs" / n / "curve.csv").stat().st_mtime_ns for n in kept} == kept
+    assert len(list((out / "attempts").iterdir())) == 2  # both earlier attempts of run 1, kept aside
+    assert "grid tiny: 3 runs, 2 already complete" in (out / "runner.log").read_text()

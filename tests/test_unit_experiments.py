@@ -1,0 +1,143 @@
+"""experiments/: the grid file, and the report's arithmetic on hand-made CSVs."""
+
+from __future__ import annotations
+
+import json
+import re
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from experiments.grid import GridError, parse_grid
+from experiments.report import bootstrap_ci, guidance, read_curve, report
+
+GRID = """
+name = "hand"
+envs = ["Hopper-v5"]
+seeds = [0, 1, 2]
+env_steps = 12000
+flags = {eval-every = 4000}
+[variants.ipe]
+method = "ipe"
+label = "IPE-TD3"
+[variants.single-x4]
+method = "single"
+updates-per-step = 4
+no-barrier = true
+hidden = [64, 64]
+"""
+
+
+def test_a_grid_is_seeds_by_envs_by_variants_with_their_flags():
+    g = parse_grid(GRID)
+    runs = g.runs()
+    assert [r.name for r in runs[:3]] == ["ipe__Hopper-v5__s0", "single-x4__Hopper-v5__s0", "ipe__Hopper-v5__s1"]
+    assert len(runs) == 6
+    assert runs[1].args() == ["--env", "Hopper-v5", "--seed", "0", "--env-steps", "12000", "--eval-every", "4000",
+                              "--method", "single", "--updates-per-step", "4", "--no-barrier", "--hidden", "64", "64"]
+    assert runs[1].variant.label == "single-x4" and runs[0].variant.label == "IPE-TD3"
+    # What a run needs of the machine: its learners that update (single and drl: one).
+    assert (runs[0].variant.updating_learners, runs[1].variant.updating_learners) == (4, 1)
+
+
+@pytest.mark.parametrize("change, message", [
+    ('name = "hand"', "name must be"),
+    ("seeds = [0, 1, 2]", "seeds must be"),
+    ("[variants.ipe]", "unknown key"),
+    ('method = "ipe"', "variants.ipe.seed: set by the grid itself"),
+    ("env_steps = 12000", "env_steps must be"),
+])
+def test_a_bad_grid_gets_one_error_naming_the_key(change, message):
+    bad = {'name = "hand"': 'name = "a/b"', "seeds = [0, 1, 2]": "seeds = [0, 0]",
+           "[variants.ipe]": "colour = 1\n[variants.ipe]", 'method = "ipe"': 'method = "ipe"\nseed = 3',
+           "env_steps = 12000": "env_steps = -5"}[change]
+    with pytest.raises(GridError, match=re.escape(message)):
+        parse_grid(GRID.replace(change, bad, 1))
+
+
+def _curve(path: Path, rows: list[tuple[int, list[float | str]]]) -> None:
+    n = len(rows[0][1])
+    lines = ["index,env_steps,max_return," + ",".join(f"learner{i}" for i in range(n))]
+    for k, (steps, vals) in enumerate(rows):
+        nums = [v for v in vals if v != ""]
+        lines.append(f"{k + 1},{steps},{max(nums)}," + ",".join(str(v) for v in vals))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _run(folder: Path, name: str, rows, periods: list[dict] | None = None) -> None:
+    run = folder / "runs" / name
+    run.mkdir(parents=True)
+    _curve(run / "curve.csv", rows)
+    (run / "complete.json").write_text("{}")
+    (run / "config.json").write_text(json.dumps({"d_search": 0.04, "rho": 2.0}))
+    (run / "periods.jsonl").write_text("".join(json.dumps(p) + "\n" for p in periods or []))
+
+
+def test_bootstrap_interval_of_the_mean():
+    assert bootstrap_ci([5.0]) is None
+    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
+    # Two values: a resample is all-0 (mean 0) or all-10 with probability 1/4 each: the 2.5% and 97.5%
+    # percentiles are the extremes.
+    assert bootstrap_ci([0.0, 10.0]) == (0.0, 10.0)
+    lo, hi = bootstrap_ci([1.0, 2.0, 9.0])
+    assert 1.0 <= lo < 4.0 < hi <= 9.0
+
+
+def test_the_report_table_from_hand_made_csvs(tmp_path):
+    (tmp_path / "grid.toml").write_text(GRID)
+    # ipe, 3 seeds, 4 learners; learner 3 missing at the last point (a dead learner: empty cell).
+    _run(tmp_path, "ipe__Hopper-v5__s0", [(4000, [10, 20, 30, 40]), (8000, [100, 200, 300, 400]),
+                                          (12000, [1000, 2000, 3000, ""])],
+         periods=[{"period": 1, "beta": 0.5, "best": -1, "d_best": 0.01, "d_change": None},
+                  {"period": 2, "beta": 1.0, "best": 2, "d_best": 0.2, "d_change": 0.05},
+                  {"period": 3, "beta": 2.0, "best": 2, "d_best": 0.3, "d_change": 0.02},
+                  {"period": 4, "beta": 1.0, "best": 1, "d_best": 0.01, "d_change": 0.03}])
+    _run(tmp_path, "ipe__Hopper-v5__s1", [(4000, [1, 1, 1, 1]), (8000, [2, 2, 2, 2]), (12000, [3, 3, 3, 3])])
+    _run(tmp_path, "ipe__Hopper-v5__s2", [(4000, [5, 5, 5, 5]), (8000, [5, 5, 5, 5]), (12000, [5, 5, 5, 5])])
+    _run(tmp_path, "single-x4__Hopper-v5__s0", [(4000, [7.0]), (8000, [8.0]), (12000, [9.0])])
+    # An incomplete run is left out.
+    (tmp_path / "runs" / "single-x4__Hopper-v5__s1").mkdir()
+    written = report(tmp_path)
+    assert {p.name for p in written} == {"Hopper-v5.png", "table.md"}
+    assert (tmp_path / "Hopper-v5.png").stat().st_size > 10_000
+
+    c = read_curve(tmp_path / "runs" / "ipe__Hopper-v5__s0" / "curve.csv")
+    assert c.final() == pytest.approx((40 + 400 + 3000) / 3)
+    assert c.final("mean_return") == pytest.approx((25 + 250 + 2000) / 3)
+    assert c.learners == 4
+    text = (tmp_path / "table.md").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | IPE-TD3 |"))
+    cells = [x.strip() for x in row.strip("|").split("|")]
+    finals = [(40 + 400 + 3000) / 3, 2.0, 5.0]
+    mean = sum(finals) / 3
+    sd = (sum((f - mean) ** 2 for f in finals) / 2) ** 0.5
+    assert cells[2] == "12,000"
+    assert cells[3] == f"{mean:.0f} ± {sd:.0f}"
+    assert cells[5] == "1147 / 2 / 5"
+    assert cells[6] == "3"
+    lo, hi = bootstrap_ci(finals)
+    assert cells[7] == f"{lo:.0f} to {hi:.0f}"
+    assert cells[8] == "3729.92"  # the paper's Table 1, Hopper, IPE-TD3
+    single = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | single-x4 |"))
+    assert "9 ± 8" not in single and "8 ± 0" in single and single.split("|")[-2].strip() == "-"
+    assert "Complete runs: 4 of 6. Not yet complete: single-x4__Hopper-v5__s1, single-x4__Hopper-v5__s2." in text
+    # The guidance table of seed 0: beta median 1 (0.5-2); D_best 0.01, 0.2, 0.3, 0.01 -> median 0.105;
+    # rho D_change 0, 0.1, 0.04, 0.06 -> median 0.05; doubled where D_best >= 1.5 max(rho D_change, 0.04):
+    # periods 2 and 3; halved where D_best < max(...)/1.5: periods 1 and 4; b: -1, 2, 2, 1 changed twice.
+    g = guidance(tmp_path / "runs" / "ipe__Hopper-v5__s0", 0.04, 2.0)
+    assert g is not None
+    assert (g["beta_median"], g["beta_min"], g["beta_max"]) == (1.0, 0.5, 2.0)
+    assert g["d_best_median"] == pytest.approx(0.105) and g["rho_d_change_median"] == pytest.approx(0.05)
+    assert (g["share_up"], g["share_down"], g["best_changes"]) == (0.5, 0.5, 2)
+    assert g["share_change_active"] == pytest.approx(0.5)  # 0.1 and 0.06 exceed d_search
+    assert "| Hopper-v5 | IPE-TD3 | 0 | 4 | 1 (0.5-2) | 0.105 | 0.05 | 50% | 50% | 50% | 2 of 3 |" in text
+
+
+def test_the_report_rebuilds_the_same_files(tmp_path):
+    (tmp_path / "grid.toml").write_text(textwrap.dedent(GRID))
+    _run(tmp_path, "ipe__Hopper-v5__s0", [(4000, [1, 2, 3, 4]), (8000, [2, 3, 4, 5]), (12000, [3, 4, 5, 6])])
+    report(tmp_path)
+    first = {p: p.read_bytes() for p in (tmp_path / "table.md", tmp_path / "Hopper-v5.png")}
+    report(tmp_path)
+    assert all(p.read_bytes() == b for p, b in first.items())

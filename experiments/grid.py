@@ -55,6 +55,14 @@ class Variant:
         return 1 if self.method == "single" else 4
 
     @property
+    def updates_per_env_step(self) -> float:
+        """Gradient updates per environment step of the run (what its time is mostly made of):
+        N learners x N updates per N environment steps for ipe, reload, eso; learner 0's N updates
+        per N environment steps for drl; --updates-per-step (1) for single."""
+        per_learner = float(self.flags.get("updates-per-step", self.learners))
+        return per_learner / self.learners if self.method == "drl" else per_learner
+
+    @property
     def updating_learners(self) -> int:
         """Processes of a run that do gradient updates: what it needs of the machine's cores."""
         return 1 if self.method in ("single", "drl") else self.learners

@@ -254,32 +254,38 @@ def run_progress(folder: Path) -> tuple[int, float | None]:
 
 
 def estimate_left(r: Runner) -> float | None:
-    """Seconds until the grid is done: each variant's wall time per environment step from its completed
-    runs (or the running ones' progress), in core-seconds, spread over the machine's cores."""
-    rate: dict[str, list[float]] = {}
+    """Seconds until the grid is done. A run's cost is core-seconds per environment step: its variant's
+    own, from its completed runs (or a running one's progress), else the grid's median cost per update
+    times the variant's updates per environment step. The sum over what is left, over the cores."""
+    own: dict[str, list[float]] = {}  # core-seconds per env step, per variant
+    per_update: list[float] = []
+
+    def seen(spec: RunSpec, wall: float, steps: int) -> None:
+        c = wall * r.need(spec) / steps
+        own.setdefault(spec.variant.name, []).append(c)
+        per_update.append(c / max(spec.variant.updates_per_env_step, 1e-9))
+
     for spec in r.grid.runs():
         marker = r.folder(spec) / MARKER
         if marker.is_file():
             try:
-                rate.setdefault(spec.variant.name, []).append(json.loads(marker.read_text())["wall_s"] / spec.env_steps)
+                seen(spec, json.loads(marker.read_text())["wall_s"], spec.env_steps)
             except (OSError, ValueError, KeyError):
                 pass
+    progress = {a.spec.name: run_progress(r.folder(a.spec))[0] for a in r.active}
     for a in r.active:
-        steps, _ = run_progress(r.folder(a.spec))
-        if a.spec.variant.name not in rate and steps > 0.05 * a.spec.env_steps:
-            rate[a.spec.variant.name] = [(time.monotonic() - a.started) / steps]
-    core_s = 0.0
-    for a in r.active:
-        per = rate.get(a.spec.variant.name)
-        if per is None:
-            return None
-        steps, _ = run_progress(r.folder(a.spec))
-        core_s += a.need * max(0.0, statistics.median(per) * a.spec.env_steps - (time.monotonic() - a.started))
-    for spec in r.pending():
-        per = rate.get(spec.variant.name)
-        if per is None:
-            return None
-        core_s += r.need(spec) * statistics.median(per) * spec.env_steps
+        if a.spec.variant.name not in own and progress[a.spec.name] > 0.05 * a.spec.env_steps:
+            seen(a.spec, time.monotonic() - a.started, progress[a.spec.name])
+    if not per_update:
+        return None
+
+    def cost(spec: RunSpec) -> float:
+        if spec.variant.name in own:
+            return statistics.median(own[spec.variant.name])
+        return statistics.median(per_update) * spec.variant.updates_per_env_step
+
+    core_s = sum(cost(a.spec) * max(0, a.spec.env_steps - progress[a.spec.name]) for a in r.active)
+    core_s += sum(cost(spec) * spec.env_steps for spec in r.pending())
     return core_s / r.cores
 
 

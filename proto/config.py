@@ -275,6 +275,18 @@ PRESETS: tuple[Preset, ...] = (
 )
 
 
+def presets_table() -> str:
+    """PRESETS as the Markdown table of README "Presets" (a test keeps the two the same)."""
+    def flag(k: str, v) -> str:
+        v = " ".join(map(str, v)) if isinstance(v, tuple) else v
+        return f"`--{k.replace('_', '-')} {v}`"
+
+    rows = ["| --algo | --method | --env | defaults | source |", "|---|---|---|---|---|"]
+    rows += [f"| {p.algo} | {p.method} | {p.env} | {' '.join(flag(k, v) for k, v in p.values.items())} | {p.source} |"
+             for p in PRESETS]
+    return "\n".join(rows)
+
+
 def preset_values(algo: str, method: str, env: str | None) -> dict:
     """The defaults of a run of `algo` and `method` on `env` (None: the algorithm's default env)."""
     out: dict = {}

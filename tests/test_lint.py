@@ -10,7 +10,7 @@ from conftest import ROOT
 
 def test_ruff_clean():
     r = subprocess.run([sys.executable, "-m", "ruff", "check", "chief", "learner", "replay", "proto", "deploy",
-                        "tests"], cwd=ROOT, capture_output=True, text=True)
+                        "experiments", "bench", "tests"], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
 
 

@@ -162,3 +162,12 @@ def test_the_first_period_step_is_the_first_kM_at_or_after_t_initial(t_initial, 
 def test_t_initial_presets_follow_algo_method_and_env(args, t_initial):
     """Section 4.1 (IPE-TD3 per env), Fujimoto et al. 2018 (TD3 alone), Appendix D.1 (SAC)."""
     assert cfg(*args).t_initial == t_initial
+
+
+def test_the_readme_shows_every_preset():
+    """README "Presets" is PRESETS rendered (proto/config.py presets_table): one source for both."""
+    from conftest import ROOT
+
+    from proto.config import presets_table
+
+    assert presets_table() in (ROOT / "README.md").read_text()

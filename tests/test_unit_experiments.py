@@ -39,6 +39,23 @@ def test_a_grid_is_seeds_by_envs_by_variants_with_their_flags():
     assert runs[1].variant.label == "single-x4" and runs[0].variant.label == "IPE-TD3"
     # What a run needs of the machine: its learners that update (single and drl: one).
     assert (runs[0].variant.updating_learners, runs[1].variant.updating_learners) == (4, 1)
+    # Gradient updates per environment step: N for ipe (N learners, N each, N env steps a time step).
+    assert (runs[0].variant.updates_per_env_step, runs[1].variant.updates_per_env_step) == (4, 4)
+    drl = parse_grid(GRID.replace('method = "ipe"', 'method = "drl"')).variants[0]
+    single = parse_grid(GRID.replace('method = "ipe"', 'method = "single"')).variants[0]
+    assert (drl.updates_per_env_step, drl.updating_learners, single.updates_per_env_step) == (1, 1, 1)
+
+
+def test_the_time_left_is_the_cost_of_what_is_left_over_the_cores(tmp_path):
+    """One complete ipe run of 12000 env steps took 600 s on 2 cores: 0.1 core-s per env step, 0.025 per
+    update. Left: 2 ipe runs (0.1 each step) and 3 single-x4 runs (4 updates per step: 0.1 too)."""
+    from experiments.runner import Runner, estimate_left
+
+    r = Runner(parse_grid(GRID), tmp_path, cores=2, jobs=2)
+    done = tmp_path / "runs" / "ipe__Hopper-v5__s0"
+    done.mkdir(parents=True)
+    (done / "complete.json").write_text(json.dumps({"wall_s": 600.0}))
+    assert estimate_left(r) == pytest.approx(5 * 0.1 * 12000 / 2)
 
 
 @pytest.mark.parametrize("change, message", [

@@ -62,13 +62,13 @@ def _tight_setup(args: list[str]):
     import torch
 
     from learner.envs import make_env
-    from learner.td3 import Batch
+    from learner.nets import Batch
     from proto import LearnerConfig
     from proto.runtime import parse
 
     try:
         from learner.agent import td3_from_config
-        from learner.td3 import configure_torch, resolve_device
+        from learner.device import configure_torch, resolve_device
     except ImportError:  # an older checkout (bench.compare's "before"): its learner's own construction
         td3_from_config, configure_torch, resolve_device = _older_checkout()
 

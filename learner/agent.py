@@ -22,10 +22,12 @@ import torch
 import zenoh
 
 from learner.algos import acting_from_config, algo_from_config, updates_at
+from learner.device import configure_torch, resolve_device
 from learner.envproc import ActingSpec, EnvProcess, choose_action
 from learner.envs import action_scale, make_env
 from learner.evaluator import EvalDone, EvalJob, Evaluator, run_episodes
-from learner.td3 import TD3, Batch, configure_torch, resolve_device
+from learner.nets import Batch
+from learner.td3 import TD3
 from proto import (
     Control,
     DistanceReport,

@@ -8,8 +8,8 @@ from proto.runtime import EXIT_BAD_INPUT, fail
 
 def refuse_bad_input(cfg: RunConfig) -> None:
     """One clear message and exit 2 for an env or a device this learner cannot use."""
+    from learner.device import resolve_device
     from learner.envs import EnvError, make_env
-    from learner.td3 import resolve_device
 
     try:
         make_env(cfg.env, cfg.algo).close()

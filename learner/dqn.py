@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from learner.td3 import Batch, adam, mlp
+from learner.nets import Batch, adam, mlp
 
 # The run's DQN defaults (batch size, f, T_initial, the epsilon schedule, capacity) are in
 # proto/config.py PRESETS (algo="dqn"), with where each comes from; the paper gives none for DQN.

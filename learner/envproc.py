@@ -56,8 +56,8 @@ def choose_action(acting: Acting, policy, obs: np.ndarray, explore: bool, space,
 
 def _child(conn, spec: ActingSpec, flat: torch.Tensor) -> None:
     child_setup("ipe-env")
+    from learner.device import configure_torch
     from learner.envs import action_scale, make_env
-    from learner.td3 import configure_torch
 
     configure_torch(1)
     env = make_env(spec.env_id, spec.acting.algo)

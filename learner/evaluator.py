@@ -58,8 +58,8 @@ def _child(conn, env_id: str, acting, episodes: int) -> None:
     child_setup("ipe-evaluator")
     import torch
 
+    from learner.device import configure_torch
     from learner.envs import action_scale, make_env
-    from learner.td3 import configure_torch
 
     configure_torch(1)
     env = make_env(env_id, acting.algo)

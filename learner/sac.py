@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from learner.td3 import Batch, Critic, adam, mlp, policy_distance
+from learner.nets import Batch, Critic, adam, mlp, policy_distance
 
 
 @dataclass

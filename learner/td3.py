@@ -9,20 +9,11 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import torch
 from torch import nn
 
-
-class Batch(NamedTuple):
-    """One mini-batch from D; actions already normalised to [-1, 1]."""
-
-    obs: torch.Tensor  # [B, obs_dim]
-    action: torch.Tensor  # [B, act_dim]
-    reward: torch.Tensor  # [B]
-    next_obs: torch.Tensor  # [B, obs_dim]
-    terminated: torch.Tensor  # [B], 1.0 where the episode ended by termination (not truncation)
+from learner.nets import Batch, Critic, adam, mlp, policy_distance
 
 
 @dataclass
@@ -37,15 +28,6 @@ class TD3Params:
     distance: str = "sum"  # "sum": eq. (4) as printed; "mean": per-dimension mean (P3S code)
 
 
-def mlp(inp: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for h in hidden:
-        layers += [nn.Linear(inp, h), nn.ReLU()]
-        inp = h
-    layers.append(nn.Linear(inp, out))
-    return nn.Sequential(*layers)
-
-
 class Actor(nn.Module):
     """pi_phi(s): ReLU hidden layers, tanh output (section 4.1)."""
 
@@ -55,28 +37,6 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.net(obs))
-
-
-class Critic(nn.Module):
-    """Q_theta1 and Q_theta2 (clipped double-Q), each ReLU hidden layers with a linear output."""
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
-        super().__init__()
-        self.q1 = mlp(obs_dim + act_dim, hidden, 1)
-        self.q2 = mlp(obs_dim + act_dim, hidden, 1)
-
-    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        sa = torch.cat([obs, action], dim=-1)
-        return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
-
-
-def policy_distance(a: torch.Tensor, b: torch.Tensor, mode: str = "sum") -> torch.Tensor:
-    """Eq. (4): D(pi(s), pi~(s)) = 1/2 ||pi(s) - pi~(s)||^2, one value per state ([B]).
-
-    mode "mean" divides by act_dim (the per-dimension mean of the official P3S code).
-    """
-    d = 0.5 * (a - b).pow(2).sum(dim=-1)
-    return d / a.shape[-1] if mode == "mean" else d
 
 
 def td3_target(batch: Batch, actor_t: Actor, critic_t: Critic, gamma: float, target_noise: float,
@@ -109,33 +69,6 @@ def ipe_policy_loss(actor: Actor, critic: Critic, obs: torch.Tensor, ref_action:
         dist = policy_distance(a, ref_action, distance).mean()
         loss = loss + beta * dist  # beta * 1/2 ||.||^2 = (beta/2) ||.||^2
     return loss, dist
-
-
-def configure_torch(threads: int) -> None:
-    """Per-process torch settings of a learner (and of the benchmark's tight loop: same settings).
-
-    One intra-op thread by default, so N learners on a box never oversubscribe its cores.
-    Subnormals flushed to zero: after a few thousand updates Adam's second moments of tiny
-    gradients fall into the subnormal range, where x86 arithmetic is ~100x slower; measured at
-    +10% updates/s in a running learner (bench/NOTES.md). No effect on the values that matter:
-    anything below 1e-38 is zero to an Adam step of lr 1e-3.
-    """
-    torch.set_num_threads(threads)
-    torch.set_flush_denormal(True)
-
-
-def resolve_device(device: str) -> torch.device:
-    """--device auto|cpu|cuda: auto takes CUDA when torch sees a GPU, else the CPU."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda, but torch sees no CUDA device (use --device auto or cpu)")
-    return torch.device(device)
-
-
-def adam(params, lr: float) -> torch.optim.Adam:
-    """Adam with the fused kernel (one kernel for every tensor: ~10% of an update here, bench/NOTES.md)."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
 
 
 class TD3:

@@ -118,7 +118,7 @@ def test_every_algorithm_has_the_interface_the_learner_uses(algo, env, extra):
     g = torch.Generator().manual_seed(0)
     act = (torch.randint(0, max(n, 1), (8, 1), generator=g).float() if n
            else torch.rand(8, act_dim, generator=g) * 2 - 1)
-    from learner.td3 import Batch
+    from learner.nets import Batch
 
     batch = Batch(torch.randn(8, obs_dim, generator=g), act, torch.randn(8, generator=g),
                   torch.randn(8, obs_dim, generator=g), torch.zeros(8))

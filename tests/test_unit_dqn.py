@@ -22,7 +22,7 @@ from learner.dqn import (
     q_kl,
     updates_at,
 )
-from learner.td3 import Batch
+from learner.nets import Batch
 
 OBS, NA = 3, 4
 
@@ -265,9 +265,9 @@ def test_update_returns_detached_losses():
     ag = DQN(OBS, NA, tiny_params(), init_seed=0)
     ag.set_reference(DQN(OBS, NA, tiny_params(), init_seed=1).policy_params())
     out = ag.update(random_batch(), beta=1.0, guided=False)
-    assert set(out) == {"q"}
+    assert set(out) == {"loss/q"}
     out = ag.update(random_batch(), beta=1.0, guided=True)
-    assert set(out) == {"q", "kl"}
+    assert set(out) == {"loss/q", "ipe/distance"}
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and not v.requires_grad for v in out.values())
     assert out["ipe/distance"].item() > 0
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
+from learner.nets import Batch, Critic, policy_distance
 from learner.sac import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -33,7 +34,6 @@ from learner.sac import (
     sac_value_loss,
     squashed_sample,
 )
-from learner.td3 import Batch, Critic, policy_distance
 
 OBS, ACT = 3, 2
 HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
@@ -380,7 +380,7 @@ def test_same_init_seed_gives_identical_networks_and_equal_targets():
 def test_update_returns_detached_scalars_and_counts():
     agent = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
     out = agent.update(random_batch(8), 1.0, True)
-    assert set(out) == {"value", "q", "policy"}
+    assert set(out) == {"loss/value", "loss/q", "loss/policy", "q", "ipe/distance"}  # guided: the IPE distance too
     assert all(v.dim() == 0 and not v.requires_grad and torch.isfinite(v) for v in out.values())
     agent.update(random_batch(8, seed=1), 1.0, False)
     assert agent.updates == 2 and agent.policy_steps == 2
@@ -810,7 +810,7 @@ def test_sac2_same_init_seed_gives_identical_networks_and_equal_targets():
 def test_sac2_update_returns_detached_scalars_and_counts():
     agent = SAC2(OBS, ACT, tiny_params2(init_alpha=0.5), init_seed=0, noise_seed=0)
     out = agent.update(random_batch(8), 1.0, True)
-    assert set(out) == {"q", "policy", "alpha_loss", "alpha"}
+    assert set(out) == {"loss/q", "loss/policy", "loss/alpha", "alpha", "ipe/distance"}
     assert all(v.dim() == 0 and not v.requires_grad and torch.isfinite(v) for v in out.values())
     assert out["alpha"].item() == pytest.approx(0.5)  # the alpha this update's losses used
     assert agent.alpha.item() != pytest.approx(0.5, abs=1e-5)  # and the temperature has moved since

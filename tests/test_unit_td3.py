@@ -8,7 +8,8 @@ import math
 import pytest
 import torch
 
-from learner.td3 import TD3, Actor, Batch, Critic, TD3Params, ipe_policy_loss, policy_distance, td3_target
+from learner.nets import Batch, Critic, policy_distance
+from learner.td3 import TD3, Actor, TD3Params, ipe_policy_loss, td3_target
 
 OBS, ACT = 3, 2
 
@@ -231,7 +232,9 @@ def test_guided_step_moves_policy_toward_reference():
     batch = random_batch(32)
     d0 = agent.distance_to_ref(batch.obs)
     out = agent.update(batch, beta=1e3, guided=True)
-    assert "actor" in out and "critic" in out
+    assert {"loss/critic", "loss/policy", "q", "ipe/distance"} <= set(out)
+    # The policy step's IPE distance is measured on the batch before the step: d0 after the critic step.
+    assert out["ipe/distance"].item() == pytest.approx(d0, rel=1e-5)
     d1 = agent.distance_to_ref(batch.obs)
     assert d1 < d0
 
@@ -263,13 +266,13 @@ def test_policy_delay_and_soft_target_update():
     actor0 = agent.policy_params()
     targets0 = [p.clone() for p in agent._target]
     out = agent.update(batch, beta=1.0, guided=False)
-    assert "actor" not in out
+    assert "loss/policy" not in out
     for k, v in agent.policy_params().items():
         assert torch.equal(v, actor0[k])  # policy untouched on update 1
     for p, q in zip(agent._target, targets0, strict=True):
         assert torch.equal(p, q)  # targets untouched on update 1
     out = agent.update(batch, beta=1.0, guided=False)
-    assert "actor" in out
+    assert "loss/policy" in out
     online = list(agent.actor.parameters()) + list(agent.critic.parameters())
     for t_new, t_old, o in zip(agent._target, targets0, online, strict=True):
         torch.testing.assert_close(t_new, (1 - tau) * t_old + tau * o.detach(), rtol=1e-6, atol=1e-7)
@@ -353,7 +356,7 @@ def test_fused_update_matches_the_plain_td3_step(guided):
 
 
 def test_devices_resolve_and_cuda_is_never_required():
-    from learner.td3 import resolve_device
+    from learner.device import resolve_device
 
     assert resolve_device("cpu") == torch.device("cpu")
     assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
@@ -363,4 +366,4 @@ def test_devices_resolve_and_cuda_is_never_required():
     dev = resolve_device("auto")
     agent = TD3(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0, device=dev)
     out = agent.update(Batch(*(t.to(dev) for t in random_batch(8))), 1.0, True)
-    assert set(out) == {"critic", "actor"} and all(v.dim() == 0 for v in out.values())
+    assert set(out) == {"loss/critic", "q", "loss/policy"} and all(v.dim() == 0 for v in out.values())

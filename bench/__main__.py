@@ -185,7 +185,7 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
            "", "## 1. Learner throughput: in the running system against a tight loop", "",
            f"One learner of a real run on {cfg.env} (`deploy/local.sh --learners 1`: replay server, chief and "
            "learner processes, mini-batches over loopback Zenoh, distance reports, the period barrier and "
-           "evaluations all live) against `TD3.update` of the same code (`learner.agent.td3_from_config`, "
+           "evaluations all live) against `TD3.update` of the same code (`learner.algorithm.build_algorithm`, "
            "the learner's torch settings: 1 thread, the paper's networks, B = 100) called back to back on "
            "random mini-batches of the same shapes. With N = 1 the learner is always the best one, so "
            "neither side has the IPE term.", "",

@@ -2,8 +2,9 @@
 
 Two measurements, each in its own process so that torch's settings never leak between them:
 
-- `tight_loop`: `TD3.update`, built by the learner's own `td3_from_config` with the learner's torch
-  settings, on random mini-batches of the env's shapes, back to back; nothing else runs.
+- `tight_loop`: `TD3.update`, built as the learner builds its algorithm (`build_algorithm`, learner
+  0's seeds) with the learner's torch settings, on random mini-batches of the env's shapes, back to
+  back; nothing else runs. Each checkout is measured by its own copy of this file.
 - `system_run`: `deploy/local.sh` (replay server, chief, N learners, all real, on a loopback
   endpoint of its own), observed over Zenoh: each learner's status carries its update and env-step
   counters; the rate is taken over a window that starts after a warm-up and ends before the run
@@ -61,24 +62,21 @@ def _tight_setup(args: list[str]):
     """The tight loop's process: the learner's TD3 and torch settings; returns `run(seconds) -> dict`."""
     import torch
 
-    from learner.envs import make_env
+    from learner.algorithm import build_algorithm
+    from learner.device import configure_torch, resolve_device
+    from learner.envs import env_dims, make_env
     from learner.nets import Batch
+    from learner.seeds import LearnerSeeds
     from proto import LearnerConfig
     from proto.runtime import parse
-
-    try:
-        from learner.agent import td3_from_config
-        from learner.device import configure_torch, resolve_device
-    except ImportError:  # an older checkout (bench.compare's "before"): its learner's own construction
-        td3_from_config, configure_torch, resolve_device = _older_checkout()
 
     guided = "--guided" in args
     cfg = parse(LearnerConfig, "tight loop", [a for a in args if a != "--guided"])
     configure_torch(cfg.torch_threads)  # the learner's own settings (learner/agent.py)
-    device = resolve_device(getattr(cfg, "device", "cpu"))
-    env = make_env(cfg.env)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]  # type: ignore[index]
-    td3 = td3_from_config(cfg, obs_dim, act_dim, device)
+    device = resolve_device(cfg.device)
+    dims = env_dims(make_env(cfg.env))
+    obs_dim, act_dim = dims.obs_dim, dims.act_dim
+    td3 = build_algorithm(cfg, dims, device, LearnerSeeds.of(cfg.seed, cfg.id).update_noise)
     g = torch.Generator().manual_seed(0)
     b = cfg.batch_size
 
@@ -129,7 +127,8 @@ class TightLoop:
 
     def __init__(self, env: str, guided: bool = False, extra: Sequence[str] = (), root: Path = ROOT,
                  python: str = PY):
-        cmd = [python, str(Path(__file__).resolve()), "serve", "--env", env, *extra, *(["--guided"] if guided else [])]
+        cmd = [python, str(root / "bench" / "learner.py"), "serve", "--env", env, *extra,
+               *(["--guided"] if guided else [])]
         self.p = subprocess.Popen(cmd, cwd=root, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         if self._line() != "ready":
             raise RuntimeError("the tight-loop process did not start")
@@ -163,26 +162,11 @@ class TightLoop:
         self.close()
 
 
-def _older_checkout():
-    import torch
-
-    from learner.agent import derived_seed
-    from learner.td3 import TD3, TD3Params
-
-    def build(cfg, obs_dim, act_dim, device):
-        params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
-                           policy_delay=cfg.policy_delay, target_noise=cfg.target_noise,
-                           noise_clip=cfg.noise_clip, distance=cfg.distance)
-        return TD3(obs_dim, act_dim, params, init_seed=cfg.seed, noise_seed=derived_seed(cfg.seed, cfg.id, 1))
-
-    return build, torch.set_num_threads, lambda device: torch.device("cpu")
-
-
 def tight_loop(env: str, seconds: float, guided: bool, extra: Sequence[str] = (), root: Path = ROOT,
                python: str = PY) -> dict:
     """Updates/s of TD3.update back to back in a fresh process (see module doc)."""
-    # Run as a script with the checkout as working directory: that checkout's learner is measured.
-    cmd = [python, str(Path(__file__).resolve()), "tight", "--env", env, "--seconds", str(seconds), *extra]
+    # That checkout's own copy of this file, in that checkout: its learner is measured as it builds it.
+    cmd = [python, str(root / "bench" / "learner.py"), "tight", "--env", env, "--seconds", str(seconds), *extra]
     if guided:
         cmd.append("--guided")
     out = subprocess.run(cmd, cwd=root, capture_output=True, text=True, timeout=seconds + 300)

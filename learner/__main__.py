@@ -35,8 +35,9 @@ def main(args: list[str] | None = None) -> int:
             fail(f"the chief of run {cfg.run} did not appear within {cfg.peer_timeout:.0f} s "
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
-        from learner.agent import Learner, PeerLost
+        from learner.agent import Learner
         from learner.envproc import EnvProcessError
+        from learner.guides import PeerLost
 
         learner = Learner(cfg, session)
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))

@@ -12,11 +12,16 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from learner.envs import EnvDims
+    from proto import RunConfig
 
 from learner.nets import Batch, adam, mlp
 
@@ -26,11 +31,14 @@ from learner.nets import Batch, adam, mlp
 
 @dataclass
 class DQNParams:
-    hidden: tuple[int, ...] = (64, 64)  # SB3's default DQN net_arch
-    lr: float = 1e-3  # tuned here (SB3 rl-zoo 2.3e-3, CleanRL 2.5e-4)
-    gamma: float = 0.99
-    target_update: int = 100  # d: (theta^i)' <- theta^i every d time steps (Algorithm 3, lines 24-26); tuned here
-    loss: str = "mse"  # "mse": 1/2 (Q - y)^2 as eq. (19) prints it; "huber": smooth L1 (SB3's choice)
+    """DQN's settings; a run's come from its flags (from_config; defaults: proto/config.py)."""
+
+    hidden: tuple[int, ...]
+    lr: float
+    gamma: float
+    target_update: int  # d: (theta^i)' <- theta^i every d time steps (Algorithm 3, lines 24-26)
+    train_freq: int = 1  # f: an update on every f-th opportunity (Algorithm 3, lines 17-21)
+    loss: str = "mse"  # "mse": 1/2 (Q - y)^2 as eq. (19) prints it; "huber": smooth L1 (SB3's choice; no flag)
 
 
 class QNet(nn.Module):
@@ -139,6 +147,10 @@ class DQN:
             out["ipe/distance"] = kl.detach()
         return out
 
+    def updates_at(self, t: int, n: int) -> int:
+        """Every f-th of the run's update opportunities (module function updates_at)."""
+        return updates_at(t, n, self.p.train_freq)
+
     @torch.no_grad()
     def end_of_step(self, t: int) -> None:
         """Algorithm 3, lines 24-26: (theta^i)' <- theta^i when t = 0 mod d, after time step t's updates."""
@@ -221,3 +233,10 @@ def greedy_action(qnet: QNet, obs: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         a = int(_q_row(qnet, obs).argmax().item())
     return np.array([a], dtype=np.float32)
+
+
+def from_config(cfg: RunConfig, dims: EnvDims, device: torch.device, noise_seed: int) -> DQN:
+    """Learner i's DQN as the run's flags define it (it draws no noise in its update: no noise seed)."""
+    params = DQNParams(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, target_update=cfg.target_update,
+                       train_freq=cfg.train_freq)
+    return DQN(dims.obs_dim, dims.n_actions, params, init_seed=cfg.seed, device=device)

@@ -19,13 +19,14 @@ in-process path (tests/test_unit_envproc.py).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 import torch.multiprocessing  # noqa: F401  (registers the reductions that share a CPU tensor's memory)
 
-from learner.algos import Acting
+from learner.acting import Acting
 from learner.child import child_setup, stop_child
 
 
@@ -47,7 +48,7 @@ class ActingSpec:
 def choose_action(acting: Acting, policy, obs: np.ndarray, explore: bool, space, rng: np.random.Generator,
                   t: int, scale) -> np.ndarray:
     """a_t as D stores it (Algorithm 1-3, lines 6-10): uniform while t < T_initial (`explore`), else the
-    algorithm's exploring action (learner/algos.py), in env units (a discrete action: its index as [a]).
+    algorithm's exploring action (learner/acting.py), in env units (a discrete action: its index as [a]).
     Both acting paths call this; env.step takes `scale.step_action` of it."""
     if explore:
         return scale.store(space.sample())
@@ -86,6 +87,19 @@ def _child(conn, spec: ActingSpec, flat: torch.Tensor) -> None:
         conn.send(exc)
     finally:
         env.close()
+
+
+def env_process_wanted(cfg) -> bool:
+    """--env-process auto: on where this machine has two cores for every learner of the run (the
+    learner's updates and its acting half each get one); on a box that already runs more learners
+    than that, a second process per learner only adds switches (bench/NOTES.md)."""
+    if cfg.env_process != "auto":
+        return cfg.env_process == "on"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return cores >= 2 * cfg.learners
 
 
 def param_count(module: torch.nn.Module) -> int:

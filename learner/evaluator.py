@@ -148,3 +148,56 @@ class Evaluator:
 
     def close(self) -> None:
         stop_child(self.proc, self.conn)
+
+
+class Evaluations:
+    """Section 4.2 for one learner: every R_eval environment steps (N t), the policy as it is at that
+    instant, deterministic, `eval_episodes` episodes on a separate env copy; results published in
+    order. They run in the evaluation process unless --eval-inline or that process is gone; an
+    evaluation owed by a dead process runs inline, so none is lost."""
+
+    def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publish):
+        self.cfg = cfg
+        self.acting = acting
+        self.policy_params = policy_params  # () -> phi^i now, a CPU copy of its state dict
+        self.env = eval_env
+        self.scale = scale
+        self.seed = seed
+        self.publish = publish  # (EvalDone) -> None
+        self.index = 0
+        self.process = None if cfg.eval_inline else Evaluator(cfg.env, acting, cfg.eval_episodes)
+
+    def due(self, t: int) -> bool:
+        """Time step t crosses the next multiple of R_eval environment steps (environment steps = N t)."""
+        return (self.cfg.learners * t) // self.cfg.eval_every > self.index
+
+    def evaluate(self, t: int, index: int) -> None:
+        """Evaluation `index`: phi^i as it is now, frozen in the job."""
+        self.index = index
+        job = EvalJob(index=index, t=t, env_steps=self.cfg.learners * t, seed=self.seed + 1000 * index,
+                      params={k: v.numpy() for k, v in self.policy_params().items()})
+        if self.process is not None and self.process.alive:
+            self.process.submit(job)
+        else:
+            self._inline(job)
+
+    def _inline(self, job: EvalJob) -> None:
+        import torch
+
+        policy = self.acting.make_policy()
+        policy.load_state_dict({k: torch.from_numpy(v) for k, v in job.params.items()})
+        returns = run_episodes(self.env, self.acting, policy, self.scale, job.seed, self.cfg.eval_episodes)
+        self.publish(EvalDone(job.index, job.t, job.env_steps, returns))
+
+    def collect(self, wait: float = 0.0) -> None:
+        """Publish the results that are back (waiting up to `wait` s for all owed); run orphans inline."""
+        if self.process is None:
+            return
+        for done in (self.process.drain(wait) if wait else self.process.poll()):
+            self.publish(done)
+        for job in self.process.orphans():
+            self._inline(job)
+
+    def close(self) -> None:
+        if self.process is not None:
+            self.process.close()

@@ -29,12 +29,16 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+if TYPE_CHECKING:
+    from learner.envs import EnvDims
+    from proto import RunConfig
 
 from learner.nets import Batch, Critic, adam, mlp, policy_distance
 
@@ -44,12 +48,12 @@ class SACParams:
     """Appendix D.1's SAC settings (the reward scale there is 10 for Humanoid; 5 is SAC's default for
     the smaller MuJoCo tasks)."""
 
-    hidden: tuple[int, ...] = (256, 256)
-    lr: float = 3e-4
-    gamma: float = 0.99
-    tau: float = 5e-3
-    reward_scale: float = 5.0  # r/alpha of eq. (17)
-    distance: str = "sum"  # as td3.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
+    hidden: tuple[int, ...]
+    lr: float
+    gamma: float
+    tau: float
+    reward_scale: float  # r/alpha of eq. (17)
+    distance: str  # as nets.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
 
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -167,7 +171,7 @@ def sac_policy_loss(policy: GaussianPolicy, critic: Critic, obs: torch.Tensor, e
 
 
 class _PolicySide:
-    """What both SACs do with their policy phi alone (learner/algos.py's interface): the distance
+    """What both SACs do with their policy phi alone (learner/algorithm.py's interface): the distance
     report, phi's parameters in and out. Needs policy, ref, device, p (distance, lr), _policy_params,
     policy_opt and policy_steps."""
 
@@ -178,6 +182,10 @@ class _PolicySide:
     _policy_params: list[torch.Tensor]
     policy_opt: torch.optim.Adam
     policy_steps: int
+
+    def updates_at(self, t: int, n: int) -> int:
+        """Every opportunity updates: N per time step (Algorithm 2, lines 16-22)."""
+        return n
 
     def end_of_step(self, t: int) -> None:
         """Called once per time step by the learner loop; SAC has nothing to do there."""
@@ -290,13 +298,13 @@ class SAC2Params:
     tau = 0.02 fills the values four times as fast and balances the pole within 10k.
     """
 
-    hidden: tuple[int, ...] = (256, 256)
-    lr: float = 3e-4  # Q nets, policy and alpha alike
-    gamma: float = 0.99
-    tau: float = 5e-3
-    init_alpha: float = 1.0
-    target_entropy: float | None = None  # None: -act_dim
-    distance: str = "sum"  # as td3.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
+    hidden: tuple[int, ...]
+    lr: float  # Q nets, policy and alpha alike
+    gamma: float
+    tau: float
+    distance: str  # as nets.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
+    init_alpha: float = 1.0  # 2018b's start (no flag)
+    target_entropy: float | None = None  # None: -act_dim, 2018b's heuristic (no flag)
 
 
 def sac2_q_target(batch: Batch, policy: GaussianPolicy, critic_t: Critic, alpha: float | torch.Tensor,
@@ -454,3 +462,14 @@ def greedy_action(policy: GaussianPolicy, obs: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         a = policy.mean_action(torch.as_tensor(obs, dtype=torch.float32, device=_module_device(policy)))
     return a.cpu().numpy().astype(np.float32)
+
+
+def from_config(cfg: RunConfig, dims: EnvDims, device: torch.device, noise_seed: int) -> SAC | SAC2:
+    """Learner i's SAC as the run's flags define it: the paper's (--sac-variant v1) or the later one (v2)."""
+    if cfg.sac_variant == "v2":
+        return SAC2(dims.obs_dim, dims.act_dim, SAC2Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma,
+                                                           tau=cfg.tau, distance=cfg.distance),
+                    init_seed=cfg.seed, noise_seed=noise_seed, device=device)
+    return SAC(dims.obs_dim, dims.act_dim, SACParams(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
+                                                     reward_scale=cfg.sac_reward_scale, distance=cfg.distance),
+               init_seed=cfg.seed, noise_seed=noise_seed, device=device)

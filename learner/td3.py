@@ -9,23 +9,30 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from learner.nets import Batch, Critic, adam, mlp, policy_distance
 
+if TYPE_CHECKING:
+    from learner.envs import EnvDims
+    from proto import RunConfig
+
 
 @dataclass
 class TD3Params:
-    hidden: tuple[int, ...] = (400, 300)
-    lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.005
-    policy_delay: int = 2
-    target_noise: float = 0.2
-    noise_clip: float = 0.5
-    distance: str = "sum"  # "sum": eq. (4) as printed; "mean": per-dimension mean (P3S code)
+    """TD3's settings; a run's come from its flags (from_config; defaults: proto/config.py)."""
+
+    hidden: tuple[int, ...]
+    lr: float
+    gamma: float
+    tau: float
+    policy_delay: int  # d
+    target_noise: float  # sigma~
+    noise_clip: float  # c
+    distance: str  # "sum": eq. (4) as printed; "mean": per-dimension mean (P3S code)
 
 
 class Actor(nn.Module):
@@ -140,8 +147,12 @@ class TD3:
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs.to(self.device))
 
+    def updates_at(self, t: int, n: int) -> int:
+        """Every opportunity updates: N per time step (Algorithm 1, lines 17-24)."""
+        return n
+
     def end_of_step(self, t: int) -> None:
-        """Per-time-step work besides the updates: none for TD3 (learner/algos.py)."""
+        """Per-time-step work besides the updates: none for TD3."""
 
     def load_policy(self, params: dict[str, torch.Tensor], reset_optimizer: bool = True) -> None:
         """phi <- params, and its target phi' too (the reloading method, section 4.3; a late joiner):
@@ -164,3 +175,11 @@ class TD3:
 
     def set_reference(self, params: dict[str, torch.Tensor]) -> None:
         self.ref.load_state_dict(params)
+
+
+def from_config(cfg: RunConfig, dims: EnvDims, device: torch.device, noise_seed: int) -> TD3:
+    """Learner i's TD3 as the run's flags define it (also the benchmark's tight loop)."""
+    params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
+                       policy_delay=cfg.policy_delay, target_noise=cfg.target_noise, noise_clip=cfg.noise_clip,
+                       distance=cfg.distance)
+    return TD3(dims.obs_dim, dims.act_dim, params, init_seed=cfg.seed, noise_seed=noise_seed, device=device)

@@ -1,5 +1,5 @@
 """--algo and --method: each algorithm's defaults from the paper, the action layouts D stores, and one
-acting path for every algorithm (learner/algos.py, learner/envs.py, proto/config.py)."""
+acting path for every algorithm (learner/algorithm.py, learner/acting.py, learner/envs.py, proto/config.py)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from learner.algos import Acting, algo_from_config, updates_at
+from learner.acting import DQNActing
+from learner.algorithm import ALGORITHMS, build_acting, build_algorithm
 from learner.envproc import choose_action
-from learner.envs import ActionScale, DiscreteActions, EnvError, action_scale, make_env
+from learner.envs import ActionScale, DiscreteActions, EnvError, action_scale, env_dims, make_env
 from proto import LearnerConfig
 from proto.runtime import parse
 
@@ -72,7 +73,7 @@ def test_a_discrete_action_travels_as_its_index_in_a_float_vector():
 
 
 def test_dqn_acting_is_epsilon_greedy_from_t_initial_on():
-    acting = Acting("dqn", 4, 1, 2, (8,), eps_start=1.0, eps_end=0.0, eps_decay=100, t_initial=50)
+    acting = DQNActing(4, 2, (8,), eps_start=1.0, eps_end=0.0, eps_decay=100, t_initial=50)
     assert acting.epsilon(10) == 1.0 and acting.epsilon(50) == 1.0
     assert acting.epsilon(100) == pytest.approx(0.5) and acting.epsilon(150) == 0.0 and acting.epsilon(10**6) == 0.0
     torch.manual_seed(0)
@@ -93,11 +94,17 @@ def test_dqn_acting_is_epsilon_greedy_from_t_initial_on():
     env.close()
 
 
+def _algo(*args: str):
+    c = cfg(*args, "--hidden", "8", "8")
+    return build_algorithm(c, env_dims(make_env(c.env, c.algo)), torch.device("cpu"), 1)
+
+
 def test_dqn_updates_every_f_th_opportunity_and_the_others_every_one():
-    c = cfg("--algo", "dqn", "--train-freq", "4")
-    assert [updates_at(c, t, 1) for t in range(1, 9)] == [0, 0, 0, 1, 0, 0, 0, 1]
-    assert [updates_at(c, t, 4) for t in range(1, 4)] == [1, 1, 1]
-    assert [updates_at(cfg("--algo", "td3"), t, 4) for t in range(1, 4)] == [4, 4, 4]
+    dqn = _algo("--algo", "dqn", "--train-freq", "4")
+    assert [dqn.updates_at(t, 1) for t in range(1, 9)] == [0, 0, 0, 1, 0, 0, 0, 1]
+    assert [dqn.updates_at(t, 4) for t in range(1, 4)] == [1, 1, 1]
+    for algo in ("td3", "sac"):
+        assert [_algo("--algo", algo, "--env", "InvertedPendulum-v5").updates_at(t, 4) for t in range(1, 4)] == [4] * 3
 
 
 @pytest.mark.parametrize("algo, env, extra", [("td3", "InvertedPendulum-v5", ()), ("sac", "InvertedPendulum-v5", ()),
@@ -106,12 +113,13 @@ def test_dqn_updates_every_f_th_opportunity_and_the_others_every_one():
 def test_every_algorithm_has_the_interface_the_learner_uses(algo, env, extra):
     c = cfg("--algo", algo, "--env", env, "--hidden", "16", "16", "--batch-size", "8", *extra)
     e = make_env(env, algo)
-    obs_dim = e.observation_space.shape[0]
-    n = int(e.action_space.n) if isinstance(e.action_space, gym.spaces.Discrete) else 0
-    act_dim = 1 if n else e.action_space.shape[0]
-    a = algo_from_config(c, obs_dim, act_dim, n, torch.device("cpu"), noise_seed=1)
+    dims = env_dims(e)
+    obs_dim, act_dim, n = dims
+    assert act_dim == (1 if algo == "dqn" else e.action_space.shape[0]) and (n > 0) == (algo == "dqn")
+    assert set(ALGORITHMS) == {"td3", "sac", "dqn"}
+    a = build_algorithm(c, dims, torch.device("cpu"), 1)
     assert type(a).__name__ == {"td3": "TD3", "dqn": "DQN"}.get(algo, "SAC2" if extra else "SAC")
-    b = algo_from_config(c, obs_dim, act_dim, n, torch.device("cpu"), noise_seed=2)
+    b = build_algorithm(c, dims, torch.device("cpu"), 2)
     # Algorithm 1-3, line 1: every learner of a run starts from the same parameters
     pa, pb = a.policy_params(), b.policy_params()
     assert pa.keys() == pb.keys() and all(torch.equal(pa[k], pb[k]) for k in pa)
@@ -131,11 +139,12 @@ def test_every_algorithm_has_the_interface_the_learner_uses(algo, env, extra):
     assert a.distance_to_ref(batch.obs) > 0  # moved away from the common start
     a.set_reference(a.policy_params())
     assert a.distance_to_ref(batch.obs) == 0.0
-    b.load_policy(a.policy_params())
+    b.load_policy(a.policy_params(), reset_optimizer=True)
     pa, pb = a.policy_params(), b.policy_params()
     assert all(torch.equal(pa[k], pb[k]) for k in pa)
     # the policy module children processes rebuild takes the same parameters
-    acting = Acting(algo, obs_dim, act_dim, n, (16, 16))
+    acting = build_acting(c, dims)
+    assert acting.algo == algo
     m = acting.make_policy()
     m.load_state_dict(pa)
     x = e.reset(seed=0)[0]

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from learner.agent import derived_seed
-from learner.algos import Acting
+from learner.acting import TD3Acting
 from learner.envproc import ActingSpec, EnvProcess, EnvProcessError, choose_action
 from learner.envs import ActionScale, make_env
+from learner.seeds import derived_seed
 from learner.td3 import Actor
 
 ENV = "Hopper-v5"
@@ -44,7 +44,7 @@ def perturb(actor: Actor, seed: int) -> None:
 
 def test_the_env_process_gives_the_in_process_transitions():
     spec = ActingSpec(ENV, env_seed=7, action_seed=derived_seed(0, 1, 3), noise_seed=derived_seed(0, 1, 2),
-                      acting=Acting("td3", 11, 3, 0, (64, 64), expl_noise=0.1))
+                      acting=TD3Acting(11, 3, (64, 64), expl_noise=0.1))
     explore = [True] * 30 + [False] * 170  # T_initial = 30, then the policy plus noise
     changes = {40: 1, 41: 2, 100: 3}  # phi^i changes between time steps, as updates change it
     torch.manual_seed(0)
@@ -82,7 +82,7 @@ def test_the_env_process_gives_the_in_process_transitions():
 
 
 def test_a_dead_env_process_is_one_clear_error():
-    spec = ActingSpec(ENV, 0, 1, 2, Acting("td3", 11, 3, 0, (32,)))
+    spec = ActingSpec(ENV, 0, 1, 2, TD3Acting(11, 3, (32,), 0.1))
     proc = EnvProcess(spec, Actor(11, 3, spec.acting.hidden))
     try:
         proc.proc.kill()

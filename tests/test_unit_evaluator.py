@@ -7,13 +7,13 @@ import time
 import numpy as np
 import torch
 
-from learner.algos import Acting
+from learner.acting import TD3Acting
 from learner.envs import ActionScale, make_env
 from learner.evaluator import EvalJob, Evaluator, run_episodes
 from learner.td3 import Actor
 
 ENV, HIDDEN, EPISODES = "InvertedPendulum-v5", (16, 16), 2
-ACTING = Acting("td3", 4, 1, 0, HIDDEN)
+ACTING = TD3Acting(4, 1, HIDDEN, 0.1)
 
 
 def _policy(seed: int) -> Actor:

@@ -29,6 +29,7 @@ from proto.messages import (
     ReplayStatus,
     SampleReply,
     SampleRequest,
+    TrainStats,
     Transition,
 )
 
@@ -72,6 +73,9 @@ def samples() -> list[Message]:
         ReplayStatus(size=10, capacity=100, inserts=10, sample_requests=2, batches_served=8, insert_rate=1.5,
                      sample_rate=0.5, rejected={"transition": 2, "sample_request": 1}, obs_dim=3, act_dim=2,
                      phase="done"),
+        TrainStats(learner=1, t=500, updates=2000, updates_per_s=150.5,
+                   means={"loss/critic": 0.25, "loss/policy": -3.5, "q": 3.25, "ipe/distance": 0.04},
+                   incarnation="abc"),
     ]
 
 
@@ -102,7 +106,7 @@ def test_samples_cover_every_message_class():
 
     in_module = {c for c in all_subclasses(Message) if c.__module__ == pm.__name__}
     assert {type(m) for m in samples()} == in_module
-    assert len(in_module) == 12
+    assert len(in_module) == 13
 
 
 @pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)

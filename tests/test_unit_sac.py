@@ -1,12 +1,16 @@
 """Unit tests of learner/sac.py: the squashed Gaussian's log-prob, eq. (16) value loss, eq. (17) target
-and Q loss, eq. (18) IPE policy loss (hand-computed on hand-set networks) and the SAC class (identical
-initialisation and updates, the IPE term's pull, eq. (15), policy loading, distance report); then the
-later SAC2 (Haarnoja et al. 2018b): its soft Q target, policy loss with and without the IPE term and
-temperature loss by hand, and the SAC2 class (the same properties as SAC's, Polyak Q targets, alpha)."""
+and Q loss, eq. (18) IPE policy loss (hand-computed on hand-set networks) and acting; then the later
+SAC2's (Haarnoja et al. 2018b) soft Q target, policy loss with and without the IPE term and temperature
+loss by hand; then the two classes, SAC and SAC2 alike (identical initialisation and updates, the IPE
+term's pull, the target step of eq. (15) / the Polyak Q targets, policy loading, distance report), and
+what only SAC2 has (alpha)."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -184,11 +188,11 @@ def h_v(s):
     return relu(s[0]) - 2 * relu(s[1] - 0.5) + 0.3
 
 
-def h_sample(s, e):
-    """(a, log pi(a|s)) for one state, straight from the definitions."""
+def h_sample(s, e, dmu0=0.0):
+    """(a, log pi(a|s)) for one state, straight from the definitions; dmu0 shifts the first mean."""
     mu, ls = h_mu(s)
     a, logp = [], 0.0
-    for m, l_, x in zip(mu, ls, e, strict=True):
+    for m, l_, x in zip([mu[0] + dmu0, mu[1]], ls, e, strict=True):
         u = m + math.exp(l_) * x
         a.append(math.tanh(u))
         logp += -0.5 * x * x - l_ - HALF_LOG_2PI - math.log(1 - math.tanh(u) ** 2)
@@ -347,256 +351,6 @@ def test_policy_loss_ipe_gradient_wrt_pre_tanh_mean():
     torch.testing.assert_close((g_full - g_plain)[2:], torch.zeros(2, dtype=torch.float64), rtol=0, atol=1e-12)
 
 
-# --- the SAC class -------------------------------------------------------------------------------
-
-def all_nets(agent: SAC) -> list[torch.nn.Module]:
-    return [agent.policy, agent.value, agent.value_t, agent.critic, agent.ref]
-
-
-def test_same_init_seed_gives_identical_networks_and_equal_targets():
-    torch.manual_seed(123)
-    a = SAC(OBS, ACT, tiny_params(), init_seed=7, noise_seed=1)
-    torch.rand(100)  # disturb the global RNG in between
-    b = SAC(OBS, ACT, tiny_params(), init_seed=7, noise_seed=2)
-    for ma, mb in zip(all_nets(a), all_nets(b), strict=True):
-        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
-            assert torch.equal(pa, pb)
-    # the target V and the reference pi^b start equal to V and pi
-    for po, pt in zip(a.value.parameters(), a.value_t.parameters(), strict=True):
-        assert torch.equal(po, pt)
-    for k, v in a.policy_params().items():
-        assert torch.equal(v, a.ref.state_dict()[k])
-    assert not any(p.requires_grad for p in [*a.value_t.parameters(), *a.ref.parameters()])
-    c = SAC(OBS, ACT, tiny_params(), init_seed=8, noise_seed=1)
-    assert not torch.equal(c.policy_params()["net.0.weight"], a.policy_params()["net.0.weight"])
-    # building a SAC leaves the global generator where it was
-    torch.manual_seed(5)
-    x = torch.rand(3)
-    torch.manual_seed(5)
-    SAC(OBS, ACT, tiny_params(), init_seed=9, noise_seed=9)
-    assert torch.equal(torch.rand(3), x)
-
-
-def test_update_returns_detached_scalars_and_counts():
-    agent = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
-    out = agent.update(random_batch(8), 1.0, True)
-    assert set(out) == {"loss/value", "loss/q", "loss/policy", "q", "ipe/distance"}  # guided: the IPE distance too
-    assert all(v.dim() == 0 and not v.requires_grad and torch.isfinite(v) for v in out.values())
-    agent.update(random_batch(8, seed=1), 1.0, False)
-    assert agent.updates == 2 and agent.policy_steps == 2
-    agent.end_of_step(5)  # a no-op
-    assert agent.updates == 2 and agent.policy_steps == 2
-
-
-def test_same_seeds_identical_after_updates_bit_for_bit():
-    batches = [random_batch(32, seed=s) for s in range(5)]
-    a = SAC(OBS, ACT, tiny_params(), init_seed=3, noise_seed=11)
-    b = SAC(OBS, ACT, tiny_params(), init_seed=3, noise_seed=11)
-    c = SAC(OBS, ACT, tiny_params(), init_seed=3, noise_seed=12)
-    ref = {k: v + 0.3 for k, v in a.policy_params().items()}
-    for ag in (a, b, c):
-        ag.set_reference(ref)
-    for k, batch in enumerate(batches):
-        oa, ob = a.update(batch, 2.0, k % 2 == 0), b.update(batch, 2.0, k % 2 == 0)
-        c.update(batch, 2.0, k % 2 == 0)
-        for key in oa:
-            assert torch.equal(oa[key], ob[key])
-    for ma, mb in zip(all_nets(a), all_nets(b), strict=True):
-        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
-            assert torch.equal(pa, pb)
-    # the noise seed drives the samples a ~ pi: another noise seed gives another policy
-    assert not torch.equal(a.policy.net[0].weight, c.policy.net[0].weight)
-    # and the updates did change the networks
-    fresh = SAC(OBS, ACT, tiny_params(), init_seed=3, noise_seed=11)
-    for m, f in zip(all_nets(a)[:4], all_nets(fresh)[:4], strict=True):
-        assert not torch.equal(next(m.parameters()), next(f.parameters()))
-
-
-def pure_losses(agent: SAC, batch: Batch, eps: torch.Tensor, beta: float, guided: bool):
-    p = agent.p
-    y = sac_q_target(batch, agent.value_t, p.gamma, p.reward_scale)
-    lv = sac_value_loss(agent.value, agent.policy, agent.critic, batch.obs, eps)
-    lq = sac_q_loss(agent.critic, batch, y)
-    ref = agent.ref.mean_action(batch.obs).detach() if guided else None
-    lp, _ = sac_policy_loss(agent.policy, agent.critic, batch.obs, eps, ref, beta, p.distance)
-    return lv, lq, lp
-
-
-def test_update_gradients_are_each_losses_own():
-    """After update, psi holds the gradient of (16) only, theta of (17) only, phi of (18) only: in
-    particular (18)'s gradient, which does reach theta through Q-bar, is not added to theta's."""
-    batch, beta, seed = random_batch(16), 4.0, 21
-    agent = SAC(OBS, ACT, tiny_params(), init_seed=2, noise_seed=seed)
-    plain = SAC(OBS, ACT, tiny_params(), init_seed=2, noise_seed=seed)
-    ref = {k: v - 0.2 for k, v in agent.policy_params().items()}
-    agent.set_reference(ref)
-    plain.set_reference(ref)
-    out = agent.update(batch, beta, True)
-    eps = torch.randn((16, ACT), generator=torch.Generator().manual_seed(seed))
-    lv, lq, lp = pure_losses(plain, batch, eps, beta, True)
-    assert out["loss/value"].item() == pytest.approx(lv.item(), rel=1e-6)
-    assert out["loss/q"].item() == pytest.approx(lq.item(), rel=1e-6)
-    assert out["loss/policy"].item() == pytest.approx(lp.item(), rel=1e-6)
-    for loss, mod_agent, mod_plain in ((lv, agent.value, plain.value), (lq, agent.critic, plain.critic),
-                                       (lp, agent.policy, plain.policy)):
-        expected = torch.autograd.grad(loss, list(mod_plain.parameters()), retain_graph=True)
-        for p, g in zip(mod_agent.parameters(), expected, strict=True):
-            assert p.grad is not None
-            torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-7)
-    # (18) does depend on theta, so the check above is not vacuous
-    g_theta = torch.autograd.grad(lp, list(plain.critic.parameters()), allow_unused=True)
-    assert any(g is not None and torch.count_nonzero(g) > 0 for g in g_theta)
-
-
-@pytest.mark.parametrize("guided", [False, True])
-def test_update_matches_the_plain_sac_step(guided):
-    """The update is (16), (17), (18) from the start-of-update parameters, three Adam steps, then (15),
-    written the plain way (the pure loss functions, single-tensor Adam, a loop for eq. (15))."""
-    batches = [random_batch(32, seed=s) for s in range(6)]
-    fast = SAC(OBS, ACT, tiny_params(tau=0.05), init_seed=3, noise_seed=5)
-    plain = SAC(OBS, ACT, tiny_params(tau=0.05), init_seed=3, noise_seed=5)
-    for agent in (fast, plain):
-        agent.set_reference({k: v + 0.1 for k, v in agent.policy_params().items()})
-    for b in batches:
-        fast.update(b, 2.0, guided)
-    p = plain.p
-    mods = (plain.value, plain.critic, plain.policy)
-    opts = [torch.optim.Adam(m.parameters(), lr=p.lr, foreach=False) for m in mods]
-    g = torch.Generator().manual_seed(5)
-    for b in batches:
-        eps = torch.randn((32, ACT), generator=g)
-        losses = pure_losses(plain, b, eps, 2.0, guided)
-        grads = [torch.autograd.grad(loss, list(m.parameters()), retain_graph=True)
-                 for loss, m in zip(losses, mods, strict=True)]
-        for m, gs, opt in zip(mods, grads, opts, strict=True):
-            for prm, gr in zip(m.parameters(), gs, strict=True):
-                prm.grad = gr
-            opt.step()
-        with torch.no_grad():
-            for o, t in zip(plain.value.parameters(), plain.value_t.parameters(), strict=True):
-                t.mul_(1 - p.tau).add_(p.tau * o)
-    for name in ("policy", "value", "value_t", "critic"):
-        for a, b_ in zip(getattr(fast, name).parameters(), getattr(plain, name).parameters(), strict=True):
-            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6, msg=name)
-
-
-def far_reference(agent: SAC) -> dict[str, torch.Tensor]:
-    """pi^b with the mean outputs' bias moved by +-2: mean actions near +-tanh(2) = +-0.96."""
-    ref = agent.policy_params()
-    last = max(k for k in ref if k.endswith(".bias"))
-    ref[last][:ACT] += torch.tensor([2.0, -2.0])
-    return ref
-
-
-def test_guided_update_pulls_the_mean_action_toward_the_reference():
-    batches = [random_batch(32, seed=s) for s in range(20)]
-    obs = torch.cat([b.obs for b in batches])
-    runs = {}
-    for guided in (False, True):
-        ag = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
-        ag.set_reference(far_reference(ag))
-        d0 = ag.distance_to_ref(obs)
-        for b in batches:
-            ag.update(b, 50.0, guided)
-        runs[guided] = ag.distance_to_ref(obs)
-    assert d0 > 0.5
-    assert runs[True] < d0
-    assert runs[True] < runs[False] - 0.02
-
-
-def test_guided_with_zero_beta_equals_unguided():
-    batch = random_batch(16)
-    agents = []
-    for beta, guided in ((0.0, True), (1e3, False)):
-        ag = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=4)
-        ag.set_reference(far_reference(ag))
-        ag.update(batch, beta, guided)
-        agents.append(ag)
-    for k, v in agents[0].policy_params().items():
-        assert torch.equal(v, agents[1].policy_params()[k])
-    ag = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=4)
-    ag.set_reference(far_reference(ag))
-    ag.update(batch, 1e3, True)
-    assert any(not torch.equal(v, agents[0].policy_params()[k]) for k, v in ag.policy_params().items())
-
-
-def test_target_value_moves_by_tau():
-    tau = 0.1
-    agent = SAC(OBS, ACT, tiny_params(tau=tau), init_seed=0, noise_seed=0)
-    agent.update(random_batch(8), 1.0, False)  # value_t and value now differ
-    target0, value0 = params_of(agent.value_t), params_of(agent.value)
-    assert any(not torch.equal(t, v) for t, v in zip(target0, value0, strict=True))
-    agent.update(random_batch(8, seed=1), 1.0, False)
-    value1 = params_of(agent.value)
-    assert any(not torch.equal(a, b) for a, b in zip(value0, value1, strict=True))
-    for t1, t0, v1 in zip(agent.value_t.parameters(), target0, value1, strict=True):
-        # psi' <- (1 - tau) psi' + tau psi, with psi after this update's step (eq. (15))
-        torch.testing.assert_close(t1, (1 - tau) * t0 + tau * v1, rtol=1e-6, atol=1e-8)
-    # the modules are the ones moved (not only the cached lists)
-    assert agent._target[0] is agent.value_t.net[0].weight
-
-
-def test_load_policy_replaces_phi_and_resets_its_optimiser_only():
-    agent = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
-    for s in range(3):
-        agent.update(random_batch(8, seed=s), 1.0, False)
-    new = SAC(OBS, ACT, tiny_params(), init_seed=9, noise_seed=0).policy_params()
-    vq_before = params_of(agent.value, agent.value_t, agent.critic)
-    value_opt, critic_opt = agent.value_opt, agent.critic_opt
-    steps = agent.policy_steps
-    assert len(agent.policy_opt.state) == len(list(agent.policy.parameters()))
-    agent.load_policy(new)
-    got = agent.policy_params()
-    assert got.keys() == new.keys()
-    assert all(torch.equal(got[k], new[k]) for k in new)
-    assert len(agent.policy_opt.state) == 0  # a fresh Adam
-    assert agent.policy_steps == steps + 1
-    for a, b in zip(vq_before, params_of(agent.value, agent.value_t, agent.critic), strict=True):
-        assert torch.equal(a, b)
-    assert agent.value_opt is value_opt and agent.critic_opt is critic_opt
-    assert all(int(s["step"]) == 3 for s in critic_opt.state.values())
-    # the fresh optimiser drives the policy's own parameters
-    agent.update(random_batch(8, seed=5), 1.0, False)
-    assert any(not torch.equal(agent.policy_params()[k], new[k]) for k in new)
-    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
-    # reset_optimizer=False keeps the moments
-    agent.load_policy(new, reset_optimizer=False)
-    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
-    assert all(torch.equal(agent.policy_params()[k], new[k]) for k in new)
-
-
-def test_distance_to_ref_report():
-    agent = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
-    obs = torch.randn(9, OBS, generator=torch.Generator().manual_seed(1))
-    assert agent.distance_to_ref(obs) == 0.0  # pi^b starts at the common initialisation
-    other = SAC(OBS, ACT, tiny_params(), init_seed=1, noise_seed=0)
-    agent.set_reference(other.policy_params())
-    with torch.no_grad():
-        expected = policy_distance(torch.tanh(agent.policy(obs)[0]), torch.tanh(other.policy(obs)[0])).mean()
-    assert expected.item() > 0
-    assert agent.distance_to_ref(obs) == pytest.approx(expected.item(), rel=1e-6)
-    for s in range(3):
-        agent.update(random_batch(8, seed=s), 1.0, True)
-    assert agent.distance_to_ref(obs) > 0
-    agent.set_reference(agent.policy_params())
-    assert agent.distance_to_ref(obs) == 0.0
-    # "mean" divides by act_dim
-    m = SAC(OBS, ACT, tiny_params(distance="mean"), init_seed=0, noise_seed=0)
-    s_ = SAC(OBS, ACT, tiny_params(distance="sum"), init_seed=0, noise_seed=0)
-    for ag in (m, s_):
-        ag.set_reference(other.policy_params())
-    assert m.distance_to_ref(obs) == pytest.approx(s_.distance_to_ref(obs) / ACT, rel=1e-6)
-
-
-def test_policy_params_is_a_detached_copy():
-    agent = SAC(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0)
-    snap = agent.policy_params()
-    assert all(not v.requires_grad for v in snap.values())
-    with torch.no_grad():
-        agent.policy.net[0].weight.add_(1.0)
-    assert not torch.equal(snap["net.0.weight"], agent.policy.state_dict()["net.0.weight"])
-
-
 # --- acting --------------------------------------------------------------------------------------
 
 def test_explore_and_greedy_actions_by_hand():
@@ -665,11 +419,11 @@ def test_sac2_q_target_by_hand_with_alpha_entropy_and_termination():
     torch.testing.assert_close(y_t, t64(expected), rtol=0, atol=1e-12)
 
 
-def h_sac2_policy_terms(alpha: float) -> tuple[float, list[float]]:
+def h_sac2_policy_terms(alpha: float, dmu0: float = 0.0) -> tuple[float, list[float]]:
     """E[alpha log pi(a|s) - min_j Q_j(s, a)] over S with EPS, and the per-state log pi, by hand."""
     vals, logps = [], []
     for s, e in zip(S, EPS, strict=True):
-        a, logp = h_sample(s, e)
+        a, logp = h_sample(s, e, dmu0)
         vals.append(alpha * logp - min(h_q1(s, a), h_q2(s, a)))
         logps.append(logp)
     return sum(vals) / 3, logps
@@ -707,22 +461,9 @@ def test_sac2_policy_loss_gradient_reaches_phi_through_the_sample():
     pol = hand_policy()
     loss, _, _ = sac2_policy_loss(pol, hand_critic(), t64(S), t64(EPS), alpha, None, beta=0.0)
     g = torch.autograd.grad(loss, pol.net[0].bias)[0]
-
-    def hand_loss(db0: float) -> float:
-        vals = []
-        for s, e in zip(S, EPS, strict=True):
-            mu, ls = h_mu(s)
-            mu = [mu[0] + db0, mu[1]]
-            a, logp = [], 0.0
-            for m, l_, x in zip(mu, ls, e, strict=True):
-                u = m + math.exp(l_) * x
-                a.append(math.tanh(u))
-                logp += -0.5 * x * x - l_ - HALF_LOG_2PI - math.log(1 - math.tanh(u) ** 2)
-            vals.append(alpha * logp - min(h_q1(s, a), h_q2(s, a)))
-        return sum(vals) / 3
-
     h = 1e-6
-    assert g[0].item() == pytest.approx((hand_loss(h) - hand_loss(-h)) / (2 * h), abs=1e-6)
+    fd = (h_sac2_policy_terms(alpha, h)[0] - h_sac2_policy_terms(alpha, -h)[0]) / (2 * h)
+    assert g[0].item() == pytest.approx(fd, abs=1e-6)
 
 
 def test_sac2_alpha_loss_value_and_gradient_sign():
@@ -749,7 +490,10 @@ def test_sac2_alpha_loss_value_and_gradient_sign():
     assert g.item() == 0.0
 
 
-# --- the SAC2 class ------------------------------------------------------------------------------
+# --- the two classes: each test runs for SAC and for SAC2 -----------------------------------------
+# Both share _PolicySide (the distance report, phi in and out) and the shape of update: losses from
+# the start-of-update parameters, one Adam step each, then a Polyak step of the target. What differs is
+# one row of KINDS: which networks there are, which loss trains which parameters, the pure losses.
 
 def tiny_params2(**kw) -> SAC2Params:
     base = dict(hidden=(8,), lr=1e-3, gamma=0.99, tau=0.005, init_alpha=1.0, target_entropy=None, distance="sum")
@@ -757,14 +501,331 @@ def tiny_params2(**kw) -> SAC2Params:
     return SAC2Params(**base)
 
 
-def all_nets2(agent: SAC2) -> list[torch.nn.Module]:
-    return [agent.policy, agent.critic, agent.critic_t, agent.ref]
+def sac_losses(agent: SAC, batch: Batch, g: torch.Generator, beta: float, guided: bool) -> dict[str, torch.Tensor]:
+    """(16), (17), (18) by the pure functions, on the eps update draws from its noise generator `g`."""
+    p, obs = agent.p, batch.obs
+    eps = torch.randn((obs.shape[0], ACT), generator=g)
+    y = sac_q_target(batch, agent.value_t, p.gamma, p.reward_scale)
+    ref = agent.ref.mean_action(obs).detach() if guided else None
+    return {"loss/value": sac_value_loss(agent.value, agent.policy, agent.critic, obs, eps),
+            "loss/q": sac_q_loss(agent.critic, batch, y),
+            "loss/policy": sac_policy_loss(agent.policy, agent.critic, obs, eps, ref, beta, p.distance)[0]}
 
+
+def sac2_losses(agent: SAC2, batch: Batch, g: torch.Generator, beta: float, guided: bool) -> dict[str, torch.Tensor]:
+    """The Q, policy and temperature losses by the pure functions, on eps' then eps as update draws them
+    from `g`; and log pi(a|s) of the sample."""
+    p, obs = agent.p, batch.obs
+    eps_next, eps = torch.randn((obs.shape[0], ACT), generator=g), torch.randn((obs.shape[0], ACT), generator=g)
+    alpha = agent.log_alpha.detach().exp()
+    y = sac2_q_target(batch, agent.policy, agent.critic_t, alpha, p.gamma, eps_next)
+    ref = agent.ref.mean_action(obs).detach() if guided else None
+    lp, _, log_pi = sac2_policy_loss(agent.policy, agent.critic, obs, eps, alpha, ref, beta, p.distance)
+    return {"loss/q": sac_q_loss(agent.critic, batch, y), "loss/policy": lp,
+            "loss/alpha": sac2_alpha_loss(agent.log_alpha, log_pi, agent.target_entropy), "log_pi": log_pi}
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One of the two classes, as the tests of both see it."""
+
+    cls: type[SAC] | type[SAC2]
+    params: Callable[..., SACParams | SAC2Params]
+    trained: tuple[str, ...]  # the networks update changes, policy first (the reference pi^b aside)
+    online: str  # the network whose Polyak average is `target`
+    target: str
+    others: tuple[str, ...]  # the optimisers besides the policy's
+    scalars: tuple[str, ...]  # trained tensors outside the networks
+    out: frozenset[str]  # update's keys, guided
+    losses: Callable[..., dict[str, torch.Tensor]]  # the pure losses as update computes them
+    groups: Callable[[Any], dict[str, list[torch.Tensor]]]  # update's loss key -> the parameters it trains
+
+    def make(self, init_seed: int, noise_seed: int, init_alpha: float = 1.0, **kw: Any) -> SAC | SAC2:
+        """init_alpha: SAC2's starting temperature (SAC's is fixed, folded into reward_scale: unused)."""
+        if self.cls is SAC2:
+            kw["init_alpha"] = init_alpha
+        return self.cls(OBS, ACT, self.params(**kw), init_seed=init_seed, noise_seed=noise_seed)
+
+    def nets(self, agent: SAC | SAC2) -> list[torch.nn.Module]:
+        return [getattr(agent, name) for name in (*self.trained, "ref")]
+
+
+def plist(m: torch.nn.Module) -> list[torch.Tensor]:
+    return list(m.parameters())
+
+
+KINDS = {
+    "SAC": Kind(SAC, tiny_params, trained=("policy", "value", "value_t", "critic"), online="value", target="value_t",
+                others=("value_opt", "critic_opt"), scalars=(),
+                out=frozenset({"loss/value", "loss/q", "loss/policy", "q", "ipe/distance"}), losses=sac_losses,
+                groups=lambda ag: {"loss/value": plist(ag.value), "loss/q": plist(ag.critic),
+                                   "loss/policy": plist(ag.policy)}),
+    "SAC2": Kind(SAC2, tiny_params2, trained=("policy", "critic", "critic_t"), online="critic", target="critic_t",
+                 others=("critic_opt", "alpha_opt"), scalars=("log_alpha",),
+                 out=frozenset({"loss/q", "loss/policy", "loss/alpha", "alpha", "ipe/distance"}), losses=sac2_losses,
+                 groups=lambda ag: {"loss/q": plist(ag.critic), "loss/policy": plist(ag.policy),
+                                    "loss/alpha": [ag.log_alpha]}),
+}
+
+
+@pytest.fixture(params=list(KINDS.values()), ids=list(KINDS))
+def kind(request: pytest.FixtureRequest) -> Kind:
+    return request.param
+
+
+def test_same_init_seed_gives_identical_networks_and_equal_targets(kind):
+    torch.manual_seed(123)
+    a = kind.make(init_seed=7, noise_seed=1)
+    torch.rand(100)  # disturb the global RNG in between
+    b = kind.make(init_seed=7, noise_seed=2)
+    for ma, mb in zip(kind.nets(a), kind.nets(b), strict=True):
+        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
+            assert torch.equal(pa, pb)
+    # the target (SAC's V_psi', SAC2's Q nets') and the reference pi^b start equal to their networks
+    target = getattr(a, kind.target)
+    for po, pt in zip(getattr(a, kind.online).parameters(), target.parameters(), strict=True):
+        assert torch.equal(po, pt)
+    for k, v in a.policy_params().items():
+        assert torch.equal(v, a.ref.state_dict()[k])
+    assert not any(p.requires_grad for p in [*target.parameters(), *a.ref.parameters()])
+    c = kind.make(init_seed=8, noise_seed=1)
+    assert not torch.equal(c.policy_params()["net.0.weight"], a.policy_params()["net.0.weight"])
+    # building one leaves the global generator where it was
+    torch.manual_seed(5)
+    x = torch.rand(3)
+    torch.manual_seed(5)
+    kind.make(init_seed=9, noise_seed=9)
+    assert torch.equal(torch.rand(3), x)
+
+
+def test_update_returns_detached_scalars_and_counts(kind):
+    agent = kind.make(init_seed=0, noise_seed=0, init_alpha=0.5)
+    out = agent.update(random_batch(8), 1.0, True)
+    assert set(out) == kind.out  # guided: the IPE distance too
+    assert all(v.dim() == 0 and not v.requires_grad and torch.isfinite(v) for v in out.values())
+    agent.update(random_batch(8, seed=1), 1.0, False)
+    assert agent.updates == 2 and agent.policy_steps == 2
+    agent.end_of_step(5)  # a no-op
+    assert agent.updates == 2 and agent.policy_steps == 2
+
+
+def test_same_seeds_identical_after_updates_bit_for_bit(kind):
+    batches = [random_batch(32, seed=s) for s in range(5)]
+    a = kind.make(init_seed=3, noise_seed=11)
+    b = kind.make(init_seed=3, noise_seed=11)
+    c = kind.make(init_seed=3, noise_seed=12)
+    ref = {k: v + 0.3 for k, v in a.policy_params().items()}
+    for ag in (a, b, c):
+        ag.set_reference(ref)
+    for k, batch in enumerate(batches):
+        oa, ob = a.update(batch, 2.0, k % 2 == 0), b.update(batch, 2.0, k % 2 == 0)
+        c.update(batch, 2.0, k % 2 == 0)
+        for key in oa:
+            assert torch.equal(oa[key], ob[key])
+    for ma, mb in zip(kind.nets(a), kind.nets(b), strict=True):
+        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
+            assert torch.equal(pa, pb)
+    assert all(torch.equal(getattr(a, name), getattr(b, name)) for name in kind.scalars)
+    # the noise seed drives the samples a ~ pi: another noise seed gives another policy
+    assert not torch.equal(a.policy.net[0].weight, c.policy.net[0].weight)
+    # and the updates did change the networks (and SAC2's log alpha)
+    fresh = kind.make(init_seed=3, noise_seed=11)
+    for m, f in zip(kind.nets(a)[:-1], kind.nets(fresh)[:-1], strict=True):
+        assert not torch.equal(next(m.parameters()), next(f.parameters()))
+    assert not any(torch.equal(getattr(a, name), getattr(fresh, name)) for name in kind.scalars)
+
+
+def test_update_losses_and_gradients_are_each_losses_own(kind):
+    """update's losses are the pure functions' on the noise seed's eps, and each parameter holds its own
+    loss's gradient only: SAC's psi that of (16), theta of (17), phi of (18); SAC2's theta the Q loss's,
+    phi the policy loss's, log alpha the temperature loss's. In particular the policy loss's gradient,
+    which does reach theta through Q-bar, is not added to theta's."""
+    batch, beta, seed = random_batch(16), 4.0, 21
+    agent = kind.make(init_seed=2, noise_seed=seed, init_alpha=0.7)
+    plain = kind.make(init_seed=2, noise_seed=seed, init_alpha=0.7)
+    ref = {k: v - 0.2 for k, v in agent.policy_params().items()}
+    agent.set_reference(ref)
+    plain.set_reference(ref)
+    out = agent.update(batch, beta, True)
+    losses = kind.losses(plain, batch, torch.Generator().manual_seed(seed), beta, True)
+    got, want = kind.groups(agent), kind.groups(plain)
+    for key, params in want.items():
+        assert out[key].item() == pytest.approx(losses[key].item(), rel=1e-6)
+        expected = torch.autograd.grad(losses[key], params, retain_graph=True)
+        for p, g in zip(got[key], expected, strict=True):
+            assert p.grad is not None
+            torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-7)
+    if kind.cls is SAC2:  # the temperature's gradient, -(E[log pi] + H-bar) (2018b eq. (18))
+        expected_alpha = -(losses["log_pi"].mean().item() + agent.target_entropy)
+        assert agent.log_alpha.grad.item() == pytest.approx(expected_alpha, rel=1e-6)
+    # the policy loss does depend on theta, so the check above is not vacuous
+    g_theta = torch.autograd.grad(losses["loss/policy"], plist(plain.critic), allow_unused=True)
+    assert any(g is not None and torch.count_nonzero(g) > 0 for g in g_theta)
+    assert all(p.grad is None for p in [*getattr(agent, kind.target).parameters(), *agent.ref.parameters()])
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_update_matches_the_plain_step(kind, guided):
+    """The update is its losses ((16), (17), (18) for SAC; Q, policy, temperature for SAC2) from the
+    start-of-update parameters, one Adam step each, then the target step (eq. (15); SAC2: the Q
+    targets'), written the plain way (the pure loss functions, single-tensor Adam, a loop)."""
+    batches = [random_batch(32, seed=s) for s in range(6)]
+    fast = kind.make(init_seed=3, noise_seed=5, init_alpha=0.3, tau=0.05)
+    plain = kind.make(init_seed=3, noise_seed=5, init_alpha=0.3, tau=0.05)
+    for agent in (fast, plain):
+        agent.set_reference({k: v + 0.1 for k, v in agent.policy_params().items()})
+    for b in batches:
+        fast.update(b, 2.0, guided)
+    p, groups = plain.p, kind.groups(plain)
+    opts = [torch.optim.Adam(ps, lr=p.lr, foreach=False) for ps in groups.values()]
+    g = torch.Generator().manual_seed(5)
+    for b in batches:
+        losses = kind.losses(plain, b, g, 2.0, guided)
+        grads = [torch.autograd.grad(losses[key], ps, retain_graph=True) for key, ps in groups.items()]
+        for ps, gs, opt in zip(groups.values(), grads, opts, strict=True):
+            for prm, gr in zip(ps, gs, strict=True):
+                prm.grad = gr
+            opt.step()
+        with torch.no_grad():
+            online, target = getattr(plain, kind.online), getattr(plain, kind.target)
+            for o, t in zip(online.parameters(), target.parameters(), strict=True):
+                t.mul_(1 - p.tau).add_(p.tau * o)
+    for name in kind.trained:
+        for a, b_ in zip(getattr(fast, name).parameters(), getattr(plain, name).parameters(), strict=True):
+            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6, msg=name)
+    for name in kind.scalars:
+        torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-6, atol=1e-7)
+
+
+def far_reference(agent: SAC | SAC2) -> dict[str, torch.Tensor]:
+    """pi^b with the mean outputs' bias moved by +-2: mean actions near +-tanh(2) = +-0.96."""
+    ref = agent.policy_params()
+    last = max(k for k in ref if k.endswith(".bias"))
+    ref[last][:ACT] += torch.tensor([2.0, -2.0])
+    return ref
+
+
+def test_guided_update_pulls_the_mean_action_toward_the_reference(kind):
+    batches = [random_batch(32, seed=s) for s in range(20)]
+    obs = torch.cat([b.obs for b in batches])
+    runs = {}
+    for guided in (False, True):
+        ag = kind.make(init_seed=0, noise_seed=0)
+        ag.set_reference(far_reference(ag))
+        d0 = ag.distance_to_ref(obs)
+        for b in batches:
+            ag.update(b, 50.0, guided)
+        runs[guided] = ag.distance_to_ref(obs)
+    assert d0 > 0.5
+    assert runs[True] < d0
+    assert runs[True] < runs[False] - 0.02
+
+
+def test_guided_with_zero_beta_equals_unguided(kind):
+    batch = random_batch(16)
+    agents = []
+    for beta, guided in ((0.0, True), (1e3, False), (1e3, True)):
+        ag = kind.make(init_seed=0, noise_seed=4)
+        ag.set_reference(far_reference(ag))
+        ag.update(batch, beta, guided)
+        agents.append(ag.policy_params())
+    assert all(torch.equal(v, agents[1][k]) for k, v in agents[0].items())
+    assert any(not torch.equal(v, agents[0][k]) for k, v in agents[2].items())  # while beta > 0 does pull
+
+
+def test_target_moves_by_tau(kind):
+    tau = 0.1
+    agent = kind.make(init_seed=0, noise_seed=0, tau=tau)
+    online, target = getattr(agent, kind.online), getattr(agent, kind.target)
+    agent.update(random_batch(8), 1.0, False)  # the target and its network now differ
+    target0, online0 = params_of(target), params_of(online)
+    assert any(not torch.equal(t, v) for t, v in zip(target0, online0, strict=True))
+    agent.update(random_batch(8, seed=1), 1.0, False)
+    online1 = params_of(online)
+    assert any(not torch.equal(a, b) for a, b in zip(online0, online1, strict=True))
+    for t1, t0, v1 in zip(target.parameters(), target0, online1, strict=True):
+        # psi' <- (1 - tau) psi' + tau psi, with psi after this update's step (eq. (15)); SAC2's Q targets
+        # alike: bit for bit the lerp t' + tau (v - t'), and (1 - tau) t' + tau v to rounding
+        assert torch.equal(t1, torch.lerp(t0, v1, tau))
+        torch.testing.assert_close(t1, (1 - tau) * t0 + tau * v1, rtol=1e-6, atol=1e-8)
+    # the modules are the ones moved (not only the cached lists), and only they: no policy target
+    assert all(a is b for a, b in zip(agent._target, target.parameters(), strict=True))
+    assert all(a is b for a, b in zip(agent._online, online.parameters(), strict=True))
+
+
+def test_load_policy_replaces_phi_and_resets_its_optimiser_only(kind):
+    agent = kind.make(init_seed=0, noise_seed=0)
+    for s in range(3):
+        agent.update(random_batch(8, seed=s), 1.0, False)
+    new = kind.make(init_seed=9, noise_seed=0).policy_params()
+
+    def rest() -> list[torch.Tensor]:  # SAC: V, V', Q; SAC2: Q, Q', log alpha
+        nets = [getattr(agent, name) for name in kind.trained if name != "policy"]
+        return params_of(*nets) + [getattr(agent, name).detach().clone() for name in kind.scalars]
+
+    rest_before, others = rest(), [getattr(agent, name) for name in kind.others]
+    steps = agent.policy_steps
+    assert len(agent.policy_opt.state) == len(list(agent.policy.parameters()))
+    agent.load_policy(new)
+    got = agent.policy_params()
+    assert got.keys() == new.keys()
+    assert all(torch.equal(got[k], new[k]) for k in new)  # bit-equal
+    assert len(agent.policy_opt.state) == 0  # a fresh Adam
+    assert agent.policy_steps == steps + 1
+    for a, b in zip(rest_before, rest(), strict=True):
+        assert torch.equal(a, b)
+    # the other optimisers are the same, their moments 3 steps old
+    assert all(getattr(agent, name) is o for name, o in zip(kind.others, others, strict=True))
+    for o in others:
+        assert [int(o.state[p]["step"]) for p in o.param_groups[0]["params"]] == [3] * len(o.param_groups[0]["params"])
+    # the fresh optimiser drives the policy's own parameters
+    agent.update(random_batch(8, seed=5), 1.0, False)
+    assert any(not torch.equal(agent.policy_params()[k], new[k]) for k in new)
+    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
+    # reset_optimizer=False keeps the moments
+    agent.load_policy(new, reset_optimizer=False)
+    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
+    assert all(torch.equal(agent.policy_params()[k], new[k]) for k in new)
+
+
+def test_distance_to_ref_report(kind):
+    agent = kind.make(init_seed=0, noise_seed=0)
+    obs = torch.randn(9, OBS, generator=torch.Generator().manual_seed(1))
+    assert agent.distance_to_ref(obs) == 0.0  # pi^b starts at the common initialisation
+    other = kind.make(init_seed=1, noise_seed=0)
+    agent.set_reference(other.policy_params())
+    with torch.no_grad():
+        expected = policy_distance(torch.tanh(agent.policy(obs)[0]), torch.tanh(other.policy(obs)[0])).mean()
+    assert expected.item() > 0
+    assert agent.distance_to_ref(obs) == pytest.approx(expected.item(), rel=1e-6)
+    for s in range(3):
+        agent.update(random_batch(8, seed=s), 1.0, True)
+    assert agent.distance_to_ref(obs) > 0
+    agent.set_reference(agent.policy_params())
+    assert agent.distance_to_ref(obs) == 0.0
+    # "mean" divides by act_dim
+    m = kind.make(init_seed=0, noise_seed=0, distance="mean")
+    s_ = kind.make(init_seed=0, noise_seed=0, distance="sum")
+    for ag in (m, s_):
+        ag.set_reference(other.policy_params())
+    assert m.distance_to_ref(obs) == pytest.approx(s_.distance_to_ref(obs) / ACT, rel=1e-6)
+
+
+def test_policy_params_is_a_detached_copy(kind):
+    agent = kind.make(init_seed=0, noise_seed=0)
+    snap = agent.policy_params()
+    assert all(not v.requires_grad for v in snap.values())
+    with torch.no_grad():
+        agent.policy.net[0].weight.add_(1.0)
+    assert not torch.equal(snap["net.0.weight"], agent.policy.state_dict()["net.0.weight"])
+
+
+# --- what only the SAC2 class has ----------------------------------------------------------------
 
 def test_sac2_defaults_and_initial_state():
-    p = SAC2Params()
-    assert (p.hidden, p.lr, p.gamma, p.tau, p.init_alpha, p.target_entropy, p.distance) == (
-        (256, 256), 3e-4, 0.99, 5e-3, 1.0, None, "sum")
+    # the fields without a flag keep 2018b's values: alpha starts at 1, the target entropy is -act_dim
+    p = SAC2Params(hidden=(256, 256), lr=3e-4, gamma=0.99, tau=5e-3, distance="sum")
+    assert (p.init_alpha, p.target_entropy) == (1.0, None)
     agent = SAC2(OBS, ACT, tiny_params2(init_alpha=0.2), init_seed=0, noise_seed=0)
     assert agent.target_entropy == -ACT  # None: -act_dim
     assert SAC2(OBS, ACT, tiny_params2(target_entropy=-0.5), init_seed=0, noise_seed=0).target_entropy == -0.5
@@ -781,142 +842,21 @@ def test_sac2_defaults_and_initial_state():
     assert a.shape == (ACT,) and greedy_action(agent.policy, np.zeros(OBS, np.float32)).shape == (ACT,)
 
 
-def test_sac2_same_init_seed_gives_identical_networks_and_equal_targets():
-    torch.manual_seed(123)
+
+def test_sac2_draws_the_paper_sacs_policy_from_the_same_seed():
+    # the same seed gives the paper's SAC the same policy (both draw it first; the V net comes between
+    # the policy and SAC's Q nets, so those differ)
     a = SAC2(OBS, ACT, tiny_params2(), init_seed=7, noise_seed=1)
-    torch.rand(100)  # disturb the global RNG in between
-    b = SAC2(OBS, ACT, tiny_params2(), init_seed=7, noise_seed=2)
-    for ma, mb in zip(all_nets2(a), all_nets2(b), strict=True):
-        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
-            assert torch.equal(pa, pb)
-    for po, pt in zip(a.critic.parameters(), a.critic_t.parameters(), strict=True):
-        assert torch.equal(po, pt)
-    for k, v in a.policy_params().items():
-        assert torch.equal(v, a.ref.state_dict()[k])
-    assert not any(p.requires_grad for p in [*a.critic_t.parameters(), *a.ref.parameters()])
-    # the same seed gives the paper's SAC the same policy and Q nets (drawn in the same order)
     sac = SAC(OBS, ACT, tiny_params(), init_seed=7, noise_seed=1)
     for k, v in a.policy_params().items():
         assert torch.equal(v, sac.policy_params()[k])
-    c = SAC2(OBS, ACT, tiny_params2(), init_seed=8, noise_seed=1)
-    assert not torch.equal(c.policy_params()["net.0.weight"], a.policy_params()["net.0.weight"])
-    torch.manual_seed(5)
-    x = torch.rand(3)
-    torch.manual_seed(5)
-    SAC2(OBS, ACT, tiny_params2(), init_seed=9, noise_seed=9)
-    assert torch.equal(torch.rand(3), x)  # building one leaves the global generator where it was
 
 
-def test_sac2_update_returns_detached_scalars_and_counts():
+def test_sac2_update_reports_the_alpha_its_losses_used():
     agent = SAC2(OBS, ACT, tiny_params2(init_alpha=0.5), init_seed=0, noise_seed=0)
     out = agent.update(random_batch(8), 1.0, True)
-    assert set(out) == {"loss/q", "loss/policy", "loss/alpha", "alpha", "ipe/distance"}
-    assert all(v.dim() == 0 and not v.requires_grad and torch.isfinite(v) for v in out.values())
     assert out["alpha"].item() == pytest.approx(0.5)  # the alpha this update's losses used
     assert agent.alpha.item() != pytest.approx(0.5, abs=1e-5)  # and the temperature has moved since
-    agent.update(random_batch(8, seed=1), 1.0, False)
-    assert agent.updates == 2 and agent.policy_steps == 2
-    agent.end_of_step(5)  # a no-op
-    assert agent.updates == 2 and agent.policy_steps == 2
-
-
-def test_sac2_same_seeds_identical_after_updates_bit_for_bit():
-    batches = [random_batch(32, seed=s) for s in range(5)]
-    a = SAC2(OBS, ACT, tiny_params2(), init_seed=3, noise_seed=11)
-    b = SAC2(OBS, ACT, tiny_params2(), init_seed=3, noise_seed=11)
-    c = SAC2(OBS, ACT, tiny_params2(), init_seed=3, noise_seed=12)
-    ref = {k: v + 0.3 for k, v in a.policy_params().items()}
-    for ag in (a, b, c):
-        ag.set_reference(ref)
-    for k, batch in enumerate(batches):
-        oa, ob = a.update(batch, 2.0, k % 2 == 0), b.update(batch, 2.0, k % 2 == 0)
-        c.update(batch, 2.0, k % 2 == 0)
-        for key in oa:
-            assert torch.equal(oa[key], ob[key])
-    for ma, mb in zip(all_nets2(a), all_nets2(b), strict=True):
-        for pa, pb in zip(ma.parameters(), mb.parameters(), strict=True):
-            assert torch.equal(pa, pb)
-    assert torch.equal(a.log_alpha, b.log_alpha)
-    # the noise seed drives the samples: another noise seed gives another policy
-    assert not torch.equal(a.policy.net[0].weight, c.policy.net[0].weight)
-    fresh = SAC2(OBS, ACT, tiny_params2(), init_seed=3, noise_seed=11)
-    for m, f in zip(all_nets2(a)[:3], all_nets2(fresh)[:3], strict=True):
-        assert not torch.equal(next(m.parameters()), next(f.parameters()))
-    assert not torch.equal(a.log_alpha, fresh.log_alpha)
-
-
-def pure_losses2(agent: SAC2, batch: Batch, eps_next: torch.Tensor, eps: torch.Tensor, beta: float,
-                 guided: bool):
-    p = agent.p
-    alpha = agent.log_alpha.detach().exp()
-    y = sac2_q_target(batch, agent.policy, agent.critic_t, alpha, p.gamma, eps_next)
-    lq = sac_q_loss(agent.critic, batch, y)
-    ref = agent.ref.mean_action(batch.obs).detach() if guided else None
-    lp, _, log_pi = sac2_policy_loss(agent.policy, agent.critic, batch.obs, eps, alpha, ref, beta, p.distance)
-    la = sac2_alpha_loss(agent.log_alpha, log_pi, agent.target_entropy)
-    return lq, lp, la, log_pi
-
-
-def test_sac2_update_losses_and_gradients_are_each_losses_own():
-    """update's losses are the pure functions' on eps' then eps from the noise seed; theta holds the Q
-    loss's gradient only (not the policy loss's, which does reach theta), phi the policy loss's, log
-    alpha the temperature loss's, -(E[log pi] + H-bar)."""
-    batch, beta, seed = random_batch(16), 4.0, 21
-    agent = SAC2(OBS, ACT, tiny_params2(init_alpha=0.7), init_seed=2, noise_seed=seed)
-    plain = SAC2(OBS, ACT, tiny_params2(init_alpha=0.7), init_seed=2, noise_seed=seed)
-    ref = {k: v - 0.2 for k, v in agent.policy_params().items()}
-    agent.set_reference(ref)
-    plain.set_reference(ref)
-    out = agent.update(batch, beta, True)
-    g = torch.Generator().manual_seed(seed)
-    eps_next, eps = torch.randn((16, ACT), generator=g), torch.randn((16, ACT), generator=g)
-    lq, lp, la, log_pi = pure_losses2(plain, batch, eps_next, eps, beta, True)
-    assert out["loss/q"].item() == pytest.approx(lq.item(), rel=1e-6)
-    assert out["loss/policy"].item() == pytest.approx(lp.item(), rel=1e-6)
-    assert out["loss/alpha"].item() == pytest.approx(la.item(), rel=1e-6)
-    for loss, mod_agent, mod_plain in ((lq, agent.critic, plain.critic), (lp, agent.policy, plain.policy)):
-        expected = torch.autograd.grad(loss, list(mod_plain.parameters()), retain_graph=True)
-        for p, gr in zip(mod_agent.parameters(), expected, strict=True):
-            assert p.grad is not None
-            torch.testing.assert_close(p.grad, gr, rtol=1e-6, atol=1e-7)
-    assert agent.log_alpha.grad is not None
-    assert agent.log_alpha.grad.item() == pytest.approx(-(log_pi.mean().item() + agent.target_entropy), rel=1e-6)
-    g_theta = torch.autograd.grad(lp, list(plain.critic.parameters()), allow_unused=True)
-    assert any(gt is not None and torch.count_nonzero(gt) > 0 for gt in g_theta)
-    assert all(p.grad is None for p in agent.critic_t.parameters())
-
-
-@pytest.mark.parametrize("guided", [False, True])
-def test_sac2_update_matches_the_plain_step(guided):
-    """The update is the three losses from the start-of-update parameters, three Adam steps, then the
-    Polyak step of the Q targets, written the plain way (pure losses, single-tensor Adam, a loop)."""
-    batches = [random_batch(32, seed=s) for s in range(6)]
-    fast = SAC2(OBS, ACT, tiny_params2(tau=0.05, init_alpha=0.3), init_seed=3, noise_seed=5)
-    plain = SAC2(OBS, ACT, tiny_params2(tau=0.05, init_alpha=0.3), init_seed=3, noise_seed=5)
-    for agent in (fast, plain):
-        agent.set_reference({k: v + 0.1 for k, v in agent.policy_params().items()})
-    for b in batches:
-        fast.update(b, 2.0, guided)
-    p = plain.p
-    groups = (list(plain.critic.parameters()), list(plain.policy.parameters()), [plain.log_alpha])
-    opts = [torch.optim.Adam(ps, lr=p.lr, foreach=False) for ps in groups]
-    g = torch.Generator().manual_seed(5)
-    for b in batches:
-        eps_next, eps = torch.randn((32, ACT), generator=g), torch.randn((32, ACT), generator=g)
-        lq, lp, la, _ = pure_losses2(plain, b, eps_next, eps, 2.0, guided)
-        grads = [torch.autograd.grad(loss, ps, retain_graph=True)
-                 for loss, ps in zip((lq, lp, la), groups, strict=True)]
-        for ps, gs, opt in zip(groups, grads, opts, strict=True):
-            for prm, gr in zip(ps, gs, strict=True):
-                prm.grad = gr
-            opt.step()
-        with torch.no_grad():
-            for o, t in zip(plain.critic.parameters(), plain.critic_t.parameters(), strict=True):
-                t.mul_(1 - p.tau).add_(p.tau * o)
-    for name in ("policy", "critic", "critic_t"):
-        for a, b_ in zip(getattr(fast, name).parameters(), getattr(plain, name).parameters(), strict=True):
-            torch.testing.assert_close(a, b_, rtol=1e-5, atol=1e-6, msg=name)
-    torch.testing.assert_close(fast.log_alpha, plain.log_alpha, rtol=1e-6, atol=1e-7)
 
 
 def test_sac2_alpha_rises_below_and_falls_above_the_target_entropy():
@@ -933,103 +873,3 @@ def test_sac2_alpha_rises_below_and_falls_above_the_target_entropy():
     assert rises.log_alpha.item() == pytest.approx(3 * 1e-3, rel=0.05)
     assert falls.log_alpha.item() == pytest.approx(-3 * 1e-3, rel=0.05)
 
-
-def test_sac2_guided_update_pulls_the_mean_action_toward_the_reference():
-    batches = [random_batch(32, seed=s) for s in range(20)]
-    obs = torch.cat([b.obs for b in batches])
-    runs = {}
-    for guided in (False, True):
-        ag = SAC2(OBS, ACT, tiny_params2(), init_seed=0, noise_seed=0)
-        ag.set_reference(far_reference(ag))
-        d0 = ag.distance_to_ref(obs)
-        for b in batches:
-            ag.update(b, 50.0, guided)
-        runs[guided] = ag.distance_to_ref(obs)
-    assert d0 > 0.5
-    assert runs[True] < d0
-    assert runs[True] < runs[False] - 0.02
-
-
-def test_sac2_guided_with_zero_beta_equals_unguided():
-    batch = random_batch(16)
-    agents = []
-    for beta, guided in ((0.0, True), (1e3, False)):
-        ag = SAC2(OBS, ACT, tiny_params2(), init_seed=0, noise_seed=4)
-        ag.set_reference(far_reference(ag))
-        ag.update(batch, beta, guided)
-        agents.append(ag)
-    for k, v in agents[0].policy_params().items():
-        assert torch.equal(v, agents[1].policy_params()[k])
-
-
-def test_sac2_target_q_moves_by_tau():
-    tau = 0.1
-    agent = SAC2(OBS, ACT, tiny_params2(tau=tau), init_seed=0, noise_seed=0)
-    agent.update(random_batch(8), 1.0, False)  # critic_t and critic now differ
-    target0, critic0 = params_of(agent.critic_t), params_of(agent.critic)
-    assert any(not torch.equal(t, v) for t, v in zip(target0, critic0, strict=True))
-    agent.update(random_batch(8, seed=1), 1.0, False)
-    critic1 = params_of(agent.critic)
-    assert any(not torch.equal(a, b) for a, b in zip(critic0, critic1, strict=True))
-    for t1, t0, v1 in zip(agent.critic_t.parameters(), target0, critic1, strict=True):
-        # theta-bar <- theta-bar + tau (theta - theta-bar), theta after this update's step: bit for bit
-        # the lerp, and (1 - tau) theta-bar + tau theta to rounding
-        assert torch.equal(t1, torch.lerp(t0, v1, tau))
-        torch.testing.assert_close(t1, (1 - tau) * t0 + tau * v1, rtol=1e-6, atol=1e-8)
-    assert agent._target[0] is agent.critic_t.q1[0].weight  # the modules are the ones moved
-    assert len(agent._target) == len(list(agent.critic.parameters()))  # Q targets only: no policy target
-
-
-def test_sac2_load_policy_replaces_phi_and_resets_its_optimiser_only():
-    agent = SAC2(OBS, ACT, tiny_params2(), init_seed=0, noise_seed=0)
-    for s in range(3):
-        agent.update(random_batch(8, seed=s), 1.0, False)
-    new = SAC2(OBS, ACT, tiny_params2(), init_seed=9, noise_seed=0).policy_params()
-    kept_before = params_of(agent.critic, agent.critic_t)
-    log_alpha = agent.log_alpha.detach().clone()
-    critic_opt, alpha_opt = agent.critic_opt, agent.alpha_opt
-    steps = agent.policy_steps
-    agent.load_policy(new)
-    got = agent.policy_params()
-    assert got.keys() == new.keys()
-    assert all(torch.equal(got[k], new[k]) for k in new)  # bit-equal
-    assert len(agent.policy_opt.state) == 0  # a fresh Adam
-    assert agent.policy_steps == steps + 1
-    for a, b in zip(kept_before, params_of(agent.critic, agent.critic_t), strict=True):
-        assert torch.equal(a, b)
-    assert torch.equal(agent.log_alpha.detach(), log_alpha)
-    assert agent.critic_opt is critic_opt and agent.alpha_opt is alpha_opt
-    assert int(alpha_opt.state[agent.log_alpha]["step"]) == 3
-    agent.update(random_batch(8, seed=5), 1.0, False)
-    assert any(not torch.equal(agent.policy_params()[k], new[k]) for k in new)
-    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
-    agent.load_policy(new, reset_optimizer=False)  # keeps the moments
-    assert [int(agent.policy_opt.state[p]["step"]) for p in agent.policy.parameters()] == [1] * len(new)
-    assert all(torch.equal(agent.policy_params()[k], new[k]) for k in new)
-
-
-def test_sac2_distance_to_ref_report():
-    agent = SAC2(OBS, ACT, tiny_params2(), init_seed=0, noise_seed=0)
-    obs = torch.randn(9, OBS, generator=torch.Generator().manual_seed(1))
-    assert agent.distance_to_ref(obs) == 0.0  # pi^b starts at the common initialisation
-    other = SAC2(OBS, ACT, tiny_params2(), init_seed=1, noise_seed=0)
-    agent.set_reference(other.policy_params())
-    with torch.no_grad():
-        expected = policy_distance(torch.tanh(agent.policy(obs)[0]), torch.tanh(other.policy(obs)[0])).mean()
-    assert expected.item() > 0
-    assert agent.distance_to_ref(obs) == pytest.approx(expected.item(), rel=1e-6)
-    for s in range(3):
-        agent.update(random_batch(8, seed=s), 1.0, True)
-    assert agent.distance_to_ref(obs) > 0
-    agent.set_reference(agent.policy_params())
-    assert agent.distance_to_ref(obs) == 0.0
-    m = SAC2(OBS, ACT, tiny_params2(distance="mean"), init_seed=0, noise_seed=0)
-    m.set_reference(other.policy_params())
-    s_ = SAC2(OBS, ACT, tiny_params2(distance="sum"), init_seed=0, noise_seed=0)
-    s_.set_reference(other.policy_params())
-    assert m.distance_to_ref(obs) == pytest.approx(s_.distance_to_ref(obs) / ACT, rel=1e-6)
-    snap = agent.policy_params()  # a detached copy
-    assert all(not v.requires_grad for v in snap.values())
-    with torch.no_grad():
-        agent.policy.net[0].weight.add_(1.0)
-    assert not torch.equal(snap["net.0.weight"], agent.policy.state_dict()["net.0.weight"])

@@ -7,9 +7,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from learner.agent import derived_seed
-from learner.envs import make_env
-from learner.td3 import TD3, TD3Params
+from learner import td3
+from learner.envs import EnvDims, make_env
+from learner.seeds import derived_seed
+from proto import RunConfig
 
 
 def _episode_start(seed: int, i: int, steps: int = 20):
@@ -38,10 +39,11 @@ def test_learners_explore_differently():
 
 
 def test_same_seed_same_actions_from_the_policy():
-    p = TD3Params(hidden=(32, 32))
+    dims, cpu = EnvDims(4, 1, 0), torch.device("cpu")
     obs = torch.randn(5, 4)
-    acts = [TD3(4, 1, p, init_seed=7, noise_seed=derived_seed(7, i, 1)).act(obs) for i in range(3)]
+    acts = [td3.from_config(RunConfig(hidden=(32, 32), seed=7), dims, cpu, derived_seed(7, i, 1)).act(obs)
+            for i in range(3)]
     for a in acts[1:]:
         torch.testing.assert_close(a, acts[0], rtol=0, atol=0)
-    other = TD3(4, 1, p, init_seed=8, noise_seed=0).act(obs)
+    other = td3.from_config(RunConfig(hidden=(32, 32), seed=8), dims, cpu, 0).act(obs)
     assert not torch.equal(other, acts[0])

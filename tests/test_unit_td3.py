@@ -366,4 +366,4 @@ def test_devices_resolve_and_cuda_is_never_required():
     dev = resolve_device("auto")
     agent = TD3(OBS, ACT, tiny_params(), init_seed=0, noise_seed=0, device=dev)
     out = agent.update(Batch(*(t.to(dev) for t in random_batch(8))), 1.0, True)
-    assert set(out) == {"loss/critic", "q", "loss/policy"} and all(v.dim() == 0 for v in out.values())
+    assert set(out) == {"loss/critic", "q", "loss/policy", "ipe/distance"} and all(v.dim() == 0 for v in out.values())

@@ -1,0 +1,102 @@
+"""Mini-batches from the shared buffer D for one learner: queries kept in flight, replies turned into
+tensors once, and handed out one mini-batch per update."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import torch
+import zenoh
+
+from learner.guides import PeerLost
+from learner.nets import Batch
+from proto import Keys, RejectCounter, SampleReply, SampleRequest
+
+log = logging.getLogger("learner")
+
+# A reply carries the mini-batches of at least this many updates: at 1 update per time step a query
+# per step cost ~5% of the step (bench/NOTES.md). Each is still drawn uniformly from D when the server
+# answers, a few time steps before it is used.
+MIN_REPLY_BATCHES = 4
+
+
+class Sampler:
+    """Keeps `depth` sample queries in flight so that an update never waits on the network."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, learner: int, batches: int, batch_size: int,
+                 depth: int, timeout: float):
+        self.session = session
+        self.key = keys.replay_sample
+        self.request = SampleRequest(learner=learner, batches=batches, batch_size=batch_size).encode()
+        self.depth = depth
+        self.timeout = timeout
+        self.pending: collections.deque = collections.deque()
+        self.rejects = RejectCounter(log)
+
+    def _issue(self) -> None:
+        self.pending.append(self.session.get(self.key, payload=self.request, timeout=self.timeout))
+
+    def next(self, give_up_at: float) -> SampleReply:
+        """The next reply; re-asks while the buffer is empty or a reply is lost."""
+        while True:
+            while len(self.pending) < self.depth:
+                self._issue()
+            handler = self.pending.popleft()
+            self._issue()
+            got = None
+            for reply in handler:
+                if reply.ok is not None:
+                    got = self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
+                break
+            if got is not None:
+                return got
+            if time.monotonic() > give_up_at:
+                raise PeerLost("no sample reply from the replay server")
+            time.sleep(0.01)  # pacing while the buffer fills or the server restarts
+
+
+class BatchStream:
+    """One mini-batch per update, from replies of `per_reply` mini-batches of B transitions."""
+
+    def __init__(self, sampler: Sampler, per_reply: int, device: torch.device, scale, peer_timeout: float):
+        self.sampler = sampler
+        self.per_reply = per_reply
+        self.device = device
+        self.peer_timeout = peer_timeout
+        self.queued: collections.deque[Batch] = collections.deque()
+        # Env actions -> the policy's [-1, 1] (Batch holds normalised actions).
+        self.affine = None if scale.identity else (torch.as_tensor(scale.center, device=device),
+                                                   torch.as_tensor(scale.half, device=device))
+
+    def _reply(self) -> SampleReply:
+        return self.sampler.next(time.monotonic() + self.peer_timeout)
+
+    def next(self) -> Batch:
+        if not self.queued:
+            self.queued.extend(self._batches(self._reply()))
+        return self.queued.popleft()
+
+    def states(self, batches: int) -> np.ndarray:
+        """The states of `batches` fresh mini-batches, [batches, B, obs_dim] (the distance report)."""
+        k = -(-batches // self.per_reply)  # replies for that many mini-batches
+        return np.concatenate([self._reply().obs for _ in range(k)])[:batches]
+
+    def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        # The decoded arrays are read-only views of the reply's bytes; torch wants a writable
+        # buffer, so one copy per field of the reply (all k mini-batches at once), then the device.
+        return torch.from_numpy(a.copy()).to(self.device, non_blocking=True)
+
+    def _batches(self, reply: SampleReply) -> Iterator[Batch]:
+        obs = self._tensor(reply.obs)
+        act = self._tensor(reply.action)
+        if self.affine is not None:
+            act = (act - self.affine[0]) / self.affine[1]
+        rew = self._tensor(reply.reward)
+        nxt = self._tensor(reply.next_obs)
+        term = self._tensor(reply.terminated)
+        for k in range(reply.reward.shape[0]):
+            yield Batch(obs[k], act[k], rew[k], nxt[k], term[k])

@@ -1,0 +1,147 @@
+"""What a learner hears from its chief: guides, the exit message, and whether the chief is alive.
+
+Guide k = (k, b, beta, phi^b, t_stop) arrives on a Zenoh thread; the callback only checks and hands it
+over under a condition, and the time-step loop takes the newest one between time steps (`take`), or
+waits for it at the period barrier (`wait_for`). docs/design.md, "The period protocol".
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
+
+log = logging.getLogger("learner")
+
+
+class PeerLost(RuntimeError):
+    """The replay server or the chief is gone for longer than --peer-timeout."""
+
+
+class GuideInbox:
+    def __init__(self, session: zenoh.Session, keys: Keys, learners: int, period: int, peer_timeout: float,
+                 param_shapes: dict[str, tuple[int, ...]], current_period: Callable[[], int]):
+        self.session = session
+        self.keys = keys
+        self.learners = learners
+        self.period = period
+        self.peer_timeout = peer_timeout
+        self.param_shapes = param_shapes
+        self.current_period = current_period  # the learner's t // M
+        self.rejects = RejectCounter(log)
+        self.cond = threading.Condition()  # also woken by the exit message and the chief's departure
+        self.newest: Guide | None = None
+        self.applied: Guide | None = None
+        self.exit_requested = threading.Event()
+        self._chief_lost_at: float | None = None
+        self.decls = [
+            session.declare_subscriber(keys.guide, self._on_guide),
+            session.declare_subscriber(keys.control, self._on_control),
+            session.liveliness().declare_subscriber(keys.alive("chief", 0), self._on_chief_alive, history=True),
+        ]
+
+    # --- Zenoh callbacks (decode and hand over; no work here) ------------------------------------
+    def _on_guide(self, sample: zenoh.Sample) -> None:
+        g = self.rejects.decode(Guide, sample.payload.to_bytes(), str(sample.key_expr))
+        if g is not None:
+            self.offer(g)
+
+    def offer(self, g: Guide) -> None:
+        if not -1 <= g.best < self.learners:
+            self.rejects.reject(Guide.KIND, f"best learner {g.best} outside the run")
+            return
+        bad = layout_mismatch(g.params, self.param_shapes)
+        if bad:
+            self.rejects.reject(Guide.KIND, f"phi^b does not fit this policy: {bad}")
+            return
+        if self.applied is not None and g.period > self.current_period() + 1:
+            # A running learner is never behind the chief's latest period end; such a guide is stray.
+            self.rejects.reject(Guide.KIND, f"guide {g.period} is ahead of this learner's period "
+                                f"{self.current_period()}")
+            return
+        with self.cond:
+            if self.newest is None or g.period > self.newest.period or (
+                    g.period == self.newest.period and g.t_stop != self.newest.t_stop):
+                self.newest = g
+                self.cond.notify_all()
+
+    def _on_control(self, sample: zenoh.Sample) -> None:
+        msg = self.rejects.decode(Control, sample.payload.to_bytes(), str(sample.key_expr))
+        if msg is not None and msg.command == "exit":
+            self.exit_requested.set()
+            with self.cond:
+                self.cond.notify_all()
+
+    def _on_chief_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._chief_lost_at = None
+        else:
+            self._chief_lost_at = time.monotonic()
+            with self.cond:
+                self.cond.notify_all()
+
+    # --- for the time-step loop ------------------------------------------------------------------
+    @property
+    def chief_gone(self) -> bool:
+        return self._chief_lost_at is not None
+
+    def check_chief(self) -> None:
+        lost = self._chief_lost_at
+        if lost is not None and time.monotonic() - lost > self.peer_timeout:
+            raise PeerLost(f"the chief of run {self.keys.run} has been gone for {self.peer_timeout:.0f} s")
+
+    def take(self) -> Guide | None:
+        """The newest guide if the loop has not applied it yet (it is applied from now on)."""
+        with self.cond:
+            g = self.newest
+        if g is None or g is self.applied:
+            return None
+        self.applied = g
+        return g
+
+    def wait(self, ready: Callable[[], bool], timeout: float, tick: Callable[[], None]) -> bool:
+        """Wait until `ready()` (checked under the condition), the exit message, or `timeout` s;
+        `tick()` at least every 0.5 s (status). False on timeout. Raises PeerLost."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while not ready() and not self.exit_requested.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.check_chief()
+                self.cond.wait(min(left, 0.5))
+                tick()
+        return True
+
+    def wait_for(self, period: int, timeout: float, tick: Callable[[], None]) -> None:
+        """The period barrier: wait for guide `period` (or newer), at most `timeout` s."""
+        if not self.wait(lambda: self.newest is not None and self.newest.period >= period, timeout, tick):
+            log.warning("no guide %d after %.0f s: going on with guide %d", period, timeout,
+                        self.newest.period if self.newest else -1)
+
+    def fetch_initial(self, timeout: float) -> Guide | None:
+        """Ask the chief for its current guide (a late joiner gets the run's current one)."""
+        deadline = time.monotonic() + timeout
+        while self.newest is None and not self.exit_requested.is_set():
+            for reply in self.session.get(self.keys.guide, timeout=2.0):
+                if reply.ok is not None:
+                    g = self.rejects.decode(Guide, reply.ok.payload.to_bytes(), self.keys.guide)
+                    if g is not None:
+                        self.offer(g)
+            if self.newest is not None:
+                break
+            self.check_chief()
+            if time.monotonic() > deadline:
+                raise PeerLost(f"the chief of run {self.keys.run} gave no guide within {timeout:.0f} s")
+            with self.cond:
+                self.cond.wait(0.5)  # a published guide wakes us earlier
+        return self.newest
+
+    def close(self) -> None:
+        for d in self.decls:
+            d.undeclare()

@@ -39,6 +39,7 @@ from proto import (
 from proto.transport import BLOCK, AliveSet
 
 log = logging.getLogger("chief")
+REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
 
 
 class ChiefError(RuntimeError):
@@ -161,6 +162,8 @@ class Chief:
             v.episodes += 1
             v.last_reward = msg.reward
         elif kind is DistanceReport:
+            if msg.period <= self.period:
+                return  # a report sent again after its period ended (learner NUDGE_S): already used
             if msg.period not in self.reports or i not in self.reports[msg.period]:
                 self.report_first_seen.setdefault(msg.period, time.monotonic())
             self.reports[msg.period][i] = msg
@@ -275,6 +278,11 @@ class Chief:
         got = self.reports.get(k, {})
         waiting_for = self.running() - set(got)
         if not got:
+            # Learners already report a later period: period k's reports are lost for good (they went
+            # past its barrier's timeout while this chief's link was down); close k with none.
+            if any(p > k for p in self.reports):
+                log.warning("period %d: no report arrived and learners are past it; going on", k)
+                return True
             return False
         if not waiting_for:
             return True
@@ -368,8 +376,16 @@ class Chief:
                            rejected=dict(self.rejects.counts))
 
     def finished(self) -> bool:
-        """Every learner that ever ran is done or gone, and none is running."""
-        return self.phase == "run" and not self.running() and any(v.ever_alive for v in self.view.values())
+        """No learner is running (also when the network is asked again), and one reached its t_stop.
+
+        Every learner gone before its end is not an end: a lapse of this chief's own link reports every
+        learner gone at once, and they come back when it is restored; serve() waits --peer-timeout for
+        them ("no learner alive")."""
+        if self.phase != "run" or self.running() or not any(v.ever_alive for v in self.view.values()):
+            return False
+        self.alive.refresh()
+        return not self.running() and any(v.status is not None and v.status.phase == "done"
+                                          for v in self.view.values())
 
     def evals_owed(self) -> int:
         """Evaluations the learners' statuses say they published that have not arrived yet."""
@@ -447,11 +463,14 @@ class Chief:
         self.write_curve(final=True)
 
     def serve(self, stop) -> int:
-        next_status = 0.0
+        next_status = next_refresh = 0.0
         last_running = time.monotonic()
         while not stop.is_set():
             self.drain(0.02)
             self.write_curve()
+            if time.monotonic() >= next_refresh:  # liveliness asked again (AliveSet.refresh)
+                self.alive.refresh()
+                next_refresh = time.monotonic() + REFRESH_S
             if self.phase == "start":
                 self.start()
             elif self.phase == "run":

@@ -43,6 +43,7 @@ from proto import (
 from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
+NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
 
 
 class Links:
@@ -92,8 +93,7 @@ class Learner:
         self._first_update_at: float | None = None
         self._last_update_at = 0.0
 
-        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes,
-                                 current_period=lambda: self.t // cfg.period)
+        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes)
         self._policy_reply = b""
         self.snapshot_policy()
         self.links = Links(session, self.keys, self.i, self._on_policy_query)
@@ -142,6 +142,12 @@ class Learner:
         g: Guide | None = self.guides.take()
         if g is None:
             return
+        if g.t > self.t:
+            # The run went on without this learner (its link lapsed past the lease, or it missed the
+            # barrier's timeout): it takes the run's clock from the guide and goes on from there.
+            log.warning("behind the run: guide %d is for t = %d, this learner is at t = %d; going on from t = %d",
+                        g.period, g.t, self.t, g.t)
+            self.t = g.t
         self.algo.set_reference(self.torch_params(g.params))
         self.beta, self.best, self.t_stop = g.beta, g.best, g.t_stop
         self.method.on_guide(g)
@@ -157,14 +163,27 @@ class Learner:
         states = self.batches.states(self.cfg.distance_batches)
         obs = torch.from_numpy(states.reshape(-1, states.shape[-1])).to(self.device)
         applied = self.guides.applied
-        self.links.report.put(DistanceReport(
+        report = DistanceReport(
             learner=self.i, period=k, t=self.t, ref_period=applied.period if applied is not None else 0,
             distance=self.algo.distance_to_ref(obs), env_steps=self.env_steps, updates=self.algo.updates,
-            incarnation=self.incarnation).encode())
+            incarnation=self.incarnation).encode()
+        self.links.report.put(report)
         if self.cfg.barrier:
             t0 = time.monotonic()
             self.phase = "wait"
-            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=self.status.maybe)
+            nudged = [t0]
+
+            def tick() -> None:
+                # A report or a guide lost in a lapse of a link would hold the barrier to its timeout:
+                # every NUDGE_S s, send the report again (the chief keeps one per learner and period)
+                # and ask the chief for its current guide.
+                self.status.maybe()
+                if time.monotonic() - nudged[0] >= NUDGE_S:
+                    nudged[0] = time.monotonic()
+                    self.links.report.put(report)
+                    self.guides.ask_current()
+
+            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=tick)
             self.phase = "run"
             self.barrier_s += time.monotonic() - t0
             self._apply_newest()

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import zenoh
 
 from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
+from proto.transport import token_present
 
 log = logging.getLogger("learner")
 
@@ -25,20 +26,20 @@ class PeerLost(RuntimeError):
 
 class GuideInbox:
     def __init__(self, session: zenoh.Session, keys: Keys, learners: int, period: int, peer_timeout: float,
-                 param_shapes: dict[str, tuple[int, ...]], current_period: Callable[[], int]):
+                 param_shapes: dict[str, tuple[int, ...]]):
         self.session = session
         self.keys = keys
         self.learners = learners
         self.period = period
         self.peer_timeout = peer_timeout
         self.param_shapes = param_shapes
-        self.current_period = current_period  # the learner's t // M
         self.rejects = RejectCounter(log)
         self.cond = threading.Condition()  # also woken by the exit message and the chief's departure
         self.newest: Guide | None = None
         self.applied: Guide | None = None
         self.exit_requested = threading.Event()
         self._chief_lost_at: float | None = None
+        self._asked_at = 0.0
         self.decls = [
             session.declare_subscriber(keys.guide, self._on_guide),
             session.declare_subscriber(keys.control, self._on_control),
@@ -59,10 +60,9 @@ class GuideInbox:
         if bad:
             self.rejects.reject(Guide.KIND, f"phi^b does not fit this policy: {bad}")
             return
-        if self.applied is not None and g.period > self.current_period() + 1:
-            # A running learner is never behind the chief's latest period end; such a guide is stray.
-            self.rejects.reject(Guide.KIND, f"guide {g.period} is ahead of this learner's period "
-                                f"{self.current_period()}")
+        if g.t != g.period * self.period:
+            self.rejects.reject(Guide.KIND, f"guide {g.period} is for t = {g.t}, not {g.period} x M = "
+                                f"{g.period * self.period}")
             return
         with self.cond:
             if self.newest is None or g.period > self.newest.period or (
@@ -91,8 +91,20 @@ class GuideInbox:
         return self._chief_lost_at is not None
 
     def check_chief(self) -> None:
+        """Raise PeerLost once the chief has been gone for --peer-timeout s. While it seems gone, ask
+        the network about once a second: after a lapse of this learner's own link the router reports
+        the chief's token gone and does not announce it again when the link is back."""
         lost = self._chief_lost_at
-        if lost is not None and time.monotonic() - lost > self.peer_timeout:
+        if lost is None:
+            return
+        now = time.monotonic()
+        if now - self._asked_at >= 1.0:
+            self._asked_at = now
+            if token_present(self.session, self.keys.alive("chief", 0), timeout=1.0):
+                log.info("the chief of run %s is still there", self.keys.run)
+                self._chief_lost_at = None
+                return
+        if now - lost > self.peer_timeout:
             raise PeerLost(f"the chief of run {self.keys.run} has been gone for {self.peer_timeout:.0f} s")
 
     def take(self) -> Guide | None:
@@ -108,15 +120,17 @@ class GuideInbox:
         """Wait until `ready()` (checked under the condition), the exit message, or `timeout` s;
         `tick()` at least every 0.5 s (status). False on timeout. Raises PeerLost."""
         deadline = time.monotonic() + timeout
-        with self.cond:
-            while not ready() and not self.exit_requested.is_set():
+        while True:
+            with self.cond:
+                if ready() or self.exit_requested.is_set():
+                    return True
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                self.check_chief()
                 self.cond.wait(min(left, 0.5))
-                tick()
-        return True
+            # Outside the condition: the Zenoh callbacks that take it must never wait on a query.
+            self.check_chief()
+            tick()
 
     def wait_for(self, period: int, timeout: float, tick: Callable[[], None]) -> None:
         """The period barrier: wait for guide `period` (or newer), at most `timeout` s."""
@@ -124,15 +138,19 @@ class GuideInbox:
             log.warning("no guide %d after %.0f s: going on with guide %d", period, timeout,
                         self.newest.period if self.newest else -1)
 
+    def ask_current(self, timeout: float = 2.0) -> None:
+        """Ask the chief for its current guide and take it as if it had been published."""
+        for reply in self.session.get(self.keys.guide, timeout=timeout):
+            if reply.ok is not None:
+                g = self.rejects.decode(Guide, reply.ok.payload.to_bytes(), self.keys.guide)
+                if g is not None:
+                    self.offer(g)
+
     def fetch_initial(self, timeout: float) -> Guide | None:
         """Ask the chief for its current guide (a late joiner gets the run's current one)."""
         deadline = time.monotonic() + timeout
         while self.newest is None and not self.exit_requested.is_set():
-            for reply in self.session.get(self.keys.guide, timeout=2.0):
-                if reply.ok is not None:
-                    g = self.rejects.decode(Guide, reply.ok.payload.to_bytes(), self.keys.guide)
-                    if g is not None:
-                        self.offer(g)
+            self.ask_current()
             if self.newest is not None:
                 break
             self.check_chief()

@@ -20,6 +20,7 @@ import zenoh
 log = logging.getLogger("proto.transport")
 
 BLOCK = zenoh.CongestionControl.BLOCK
+LEASE_MS = 10_000
 
 
 class TransportError(RuntimeError):
@@ -46,8 +47,10 @@ def zenoh_config(cfg: Any, hub: bool) -> zenoh.Config:
         if connect is None:
             connect = [] if hub else [cfg.endpoint]
         conf.insert_json5("scouting/multicast/enabled", "false")
-        # A hung peer is noticed in ~1.5 s instead of ~8 s (ZENOH-NOTES): the chief drops it sooner.
-        conf.insert_json5("transport/link/tx/lease", "2000")
+        # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
+        # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
+        # loaded machine into a departure (docs/design.md, "Liveliness").
+        conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
         if not hub:
             # Fail fast on a bad endpoint; processes retry opening themselves (open_session).
             conf.insert_json5("connect/timeout_ms", "1000")
@@ -105,29 +108,58 @@ def wait_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
         sub.undeclare()
 
 
+def token_present(session: zenoh.Session, key: str, timeout: float = 2.0) -> bool:
+    """Whether a liveliness token matching `key` exists now (asked of the network, not remembered)."""
+    return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout))
+
+
 class AliveSet:
-    """The ids whose liveliness token under `key` (ending in /<id>) is present, kept current."""
+    """The ids whose liveliness token under `key` (ending in /<id>) is present, kept current.
+
+    The subscriber's PUT and DELETE keep it current, and `refresh` asks the network again: when this
+    session's own link to the router lapses (a starved process, a cut), the router reports every
+    remote token gone, and after the link is back it does not announce the tokens that still exist.
+    `refresh` only adds: a token that is gone was announced gone (DELETE), and a slow answer must not
+    make a live one look gone.
+    """
 
     def __init__(self, session: zenoh.Session, key: str,
                  on_change: Callable[[int, bool], None] | None = None):
         self._lock = threading.Lock()
         self.ids: set[int] = set()
+        self.session = session
+        self.key = key
         self._on_change = on_change
         self._sub = session.liveliness().declare_subscriber(key, self._on_sample, history=True)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    @staticmethod
+    def _id(key: Any) -> int | None:
         try:
-            i = int(str(sample.key_expr).rsplit("/", 1)[-1])
+            return int(str(key).rsplit("/", 1)[-1])
         except ValueError:
-            return
-        alive = sample.kind == zenoh.SampleKind.PUT
+            return None
+
+    def _set(self, i: int, alive: bool) -> None:
         with self._lock:
+            changed = (i in self.ids) != alive
             if alive:
                 self.ids.add(i)
             else:
                 self.ids.discard(i)
-        if self._on_change is not None:
+        if changed and self._on_change is not None:
             self._on_change(i, alive)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        i = self._id(sample.key_expr)
+        if i is not None:
+            self._set(i, sample.kind == zenoh.SampleKind.PUT)
+
+    def refresh(self, timeout: float = 2.0) -> set[int]:
+        """Ask the network which tokens exist and add those missing here; returns the ids."""
+        for r in self.session.liveliness().get(self.key, timeout=timeout):
+            if r.ok is not None and (i := self._id(r.ok.key_expr)) is not None:
+                self._set(i, True)
+        return self.snapshot()
 
     def snapshot(self) -> set[int]:
         with self._lock:

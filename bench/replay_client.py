@@ -160,7 +160,7 @@ def _set_when_matching(ev: threading.Event) -> Callable[[Any], None]:
 
 def inserter(session: zenoh.Session, keys: Keys, learners: int, obs_dim: int, act_dim: int) -> None:
     pubs = [session.declare_publisher(keys.transitions(i), congestion_control=BLOCK) for i in range(learners)]
-    # Puts sent before the route to the server's subscriber exists are lost (ZENOH-NOTES): wait
+    # Puts sent before the route to the server's subscriber exists are lost (Zenoh drops them): wait
     # until every publisher matches it.
     matched = [threading.Event() for _ in pubs]
     listeners = []

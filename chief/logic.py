@@ -11,7 +11,8 @@ def update_beta(beta: float, d_best: float, d_change: float, d_search: float, rh
     """Eq. (2): double beta when D_best >= 1.5 max(rho D_change, d_search), halve it when
     D_best < max(rho D_change, d_search) / 1.5, keep it in between; clamp to [beta_min, beta_max].
 
-    The doubling test is >= as eq. (2) prints it (the P3S code uses >), DESIGN "Edge cases".
+    The doubling test is >= as eq. (2) prints it (the P3S code uses >): docs/design.md, "Decisions
+    where the paper is silent".
     """
     threshold = max(rho * d_change, d_search)
     if d_best >= 1.5 * threshold:

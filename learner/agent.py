@@ -24,36 +24,33 @@ from learner.batches import MIN_REPLY_BATCHES, BatchStream, Sampler
 from learner.device import configure_torch, resolve_device
 from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_wanted
 from learner.envs import action_scale, env_dims, make_env
-from learner.evaluator import EvalDone, Evaluations
+from learner.evaluator import Evaluations
+from learner.experience import Experience
 from learner.guides import GuideInbox
 from learner.methods import METHODS
 from learner.seeds import LearnerSeeds
 from learner.status import StatusReporter
 from proto import (
     DistanceReport,
-    EpisodeReward,
-    EvalResult,
     Guide,
     Keys,
     LearnerConfig,
     PolicyReply,
     RejectCounter,
-    Transition,
 )
 from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
-NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
 
 
 class Links:
-    """The learner's publishers and its policy queryable (proto/README.md, "Key expressions")."""
+    """The learner's publishers to the chief and its policy queryable (proto/README.md, "Key
+    expressions"); transitions and episodes: learner/experience.py."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, i: int, policy_reply):
         def pub(key: str):
             return session.declare_publisher(key, congestion_control=BLOCK)
 
-        self.transition, self.episode = pub(keys.transitions(i)), pub(keys.episode(i))
         self.report, self.evaluation = pub(keys.report(i)), pub(keys.evaluation(i))
         self.status, self.stats = pub(keys.learner_status(i)), pub(keys.train_stats(i))
         self.policy = session.declare_queryable(keys.policy(i), policy_reply)
@@ -81,15 +78,10 @@ class Learner:
         # Run state.
         self.incarnation = uuid.uuid4().hex[:12]
         self.t = 0
-        self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
-        self.episodes = self.transitions_sent = self.evals_published = 0
-        self.last_reward: float | None = None
-        self.last_eval: float | None = None
         self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
         self.phase = "wait"
         self.update_s = 0.0  # wall time inside the updates (status: the learner's busy share)
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
-        self._ep_return, self._ep_len = 0.0, 0
         self._first_update_at: float | None = None
         self._last_update_at = 0.0
 
@@ -97,6 +89,7 @@ class Learner:
         self._policy_reply = b""
         self.snapshot_policy()
         self.links = Links(session, self.keys, self.i, self._on_policy_query)
+        self.experience = Experience(session, self.keys, self.i)
         self.method = METHODS[cfg.method](self)
         self.n_updates = cfg.n_updates if self.method.updates() else 0
         per_reply = max(self.n_updates, MIN_REPLY_BATCHES)
@@ -106,7 +99,7 @@ class Learner:
         self.envproc = EnvProcess(ActingSpec(cfg.env, self.seeds.env, self.seeds.actions, self.seeds.acting_noise,
                                              self.acting), self.algo.policy) if env_process_wanted(cfg) else None
         self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
-                                  self.seeds.evaluation, self._publish_eval)
+                                  self.seeds.evaluation, self.links.evaluation)
                       if cfg.eval_every and self.method.evaluates() else None)
 
     # --- phi in and out --------------------------------------------------------------------------
@@ -165,38 +158,17 @@ class Learner:
         applied = self.guides.applied
         report = DistanceReport(
             learner=self.i, period=k, t=self.t, ref_period=applied.period if applied is not None else 0,
-            distance=self.algo.distance_to_ref(obs), env_steps=self.env_steps, updates=self.algo.updates,
+            distance=self.algo.distance_to_ref(obs), env_steps=self.experience.env_steps, updates=self.algo.updates,
             incarnation=self.incarnation).encode()
         self.links.report.put(report)
         if self.cfg.barrier:
             t0 = time.monotonic()
             self.phase = "wait"
-            nudged = [t0]
-
-            def tick() -> None:
-                # A report or a guide lost in a lapse of a link would hold the barrier to its timeout:
-                # every NUDGE_S s, send the report again (the chief keeps one per learner and period)
-                # and ask the chief for its current guide.
-                self.status.maybe()
-                if time.monotonic() - nudged[0] >= NUDGE_S:
-                    nudged[0] = time.monotonic()
-                    self.links.report.put(report)
-                    self.guides.ask_current()
-
-            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=tick)
+            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=self.status.maybe,
+                                 resend=lambda: self.links.report.put(report))
             self.phase = "run"
             self.barrier_s += time.monotonic() - t0
             self._apply_newest()
-
-    # --- evaluations -----------------------------------------------------------------------------
-    def _publish_eval(self, done: EvalDone) -> None:
-        mean = float(np.mean(done.returns))
-        self.links.evaluation.put(EvalResult(learner=self.i, index=done.index, t=done.t, env_steps=done.env_steps,
-                                             mean_return=mean, returns=done.returns).encode())
-        self.last_eval = mean
-        self.evals_published += 1
-        log.info("evaluation %d at t = %d: mean return %.1f over %d episodes", done.index, done.t, mean,
-                 len(done.returns))
 
     def mean_update_rate(self) -> float:
         if self._first_update_at is None:
@@ -206,24 +178,10 @@ class Learner:
     # --- the time-step loop ----------------------------------------------------------------------
     def _store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
                terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
-        """Publish transition t to the shared D (line 11) and keep the episode's books; the next state."""
-        # Both flags travel: the TD target bootstraps through a truncation (eq. 5).
-        self.links.transition.put(Transition(
-            learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
-            reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
-            truncated=bool(truncated)).encode())
-        self.transitions_sent += 1
-        self.env_steps += 1
-        self._ep_return += float(reward)
-        self._ep_len += 1
-        if terminated or truncated:
-            self.episodes += 1
-            self.last_reward = self._ep_return
-            self.links.episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._ep_return,
-                                                 length=self._ep_len).encode())
-            self._ep_return, self._ep_len = 0.0, 0
-            return reset_obs if reset_obs is not None else self.env.reset()[0]
-        return next_obs
+        """Transition t into the shared D (line 11), the episode's books; the next state."""
+        if not self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated):
+            return next_obs
+        return reset_obs if reset_obs is not None else self.env.reset()[0]
 
     def _update(self, t: int) -> None:
         """The time step's updates, each on its own mini-batch from D (lines 16-24)."""
@@ -242,7 +200,6 @@ class Learner:
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
         obs = self.envproc.initial if self.envproc is not None else self.env.reset(seed=self.seeds.env)[0]
-        self._ep_return, self._ep_len = 0.0, 0
         if self.evals is not None:
             self.evals.index = (cfg.learners * self.t) // cfg.eval_every  # a late joiner's next one
         self.phase = "run"

@@ -1,4 +1,4 @@
-"""The learner's input checks, shared by `python -m learner` and deploy/preflight.py."""
+"""The learner's input checks, shared by `python -m learner` and deploy/launch.py (before it starts anything)."""
 
 from __future__ import annotations
 

@@ -156,16 +156,29 @@ class Evaluations:
     order. They run in the evaluation process unless --eval-inline or that process is gone; an
     evaluation owed by a dead process runs inline, so none is lost."""
 
-    def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publish):
+    def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publisher):
         self.cfg = cfg
         self.acting = acting
         self.policy_params = policy_params  # () -> phi^i now, a CPU copy of its state dict
         self.env = eval_env
         self.scale = scale
         self.seed = seed
-        self.publish = publish  # (EvalDone) -> None
+        self.publisher = publisher  # learner/<i>/eval
         self.index = 0
+        self.published = 0
+        self.last: float | None = None  # the last published mean return
         self.process = None if cfg.eval_inline else Evaluator(cfg.env, acting, cfg.eval_episodes)
+
+    def publish(self, done: EvalDone) -> None:
+        from proto import EvalResult
+
+        mean = float(np.mean(done.returns))
+        self.publisher.put(EvalResult(learner=self.cfg.id, index=done.index, t=done.t, env_steps=done.env_steps,
+                                      mean_return=mean, returns=done.returns).encode())
+        self.last = mean
+        self.published += 1
+        log.info("evaluation %d at t = %d: mean return %.1f over %d episodes", done.index, done.t, mean,
+                 len(done.returns))
 
     def due(self, t: int) -> bool:
         """Time step t crosses the next multiple of R_eval environment steps (environment steps = N t)."""

@@ -18,6 +18,7 @@ from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
 from proto.transport import token_present
 
 log = logging.getLogger("learner")
+NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
 
 
 class PeerLost(RuntimeError):
@@ -132,9 +133,23 @@ class GuideInbox:
             self.check_chief()
             tick()
 
-    def wait_for(self, period: int, timeout: float, tick: Callable[[], None]) -> None:
-        """The period barrier: wait for guide `period` (or newer), at most `timeout` s."""
-        if not self.wait(lambda: self.newest is not None and self.newest.period >= period, timeout, tick):
+    def wait_for(self, period: int, timeout: float, tick: Callable[[], None], resend: Callable[[], None]) -> None:
+        """The period barrier: wait for guide `period` (or newer), at most `timeout` s.
+
+        A report or a guide lost in a lapse of a link would hold the barrier to its timeout: every
+        NUDGE_S s this `resend`s the learner's report (the chief keeps one per learner and period) and
+        asks the chief for its current guide."""
+        nudged = [time.monotonic()]
+
+        def tick_and_nudge() -> None:
+            tick()
+            if time.monotonic() - nudged[0] >= NUDGE_S:
+                nudged[0] = time.monotonic()
+                resend()
+                self.ask_current()
+
+        if not self.wait(lambda: self.newest is not None and self.newest.period >= period, timeout,
+                         tick_and_nudge):
             log.warning("no guide %d after %.0f s: going on with guide %d", period, timeout,
                         self.newest.period if self.newest else -1)
 

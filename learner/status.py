@@ -55,14 +55,15 @@ class StatusReporter:
         t0, u0, s0 = self._rate
         if now - t0 >= 1.0:
             self.updates_per_s = (me.algo.updates - u0) / (now - t0)
-            self.steps_per_s = (me.env_steps - s0) / (now - t0)
-            self._rate = (now, me.algo.updates, me.env_steps)
+            self.steps_per_s = (me.experience.env_steps - s0) / (now - t0)
+            self._rate = (now, me.algo.updates, me.experience.env_steps)
         rejected = {**me.guides.rejects.counts, **me.rejects.counts,
                     **{f"sample/{k}": n for k, n in me.sampler.rejects.counts.items()}}
         me.links.status.put(LearnerStatus(
-            learner=me.i, t=me.t, env_steps=me.env_steps, episodes=me.episodes, updates=me.algo.updates,
-            updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s, transitions_sent=me.transitions_sent,
+            learner=me.i, t=me.t, env_steps=me.experience.env_steps, episodes=me.experience.episodes,
+            updates=me.algo.updates, updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s,
+            transitions_sent=me.experience.transitions_sent,
             guide_period=me.guides.applied.period if me.guides.applied else -1, rejected=rejected,
-            last_reward=me.last_reward, last_eval=me.last_eval, phase=me.phase, incarnation=me.incarnation,
-            evals=me.evals_published, update_s=me.update_s).encode())
+            last_reward=me.experience.last_reward, last_eval=me.evals.last if me.evals else None, phase=me.phase,
+            incarnation=me.incarnation, evals=me.evals.published if me.evals else 0, update_s=me.update_s).encode())
         self._next = now + me.cfg.status_period

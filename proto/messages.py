@@ -345,7 +345,8 @@ class PolicyReply(Message):
 
 @dataclass
 class Guide(Message):
-    """Guide k: the best learner b, beta and phi^b for period k+1 (section 3, DESIGN step 4).
+    """Guide k: the best learner b, beta and phi^b for period k+1 (section 3; docs/design.md, "The period
+    protocol", step 4).
 
     `best` is -1 for guide 0 (before any selection: phi^b is the common initialisation,
     Algorithm 1 line 1). `t_stop` is the time step at which learners stop: the chief moves it

@@ -22,9 +22,9 @@ EXIT_INTERRUPTED = 130
 C = TypeVar("C")
 
 
-def parse(cls: type[C], description: str, args: list[str] | None = None) -> C:
+def parse(cls: type[C], description: str, args: list[str] | None = None, prog: str | None = None) -> C:
     """Parse flags into `cls`; a bad value gets one clear message and exit code 2."""
-    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=preset_defaults(cls, args)))
+    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=preset_defaults(cls, args), prog=prog))
     validate = getattr(cfg, "validate", None)
     if validate is not None:
         try:

@@ -87,7 +87,7 @@ def open_session(cfg: Any, hub: bool = False, wait_s: float = 0.0, what: str = "
 
 
 def close_session(session: zenoh.Session, limit_s: float = 5.0) -> None:
-    """Close with a time limit: close() can block ~10 s on a bad link (ZENOH-NOTES)."""
+    """Close with a time limit: close() can block ~10 s on a bad link."""
     t = threading.Thread(target=session.close, daemon=True)
     t.start()
     t.join(limit_s)

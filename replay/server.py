@@ -1,6 +1,6 @@
 """The replay-buffer server: ingests every learner's transitions, answers sample queries.
 
-Zenoh callbacks only enqueue (ZENOH-NOTES: a slow callback stalls the session); one worker
+Zenoh callbacks only enqueue (a slow callback stalls the whole Zenoh session); one worker
 thread owns the buffer, so inserts and samples need no lock and keep their arrival order.
 """
 

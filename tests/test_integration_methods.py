@@ -94,7 +94,9 @@ def test_drl_actors_act_with_the_learners_published_policy(tmp_path, observed_ru
         assert f"actor {i} of run {run}" in log
         for t, pt, digest in re.findall(r"t = (\d+): acting with learner 0's policy of t = (\d+) \(phi (\w+)\)", log):
             t, pt = int(t), int(pt)
-            assert t - 1 <= pt <= t, (i, t, pt)  # --actor-sync 1: the learner's latest policy
+            # --actor-sync 1: the policy of t - 1 or later (learner 0 never waits for its actors: on a
+            # loaded machine it can be ahead of one, whose policy is then from its own future).
+            assert t - 1 <= pt, (i, t, pt)
             if pt in published:
                 assert published[pt] == digest, (i, t, pt)
                 checked += 1

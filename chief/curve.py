@@ -1,0 +1,65 @@
+"""The learning curve (section 4.2): every learner's evaluation results, and the curve rows written as
+soon as each evaluation instant is complete."""
+
+from __future__ import annotations
+
+import collections
+
+from chief.learners import Learners
+from chief.records import RunRecords
+from proto import EvalResult
+
+
+class Curve:
+    def __init__(self, learners: Learners, evaluators: set[int], records: RunRecords):
+        self.learners = learners
+        self.evaluators = evaluators  # the learners whose policies are evaluated (drl: learner 0 only)
+        self.records = records
+        self.evals: dict[int, dict[int, EvalResult]] = collections.defaultdict(dict)
+        self.written: set[int] = set()
+
+    def add(self, i: int, msg: EvalResult) -> None:
+        self.evals[msg.index][i] = msg
+        self.learners.view[i].evals[msg.index] = msg.mean_return
+
+    def best_eval(self) -> float | None:
+        """The latest evaluation instant's max over learners."""
+        if not self.evals:
+            return None
+        return max(e.mean_return for e in self.evals[max(self.evals)].values())
+
+    def owed(self) -> int:
+        """Evaluations the learners' statuses say they published that have not arrived yet."""
+        owed = 0
+        for i, v in self.learners.view.items():
+            if v.status is not None:
+                got = sum(1 for idx in self.evals if i in self.evals[idx])
+                owed += max(0, v.status.evals - got)
+        return owed
+
+    def _row_ready(self, idx: int, live: set[int]) -> bool:
+        """Every evaluating learner has published evaluation idx, gone past it, or cannot publish it:
+        gone, or done with every evaluation its status promised delivered."""
+        for i in self.evaluators:
+            v = self.learners.view[i]
+            if i not in live or (v.evals and max(v.evals) >= idx):
+                continue
+            if not v.done or v.status is None or len(v.evals) < v.status.evals:
+                return False
+        return True
+
+    def write(self, final: bool = False) -> None:
+        """Append the rows that are complete (all rows when `final`), in index order.
+
+        A row's environment steps are those the run had actually taken at the evaluation's time step:
+        the sum over learners and their incarnations (Learners.steps_at), so after a learner dies or
+        joins late the x-axis still counts real interactions, not N t.
+        """
+        live = self.learners.live()
+        for idx in sorted(set(self.evals) - self.written):
+            if not final and not self._row_ready(idx, live):
+                return
+            ev = self.evals[idx]
+            steps = self.learners.steps_at(max(e.t for e in ev.values()))
+            self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})
+            self.written.add(idx)

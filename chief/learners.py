@@ -1,0 +1,121 @@
+"""What the chief knows of its learners: who is alive and running, their episodic rewards (for the
+best learner, section 3), their statuses, and the environment steps each has taken."""
+
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, field
+
+import zenoh
+
+from chief.logic import committed_steps, select_best
+from proto import DistanceReport, EpisodeReward, Keys, LearnerStatus
+from proto.transport import AliveSet
+
+
+@dataclass
+class LearnerView:
+    """What the chief knows of one learner."""
+
+    recent: collections.deque
+    episodes: int = 0
+    last_reward: float | None = None
+    status: LearnerStatus | None = None
+    # Per process incarnation (a learner restarted with the same id is a new one): steps and transitions.
+    steps: dict[str, int] = field(default_factory=dict)
+    sent: dict[str, int] = field(default_factory=dict)
+    # Per incarnation: the time step its count of steps began at (t - env_steps: 0, or a late joiner's t).
+    starts: dict[str, int] = field(default_factory=dict)
+    t: int = 0
+    ever_alive: bool = False
+    evals: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def env_steps(self) -> int:
+        return sum(self.steps.values())
+
+    @property
+    def done(self) -> bool:
+        return self.status is not None and self.status.phase == "done"
+
+    def count(self, incarnation: str, env_steps: int, t: int) -> None:
+        self.steps[incarnation] = max(self.steps.get(incarnation, 0), env_steps)
+        self.starts[incarnation] = min(self.starts.get(incarnation, t - env_steps), t - env_steps)
+        self.t = max(self.t, t)
+
+    def steps_at(self, t: int, running: str | None) -> int:
+        """Environment steps this learner had taken by time step t, over all its incarnations: one a
+        time step from its start; an incarnation that is over (dead, done) stops at its last count.
+        `running`: the incarnation still taking steps, if any."""
+        n = 0
+        for inc, start in self.starts.items():
+            k = max(0, t - start)
+            n += k if inc == running else min(k, self.steps[inc])
+        return n
+
+    def mean_reward(self) -> float | None:
+        return sum(self.recent) / len(self.recent) if self.recent else None
+
+
+class Learners:
+    def __init__(self, session: zenoh.Session, keys: Keys, n: int, recent_episodes: int, on_alive_change):
+        self.n = n
+        self.recent_episodes = recent_episodes
+        self.view = {i: LearnerView(recent=collections.deque(maxlen=recent_episodes)) for i in range(n)}
+        self.alive = AliveSet(session, keys.alive_all("learner"), on_alive_change)
+
+    def live(self) -> set[int]:
+        return self.alive.snapshot()
+
+    def running(self) -> set[int]:
+        """Live learners that have not reached the end of their budget."""
+        return {i for i in self.live() if not self.view[i].done}
+
+    def ever_ran(self) -> bool:
+        return any(v.ever_alive for v in self.view.values())
+
+    def any_done(self) -> bool:
+        return any(v.done for v in self.view.values())
+
+    # --- ingest (on the chief's thread) ------------------------------------------------------------
+    def episode(self, i: int, msg: EpisodeReward) -> None:
+        v = self.view[i]
+        v.recent.append(msg.reward)
+        v.episodes += 1
+        v.last_reward = msg.reward
+
+    def status(self, i: int, msg: LearnerStatus) -> None:
+        v = self.view[i]
+        v.status = msg
+        v.count(msg.incarnation, msg.env_steps, msg.t)
+        v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
+
+    # --- environment steps -------------------------------------------------------------------------
+    def env_steps(self) -> int:
+        return sum(v.env_steps for v in self.view.values())
+
+    def transitions_sent(self) -> int:
+        return sum(sum(v.sent.values()) for v in self.view.values())
+
+    def steps_at_period_end(self, period_reports: dict[int, DistanceReport], running: set[int]) -> int:
+        at_report = {i: r.env_steps + sum(n for inc, n in self.view[i].steps.items() if inc != r.incarnation)
+                     for i, r in period_reports.items()}
+        return committed_steps({i: v.env_steps for i, v in self.view.items()}, at_report, running)
+
+    def steps_at(self, t: int) -> int:
+        """The run's environment steps at time step t: the sum over learners (LearnerView.steps_at)."""
+        live = self.live()
+        total = 0
+        for i, v in self.view.items():
+            st = v.status
+            running = st.incarnation if i in live and st is not None and st.phase != "done" else None
+            total += v.steps_at(t, running)
+        return total
+
+    # --- the best learner (section 3) --------------------------------------------------------------
+    def best_of(self, candidates: set[int], fallback: int) -> int:
+        """b = argmax over `candidates` of the mean of the last E_r episodic rewards (chief.logic)."""
+        return select_best({i: self.view[i].recent for i in candidates}, candidates, self.recent_episodes, fallback)
+
+    def close(self) -> None:
+        self.alive.undeclare()

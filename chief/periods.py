@@ -1,0 +1,123 @@
+"""The chief's period step (section 3.1; docs/design.md, "The period protocol"): once period k's
+distance reports are in, D_best and D_change by eq. (3), beta by the method (eq. 2 for IPE), b by the
+mean of the last E_r episodic rewards, phi^b fetched from learner b, and guide k published with the
+time step at which the learners stop (the budget, shared among those running)."""
+
+from __future__ import annotations
+
+import collections
+import logging
+import time
+from collections.abc import Callable
+
+from chief.learners import Learners
+from chief.logic import period_distances, stop_time_step
+from chief.methods import ChiefMethod
+from chief.records import RunRecords
+from proto import DistanceReport, Guide, PolicyReply, RunConfig
+
+log = logging.getLogger("chief")
+
+
+class Periods:
+    def __init__(self, cfg: RunConfig, learners: Learners, method: ChiefMethod, records: RunRecords,
+                 fetch_policy: Callable[[int, int | None], PolicyReply | None], send: Callable[[Guide], None]):
+        self.cfg = cfg
+        self.learners = learners
+        self.method = method
+        self.records = records
+        self.fetch_policy = fetch_policy  # (learner, period or None) -> its snapshot, or None
+        self.send = send  # puts a guide on the wire (or only keeps it for queries: ChiefMethod.periods)
+        self.reports: dict[int, dict[int, DistanceReport]] = collections.defaultdict(dict)
+        self.first_seen: dict[int, float] = {}
+        self.beta = cfg.beta_init
+        self.best = -1
+        self.period = 0  # the last period whose guide has been published
+        self.d_best: float | None = None
+        self.d_change: float | None = None
+        self.guide: Guide | None = None
+
+    def publish(self, g: Guide) -> None:
+        self.guide = g
+        self.send(g)
+
+    def add(self, i: int, msg: DistanceReport) -> bool:
+        """Keep learner i's report; False for one of a period that has ended (sent again by the
+        learner's barrier nudge after the guide was out: used already)."""
+        if msg.period <= self.period:
+            return False
+        if i not in self.reports.get(msg.period, {}):
+            self.first_seen.setdefault(msg.period, time.monotonic())
+        self.reports[msg.period][i] = msg
+        return True
+
+    def next(self) -> int:
+        """The next period to end: periods ending before T_initial take no step (Algorithm 1, line 13),
+        so guide 0 holds until the first kM >= T_initial."""
+        return max(self.period + 1, self.cfg.first_period)
+
+    def ready(self, k: int) -> bool:
+        got = self.reports.get(k, {})
+        waiting_for = self.learners.running() - set(got)
+        if not got:
+            # Learners already report a later period: period k's reports are lost for good (they went
+            # past its barrier's timeout while this chief's link was down); close k with none.
+            if any(p > k for p in self.reports):
+                log.warning("period %d: no report arrived and learners are past it; going on", k)
+                return True
+            return False
+        if not waiting_for:
+            return True
+        if time.monotonic() - self.first_seen[k] > self.cfg.barrier_timeout:
+            log.warning("period %d: no report from %s within %.0f s; going on", k, sorted(waiting_for),
+                        self.cfg.barrier_timeout)
+            return True
+        return False
+
+    def _best_policy(self, k: int, candidates: set[int], prev_best: int) -> tuple[int, dict]:
+        """b by the E_r rule and its snapshot of period k; the next best if b does not answer; the
+        previous reference if none does."""
+        fallback = prev_best if prev_best in candidates else min(candidates, default=prev_best)
+        b = self.learners.best_of(candidates, fallback)
+        tried = set()
+        while b not in tried and b >= 0:
+            tried.add(b)
+            pol = self.fetch_policy(b, k if self.cfg.barrier else None)
+            if pol is not None:
+                return b, pol.params
+            log.warning("period %d: learner %d did not answer the policy query", k, b)
+            rest = candidates - tried
+            if rest:
+                b = self.learners.best_of(rest, min(rest))
+        assert self.guide is not None
+        return prev_best, self.guide.params
+
+    def end(self, k: int) -> dict:
+        """Period k's step; returns its row of periods.jsonl."""
+        cfg = self.cfg
+        period_reports = self.reports.pop(k, {})
+        self.first_seen.pop(k, None)
+        reports = {i: r.distance for i, r in period_reports.items()}
+        prev_best = self.best
+        # Guide 0 has no best learner (b = -1): nothing moved "unguided", so D_change counts as 0.
+        self.d_best, self.d_change = period_distances(reports, prev_best)
+        if self.d_best is not None:
+            self.beta = self.method.next_beta(self.beta, self.d_best, self.d_change or 0.0, cfg)
+        live = self.learners.live()
+        b, params = self._best_policy(k, live & set(reports) or live, prev_best)
+        self.best = b
+        self.method.on_best(k, b, params)
+        running = self.learners.running()
+        t_stop = stop_time_step(k * cfg.period, self.learners.steps_at_period_end(period_reports, running),
+                                cfg.env_steps, max(len(running), 1))
+        if self.guide is not None and not running:
+            t_stop = self.guide.t_stop
+        self.publish(Guide(period=k, t=k * cfg.period, best=b, beta=self.beta, params=params, t_stop=t_stop,
+                           d_best=self.d_best, d_change=self.d_change))
+        self.period = k
+        means = {i: v.mean_reward() for i, v in self.learners.view.items()}
+        row = {"period": k, "t": k * cfg.period, "env_steps": self.learners.env_steps(), "beta": self.beta,
+               "best": b, "d_best": self.d_best, "d_change": self.d_change, "reports": reports,
+               "mean_rewards": means}
+        self.records.period_row(row)
+        return row

@@ -1,0 +1,38 @@
+"""The chief's status (every --status-period s) and its line per period on chief.out."""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+from proto import ChiefStatus, LearnerRow
+
+if TYPE_CHECKING:
+    from chief.server import Chief
+
+
+def chief_status(chief: Chief) -> ChiefStatus:
+    """The chief's status message (proto/README.md, `chief_status`): the run and a row per learner."""
+    live = chief.learners.live()
+    rows = []
+    for i, v in chief.learners.view.items():
+        st = v.status
+        rows.append(LearnerRow(
+            learner=i, alive=i in live, t=v.t, env_steps=v.env_steps, last_reward=v.last_reward,
+            mean_reward=v.mean_reward(), episodes=v.episodes, updates_per_s=st.updates_per_s if st else 0.0,
+            last_eval=st.last_eval if st else None, phase=st.phase if st else "-").__dict__)
+    p = chief.periods
+    return ChiefStatus(period=p.period, t=max((v.t for v in chief.learners.view.values()), default=0),
+                       env_steps=chief.learners.env_steps(), env_steps_budget=chief.cfg.env_steps, beta=p.beta,
+                       best=chief.current_best(), learners=rows, d_best=p.d_best, d_change=p.d_change,
+                       best_eval=chief.curve.best_eval(), elapsed_s=time.monotonic() - chief.started_at,
+                       phase=chief.phase, rejected=dict(chief.rejects.counts))
+
+
+def period_line(row: dict, best_eval: float | None) -> str:
+    """A periods.jsonl row as the chief's one line on chief.out (and local.sh's terminal)."""
+    fmt = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
+    means = row["mean_rewards"]
+    return (f"period {row['period']:5d} t {row['t']:7d} env_steps {row['env_steps']:8d} beta {row['beta']:8.4g} "
+            f"b {row['best']} D_best {fmt(row['d_best'])} D_change {fmt(row['d_change'])} "
+            f"R {' '.join(fmt(means[i]) for i in sorted(means))} eval {fmt(best_eval)}")

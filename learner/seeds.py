@@ -1,5 +1,6 @@
-"""Every seed of learner i, derived from the run seed (README "Seeds"): the networks come from the run
-seed itself (identical in every learner: Algorithm 1-3, line 1); each stream below is learner i's own."""
+"""Every seed of learner i, derived from the run seed (docs/design.md, "Decisions where the paper is
+silent"): the networks come from the run seed itself (identical in every learner: Algorithm 1-3,
+line 1); each stream below is learner i's own."""
 
 from __future__ import annotations
 

@@ -97,16 +97,19 @@ class RunConfig:
     """SAC: the 1/alpha of eq. (17), Q regresses onto scale * r (default: 10 for Humanoid envs, as D.1; 5 otherwise)."""
 
     # --- DQN (Appendix E) ----------------------------------------------------------------------
+    # Appendix E gives no values; these make single-learner DQN solve CartPole-v1 (README "Presets").
     train_freq: int = 1
-    """DQN f: one gradient update every f update opportunities (N per time step, Algorithm 3 lines 17-21)."""
-    target_update: int = 500
-    """DQN d: the target Q net is a copy of the Q net every d time steps (Algorithm 3, line 24)."""
+    """DQN f: one gradient update every f update opportunities (N per time step, Algorithm 3 lines 17-21;
+    tuned here)."""
+    target_update: int = 100
+    """DQN d: the target Q net is a copy of the Q net every d time steps (Algorithm 3, line 24; tuned here:
+    500 and 200 were slower)."""
     eps_start: float = 1.0
-    """DQN: epsilon of epsilon-greedy acting at T_initial (linear schedule)."""
-    eps_end: float = 0.05
-    """DQN: epsilon after --eps-decay time steps."""
-    eps_decay: int = 10_000
-    """DQN: time steps over which epsilon falls linearly from --eps-start to --eps-end."""
+    """DQN: epsilon of epsilon-greedy acting at T_initial (linear schedule; SB3 rl-zoo)."""
+    eps_end: float = 0.04
+    """DQN: epsilon after --eps-decay time steps (SB3 rl-zoo)."""
+    eps_decay: int = 8000
+    """DQN: time steps over which epsilon falls linearly from --eps-start to --eps-end (SB3 rl-zoo)."""
 
     # --- the parallel methods (section 4.3) ----------------------------------------------------
     reload_reset_optimizer: bool = True
@@ -256,12 +259,12 @@ PRESETS: tuple[Preset, ...] = (
     # d_search = 0.01 (rho = 2, E_r = 10, N = 4 as for TD3).
     Preset({"hidden": (256, 256), "lr": 3e-4, "tau": 5e-3, "batch_size": 256, "t_initial": 250, "period": 500,
             "d_search": 0.01}, "Appendix D.1 (SAC; IPE-SAC's T_initial, M, d_search)", algo="sac"),
-    # Appendix E gives no values. These make single-learner DQN solve CartPole-v1 (greedy return >= 475)
-    # within 8k-22k env steps over six seeds: 64-64 (SB3's DQN net_arch); lr 1e-3 and d = 100 time
-    # steps (tuned here; 500 and 200 were slower); B = 128 (CleanRL; rl-zoo's 64 learnt slower here);
-    # f = 1 (tuned here); T_initial = 1000, eps 1 -> 0.04 over 8000 steps, a 10^5 buffer (SB3 rl-zoo).
+    # Appendix E gives no values. These (with RunConfig's DQN-only fields: f, d, the epsilon schedule)
+    # make single-learner DQN solve CartPole-v1 (greedy return >= 475) within 8k-22k env steps over six
+    # seeds: 64-64 (SB3's DQN net_arch); lr 1e-3 (tuned here); B = 128 (CleanRL; rl-zoo's 64 learnt
+    # slower here); T_initial = 1000 and a 10^5 buffer (SB3 rl-zoo).
     Preset({"env": "CartPole-v1", "hidden": (64, 64), "lr": 1e-3, "batch_size": 128, "t_initial": 1000,
-            "train_freq": 1, "target_update": 100, "eps_end": 0.04, "eps_decay": 8000, "capacity": 100_000},
+            "capacity": 100_000},
            "Appendix E gives none: tuned on CartPole-v1 (SB3 rl-zoo, CleanRL where they fit)", algo="dqn"),
     Preset({"period": 5000}, "section 4.3: M' = 5000 for Re-TD3", method="reload"),
     Preset({"learners": 1}, "section 4.3: TD3 with one learner", method="single"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import logging
 import signal
 import sys
@@ -34,13 +35,16 @@ def parse(cls: type[C], description: str, args: list[str] | None = None, prog: s
     return cfg
 
 
-def _flag(args: list[str], name: str) -> str | None:
-    for k, a in enumerate(args):
-        if a == name and k + 1 < len(args):
-            return args[k + 1]
-        if a.startswith(name + "="):
-            return a.split("=", 1)[1]
-    return None
+def _preset_keys(args: list[str]) -> argparse.Namespace | None:
+    """--algo, --method and --env as given on the command line (None where not given), read before the
+    full parse so that their presets become the defaults the full parse (and --help) shows."""
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
+    for name in ("--algo", "--method", "--env"):
+        pre.add_argument(name)
+    try:
+        return pre.parse_known_args(args)[0]
+    except argparse.ArgumentError:
+        return None  # e.g. --algo without a value: the full parse says so
 
 
 def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
@@ -51,12 +55,14 @@ def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
 
     if not (isinstance(cls, type) and issubclass(cls, RunConfig)):
         return None
-    argv = sys.argv[1:] if args is None else list(args)
-    algo, method = _flag(argv, "--algo") or RunConfig.algo, _flag(argv, "--method") or RunConfig.method
+    given = _preset_keys(sys.argv[1:] if args is None else list(args))
+    if given is None:
+        return None
+    algo, method = given.algo or RunConfig.algo, given.method or RunConfig.method
     hints = typing.get_type_hints(RunConfig)
     if algo not in typing.get_args(hints["algo"]) or method not in typing.get_args(hints["method"]):
         return None
-    return cls(**preset_values(algo, method, _flag(argv, "--env")))
+    return cls(**preset_values(algo, method, given.env))
 
 
 def fail(message: str, code: int) -> NoReturn:

@@ -49,7 +49,7 @@ def zenoh_config(cfg: Any, hub: bool) -> zenoh.Config:
         conf.insert_json5("scouting/multicast/enabled", "false")
         # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
         # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
-        # loaded machine into a departure (docs/design.md, "Liveliness").
+        # loaded machine into a departure (docs/design.md, "Liveliness and lapses").
         conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
         if not hub:
             # Fail fast on a bad endpoint; processes retry opening themselves (open_session).

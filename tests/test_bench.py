@@ -9,7 +9,10 @@ import json
 import math
 import subprocess
 
+import pytest
 from conftest import PY, ROOT
+
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
 
 def test_quick_benchmark_writes_every_row(tmp_path):

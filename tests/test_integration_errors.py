@@ -14,6 +14,8 @@ from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transi
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
 from proto.transport import BLOCK
 
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
+
 
 def _refused(tmp_path, args, code, needle):
     p = local_sh(["--run", "bad", "--run-dir", str(tmp_path), *args])

@@ -12,6 +12,8 @@ import time
 import pytest
 from conftest import PY, ROOT, finish, pids_of
 
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
+
 TINY = """
 name = "tiny"
 envs = ["InvertedPendulum-v5"]

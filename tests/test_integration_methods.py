@@ -8,9 +8,12 @@ import json
 import re
 import threading
 
+import pytest
 from conftest import finish, local_sh
 
 from proto import DistanceReport, Keys, PolicyReply, RejectCounter, params_digest
+
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
 
 def log_of(folder, i: int) -> str:

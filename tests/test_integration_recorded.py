@@ -13,9 +13,12 @@ import hashlib
 import os
 
 import numpy as np
+import pytest
 from conftest import finish
 
 from proto import Transition, params_digest
+
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
 T_INITIAL = 60
 RECORDED = {"guide0": "ea9b64aabf53d360", "transitions": {0: "dcda0c43070a20f0", 1: "b2d000cbbf938109"}}

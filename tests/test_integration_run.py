@@ -14,6 +14,8 @@ from conftest import ROOT, children, evaluator_pid, finish, learner_pid, pids_of
 
 from chief.logic import update_beta
 
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
+
 
 def test_local_run_to_completion(tmp_path, observed_run):
     run = "it-run"

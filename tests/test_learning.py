@@ -6,7 +6,10 @@ from __future__ import annotations
 
 import csv
 
+import pytest
 from conftest import finish, local_sh
+
+pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
 
 def test_ipe_td3_learns_inverted_pendulum(tmp_path, endpoint, procs):

@@ -1,7 +1,7 @@
 """What a parallel method (section 4.3) does on the chief, beside what every method shares (the
 learners' views, the curve, the budget). One subclass per method says everything it does
 differently; the registry in chief/methods/__init__.py maps --method to it. docs/design.md,
-"Adding a method"."""
+"Adding a parallel method"."""
 
 from __future__ import annotations
 

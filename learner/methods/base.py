@@ -1,6 +1,7 @@
 """What a parallel method (section 4.3) does on a learner, beside the time-step loop every method
 shares (act, store, update, evaluate). One subclass per method says everything it does differently;
-the registry in learner/methods/__init__.py maps --method to it. docs/design.md, "Adding a method"."""
+the registry in learner/methods/__init__.py maps --method to it (docs/design.md, "Adding a parallel
+method")."""
 
 from __future__ import annotations
 

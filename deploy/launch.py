@@ -104,6 +104,8 @@ def main(argv: list[str]) -> int:
     from learner.checks import refuse_bad_input
 
     refuse_bad_input(cfg)  # bad flags or an unusable env: one clear message, nothing started
+    if cfg.serial:
+        return serial(cfg)
     run = Run(cfg, argv)
     run.logs.mkdir(parents=True, exist_ok=True)
 
@@ -119,6 +121,22 @@ def main(argv: list[str]) -> int:
         _say(f"stopping every process of run {cfg.run}")
         run.stop()
         return EXIT_INTERRUPTED
+
+
+def serial(cfg: RunConfig) -> int:
+    """--serial: the whole run in this process (experiments/serial.py); chief.out as a run's."""
+    from experiments.serial import SerialRun
+
+    cfg.write(cfg.run_path() / "config.json")
+    with open(cfg.run_path() / "chief.out", "w") as out:
+        def say(line: str) -> None:
+            print(line, flush=True)
+            out.write(line + "\n")
+            out.flush()
+
+        _say(f"run {cfg.run}: {cfg.learners} learners and the chief in this process, in lock-step; "
+             f"files in {cfg.run_path()}/")
+        return SerialRun(cfg, out=say).run()
 
 
 def supervise(run: Run) -> int:

@@ -59,44 +59,50 @@ class Sampler:
             time.sleep(0.01)  # pacing while the buffer fills or the server restarts
 
 
-class BatchStream:
-    """One mini-batch per update, from replies of `per_reply` mini-batches of B transitions."""
+class ToBatches:
+    """k mini-batches of arrays as D stores them ([k, B, ...], env actions) -> k Batches on the device,
+    actions in the policy's [-1, 1]."""
 
-    def __init__(self, sampler: Sampler, per_reply: int, device: torch.device, scale, peer_timeout: float):
-        self.sampler = sampler
-        self.per_reply = per_reply
+    def __init__(self, device: torch.device, scale):
         self.device = device
-        self.peer_timeout = peer_timeout
-        self.queued: collections.deque[Batch] = collections.deque()
-        # Env actions -> the policy's [-1, 1] (Batch holds normalised actions).
         self.affine = None if scale.identity else (torch.as_tensor(scale.center, device=device),
                                                    torch.as_tensor(scale.half, device=device))
-
-    def _reply(self) -> SampleReply:
-        return self.sampler.next(time.monotonic() + self.peer_timeout)
-
-    def next(self) -> Batch:
-        if not self.queued:
-            self.queued.extend(self._batches(self._reply()))
-        return self.queued.popleft()
-
-    def states(self, batches: int) -> np.ndarray:
-        """The states of `batches` fresh mini-batches, [batches, B, obs_dim] (the distance report)."""
-        k = -(-batches // self.per_reply)  # replies for that many mini-batches
-        return np.concatenate([self._reply().obs for _ in range(k)])[:batches]
 
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
         # The decoded arrays are read-only views of the reply's bytes; torch wants a writable
         # buffer, so one copy per field of the reply (all k mini-batches at once), then the device.
         return torch.from_numpy(a.copy()).to(self.device, non_blocking=True)
 
-    def _batches(self, reply: SampleReply) -> Iterator[Batch]:
-        obs = self._tensor(reply.obs)
-        act = self._tensor(reply.action)
+    def __call__(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, next_obs: np.ndarray,
+                 terminated: np.ndarray) -> Iterator[Batch]:
+        o, a = self._tensor(obs), self._tensor(action)
         if self.affine is not None:
-            act = (act - self.affine[0]) / self.affine[1]
-        rew = self._tensor(reply.reward)
-        nxt = self._tensor(reply.next_obs)
-        term = self._tensor(reply.terminated)
-        for k in range(reply.reward.shape[0]):
-            yield Batch(obs[k], act[k], rew[k], nxt[k], term[k])
+            a = (a - self.affine[0]) / self.affine[1]
+        r, n, d = self._tensor(reward), self._tensor(next_obs), self._tensor(terminated)
+        for k in range(reward.shape[0]):
+            yield Batch(o[k], a[k], r[k], n[k], d[k])
+
+
+class BatchStream:
+    """One mini-batch per update, from replies of `per_reply` mini-batches of B transitions."""
+
+    def __init__(self, sampler: Sampler, per_reply: int, device: torch.device, scale, peer_timeout: float):
+        self.sampler = sampler
+        self.per_reply = per_reply
+        self.peer_timeout = peer_timeout
+        self.queued: collections.deque[Batch] = collections.deque()
+        self.to_batches = ToBatches(device, scale)
+
+    def _reply(self) -> SampleReply:
+        return self.sampler.next(time.monotonic() + self.peer_timeout)
+
+    def next(self) -> Batch:
+        if not self.queued:
+            r = self._reply()
+            self.queued.extend(self.to_batches(r.obs, r.action, r.reward, r.next_obs, r.terminated))
+        return self.queued.popleft()
+
+    def states(self, batches: int) -> np.ndarray:
+        """The states of `batches` fresh mini-batches, [batches, B, obs_dim] (the distance report)."""
+        k = -(-batches // self.per_reply)  # replies for that many mini-batches
+        return np.concatenate([self._reply().obs for _ in range(k)])[:batches]

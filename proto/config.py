@@ -144,6 +144,9 @@ class RunConfig:
     """Upper clamp of beta."""
     barrier: bool = True
     """Period barrier: a learner at t = kM waits for guide k (faithful). --no-barrier never waits."""
+    serial: bool = False
+    """deploy/local.sh: run the N learners and the chief in one process, in lock-step, with no transport
+    (Algorithm 1 as printed; deterministic; N times slower: experiments/serial.py)."""
     barrier_timeout: float = 60.0
     """Seconds a learner waits for guide k, and the chief for period k's reports, before going on."""
     start_timeout: float = 120.0

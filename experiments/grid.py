@@ -64,8 +64,9 @@ class Variant:
 
     @property
     def updating_learners(self) -> int:
-        """Processes of a run that do gradient updates: what it needs of the machine's cores."""
-        return 1 if self.method in ("single", "drl") else self.learners
+        """Processes of a run that do gradient updates: what it needs of the machine's cores (a serial
+        run is one process)."""
+        return 1 if self.method in ("single", "drl") or self.flags.get("serial") is True else self.learners
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,8 @@ def test_a_grid_is_seeds_by_envs_by_variants_with_their_flags():
     drl = parse_grid(GRID.replace('method = "ipe"', 'method = "drl"')).variants[0]
     single = parse_grid(GRID.replace('method = "ipe"', 'method = "single"')).variants[0]
     assert (drl.updates_per_env_step, drl.updating_learners, single.updates_per_env_step) == (1, 1, 1)
+    serial = parse_grid(GRID.replace('method = "ipe"', 'method = "ipe"\nserial = true')).variants[0]
+    assert (serial.updating_learners, serial.updates_per_env_step) == (1, 4)  # one process, IPE's updates
 
 
 def test_the_time_left_is_the_cost_of_what_is_left_over_the_cores(tmp_path):

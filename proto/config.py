@@ -189,11 +189,6 @@ class RunConfig:
             raise ValueError(f"--run needs at least one letter or digit: {self.run!r}")
 
     @property
-    def guided(self) -> bool:
-        """Methods whose learners exchange periods with the chief (reports, guides, the barrier)."""
-        return self.method in ("ipe", "reload")
-
-    @property
     def sac_reward_scale(self) -> float:
         """--reward-scale, or D.1's 10 for Humanoid and the SAC paper's 5 for the other MuJoCo tasks."""
         if self.reward_scale is not None:

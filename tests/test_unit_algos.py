@@ -34,8 +34,13 @@ def test_each_algorithm_starts_from_the_papers_values_and_a_flag_still_wins():
     assert cfg("--method", "reload").period == 5000  # M' of section 4.3
     assert cfg("--method", "reload", "--period", "700").period == 700
     assert cfg("--method", "single").learners == 1
-    assert cfg("--method", "ipe").guided and cfg("--method", "reload").guided
-    assert not any(cfg("--method", m).guided for m in ("eso", "drl")) and not cfg("--method", "single").guided
+    # The two sides of each method agree on whether it exchanges periods: only IPE and Re-TD3 do.
+    from chief.methods import METHODS as CHIEF
+    from learner.methods import METHODS as LEARNER
+
+    assert set(CHIEF) == set(LEARNER) == {"ipe", "reload", "eso", "drl", "single"}
+    assert {m for m in CHIEF if CHIEF[m].periods} == {m for m in LEARNER if LEARNER[m].exchanges_periods} == {
+        "ipe", "reload"}
 
 
 @pytest.mark.parametrize("args, message", [

@@ -62,6 +62,7 @@ class Chief:
         self.phase = "start"
         self.started_at = time.monotonic()
         self.t0_run: float | None = None
+        self.restored_run_s = 0.0  # seconds the run had run before a restart from a checkpoint
         self._guide_bytes: bytes | None = None
         self._final_best: int | None = None
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
@@ -82,6 +83,14 @@ class Chief:
         with query:
             if self._guide_bytes is not None:
                 query.reply(self.keys.guide, self._guide_bytes)
+
+    def run_seconds(self) -> float:
+        """Seconds the run has been running, across restarts from checkpoints."""
+        return self.restored_run_s + (time.monotonic() - self.t0_run if self.t0_run is not None else 0.0)
+
+    def restore_guide(self, g: Guide) -> None:
+        """A restored chief answers guide queries with its checkpoint's guide until it publishes the next."""
+        self._guide_bytes = g.encode()
 
     def _send_guide(self, g: Guide) -> None:
         self._guide_bytes = g.encode()

@@ -215,6 +215,14 @@ class RunConfig:
         """T: the time-step budget when all N learners run (environment steps = N * t)."""
         return -(-self.env_steps // self.learners)
 
+    def digest(self) -> str:
+        """A fingerprint of what makes the run the run (every field but each process's own, PROCESS_FIELDS):
+        processes of one run, and a checkpoint and the run that loads it, must agree on it."""
+        import hashlib
+
+        run = {k: v for k, v in sorted(dataclasses.asdict(self).items()) if k not in PROCESS_FIELDS}
+        return hashlib.sha256(json.dumps(run, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
     def run_path(self) -> Path:
         return Path(self.run_dir) / self.run
 
@@ -224,6 +232,14 @@ class RunConfig:
     def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
+
+
+# Fields that are one process's own business: they may differ between the processes of one run, and
+# between a run and its resumption (RunConfig.digest leaves them out).
+PROCESS_FIELDS = frozenset({
+    "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads", "env_process",
+    "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout", "serial",
+})
 
 
 @dataclass(frozen=True)

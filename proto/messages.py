@@ -26,6 +26,15 @@ import numpy as np
 SCHEMA_VERSION = 1
 _ALLOWED_DTYPES = {"<f4", "<f8", "<i4", "<i8", "|u1", "|b1", "<i2"}
 _MAX_DIMS = 8
+# Every number of the protocol fits a float32: D stores transitions as float32, where a reward of
+# 1e300 would become inf and poison every mini-batch that holds it.
+FLOAT_MAX = float(np.finfo(np.float32).max)
+MAX_PAYLOAD = 64 << 20
+"""Bytes a message may have (the largest real one, a sample reply at the cap below, is ~8 MB)."""
+MAX_SAMPLE_TRANSITIONS = 1 << 16
+"""batches x batch_size of one sample request (Hopper: ~8 MB of reply)."""
+_MAX_ITEMS = 1 << 16  # elements of any one msgpack array or map
+_MAX_STR = 1 << 12  # characters of any one string
 
 
 class DecodeError(ValueError):
@@ -60,8 +69,8 @@ def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
         raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dtype}")
     # Zero-copy view on the received bytes (read-only); consumers copy only where they must.
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    if finite and dt.kind == "f" and not np.isfinite(arr).all():
-        raise DecodeError(kind, f"field {name!r} holds non-finite numbers")
+    if finite and dt.kind == "f" and arr.size and not (np.isfinite(arr).all() and np.abs(arr).max() <= FLOAT_MAX):
+        raise DecodeError(kind, f"field {name!r} holds non-finite numbers or numbers beyond float32")
     return arr
 
 
@@ -91,6 +100,8 @@ def _check_scalar(kind: str, name: str, tp: Any, value: Any, finite: bool) -> An
         value = float(value)
         if finite and not math.isfinite(value):
             raise DecodeError(kind, f"field {name!r} is not finite")
+        if finite and abs(value) > FLOAT_MAX:
+            raise DecodeError(kind, f"field {name!r} is beyond the float32 range")
         return value
     if tp is str:
         if not isinstance(value, str):
@@ -142,9 +153,22 @@ class Message:
 
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray) -> M:
-        kind = cls.KIND
         try:
-            body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+            return cls._decode(payload)
+        except DecodeError:
+            raise
+        except Exception as exc:  # whatever else a crafted payload provokes is a rejection too
+            raise DecodeError(cls.KIND, f"cannot decode ({type(exc).__name__}: {str(exc)[:80]})") from None
+
+    @classmethod
+    def _decode(cls: type[M], payload: bytes | bytearray) -> M:
+        kind = cls.KIND
+        if len(payload) > MAX_PAYLOAD:
+            raise DecodeError(kind, f"{len(payload)} bytes, over the limit of {MAX_PAYLOAD}")
+        try:
+            # Bounded containers: a payload of a million nils is refused before it is a million objects.
+            body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_array_len=_MAX_ITEMS,
+                                   max_map_len=_MAX_ITEMS, max_str_len=_MAX_STR, max_bin_len=MAX_PAYLOAD)
         except Exception as exc:  # msgpack raises several types for garbage
             raise DecodeError(kind, f"not msgpack ({type(exc).__name__})") from None
         if not isinstance(body, dict):
@@ -218,8 +242,10 @@ class SampleRequest(Message):
     batch_size: int
 
     def check(self) -> None:
-        if not (1 <= self.batches <= 1024 and 1 <= self.batch_size <= 65536):
-            raise DecodeError(self.KIND, f"batches {self.batches} x batch_size {self.batch_size} out of range")
+        if not (1 <= self.batches <= 1024 and 1 <= self.batch_size <= 65536
+                and self.batches * self.batch_size <= MAX_SAMPLE_TRANSITIONS):
+            raise DecodeError(self.KIND, f"batches {self.batches} x batch_size {self.batch_size} out of range "
+                              f"(at most {MAX_SAMPLE_TRANSITIONS} transitions a reply)")
 
 
 @dataclass

@@ -412,3 +412,40 @@ def test_layout_mismatch():
     assert "names" in proto.layout_mismatch({"w": ok["w"]}, shapes)
     assert "expected float32 (2,)" in proto.layout_mismatch({**ok, "b": np.zeros(3, np.float32)}, shapes)
     assert "float64" in proto.layout_mismatch({**ok, "b": np.zeros(2, np.float64)}, shapes)
+
+
+@pytest.mark.parametrize("bad", [1e300, -1e39, 3.5e38])
+def test_reject_numbers_beyond_float32(bad):
+    """Finite as float64 but inf as float32, which is how D stores a reward: rejected at the door."""
+    rejects(Transition, transition(reward=bad).encode(), "beyond the float32 range")
+    rejects(EpisodeReward, EpisodeReward(learner=0, t=1, episode=1, reward=bad, length=1).encode(), "float32")
+    assert Transition.decode(transition(reward=3.4e38).encode()).reward == 3.4e38  # the largest float32 is fine
+
+
+def test_reject_float64_arrays_beyond_float32():
+    body = raw(transition())
+    body["obs"] = {"dtype": "<f8", "shape": [3], "data": np.array([0.0, 1e300, 0.0]).tobytes()}
+    rejects(Transition, pack(body), "beyond float32")
+
+
+@pytest.mark.parametrize("batches,batch_size", [(64, 65536), (1024, 65536), (257, 256)])
+def test_reject_sample_requests_over_the_reply_cap(batches, batch_size):
+    """Each bound alone holds, their product is over MAX_SAMPLE_TRANSITIONS (65536 transitions)."""
+    rejects(SampleRequest, SampleRequest(learner=0, batches=batches, batch_size=batch_size).encode(), "at most 65536")
+    assert SampleRequest.decode(SampleRequest(learner=0, batches=256, batch_size=256).encode()).batches == 256
+
+
+def test_every_decode_failure_is_a_decode_error():
+    """A shape numpy refuses ([0, 2**63]: no bytes, but no such array) is a counted rejection, not a ValueError
+    escaping the receiver."""
+    body = raw(transition())
+    body["obs"] = {"dtype": "<f4", "shape": [0, 2**63], "data": b""}
+    rejects(Transition, pack(body), "cannot decode")
+
+
+def test_reject_oversized_and_flooding_payloads():
+    assert pm.MAX_PAYLOAD == 64 << 20
+    rejects(Transition, b"\x00" * (pm.MAX_PAYLOAD + 1), "over the limit")
+    # 20 MB of msgpack nils: refused by the container bound before they become 20 million objects.
+    flood = b"\xdd" + (20_000_000).to_bytes(4, "big") + b"\xc0" * 20_000_000
+    rejects(Transition, flood, "not msgpack")

@@ -1,0 +1,95 @@
+"""A learner's checkpoint: everything it needs to go on where it was (docs/design.md, "Checkpoints").
+
+The algorithm's state is every network, target, optimiser, random generator and learnable tensor it
+holds, and its counters (`algorithm_state`): what it would take to do the same next update. Around
+it: the time step, the guide in use (beta, b, t_stop, phi^b), the acting noise stream, and the
+counts of episodes, transitions and evaluations. The env copy itself is not saved (MuJoCo's state
+is not part of gymnasium's interface): a restored learner starts a new episode.
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+
+from proto import checkpoint
+
+if TYPE_CHECKING:
+    from learner.agent import Learner
+
+COUNTERS = ("updates", "policy_steps")
+
+
+def algorithm_state(algo: Any) -> dict[str, Any]:
+    """Every module, optimiser, generator and leaf tensor attribute of `algo`, and its counters: a copy,
+    since a state dict holds the live tensors (and an optimiser loading one would share them)."""
+    out: dict[str, Any] = {}
+    for name, v in vars(algo).items():
+        if isinstance(v, (torch.nn.Module, torch.optim.Optimizer)):
+            out[name] = copy.deepcopy(v.state_dict())
+        elif isinstance(v, torch.Generator):
+            out[name] = v.get_state()
+        elif isinstance(v, torch.Tensor) and v.is_leaf:
+            out[name] = v.detach().clone()
+        elif name in COUNTERS:
+            out[name] = int(v)
+    return out
+
+
+def restore_algorithm(algo: Any, state: dict[str, Any]) -> None:
+    """Load `state` (algorithm_state of an algorithm built with the same flags) into `algo`, in place:
+    the parameter lists the algorithm keeps (its optimisers', its targets') stay valid."""
+    missing = {k for k, v in vars(algo).items()
+               if isinstance(v, (torch.nn.Module, torch.optim.Optimizer, torch.Generator))} - set(state)
+    if missing:
+        raise checkpoint.CheckpointError(f"the algorithm state lacks {sorted(missing)}")
+    for name, s in state.items():
+        v = getattr(algo, name)
+        if isinstance(v, (torch.nn.Module, torch.optim.Optimizer)):
+            v.load_state_dict(s)
+        elif isinstance(v, torch.Generator):
+            v.set_state(s)
+        elif isinstance(v, torch.Tensor):
+            with torch.no_grad():
+                v.copy_(s)
+        else:
+            setattr(algo, name, s)
+
+
+def folder_of(learner: Learner) -> Path:
+    return learner.cfg.run_path() / "checkpoints" / f"learner{learner.i}"
+
+
+def save(learner: Learner) -> Path:
+    """Learner i's checkpoint at its current time step (taken at a period end, after its guide)."""
+    me = learner
+    g = me.guides.applied
+    state = {
+        "algorithm": algorithm_state(me.algo),
+        "t": me.t,
+        "guide": g.encode() if g is not None else None,
+        "acting_rng": me.rng.bit_generator.state,
+        "action_space_rng": me.env.action_space.np_random.bit_generator.state,
+        "experience": {"episodes": me.experience.episodes, "last_reward": me.experience.last_reward},
+        "evaluations": {"index": me.evals.index, "last": me.evals.last} if me.evals is not None else None,
+        "update_s": me.update_s,
+    }
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    data = buf.getvalue()
+    return checkpoint.save(folder_of(me), {"state.pt": lambda f: f.write(data)},
+                           {"role": "learner", "learner": me.i, "t": me.t, "period": me.t // me.cfg.period},
+                           me.cfg.digest())
+
+
+def load(learner: Learner) -> dict | None:
+    """The learner's latest complete checkpoint, checked against its config; None if there is none."""
+    folder = checkpoint.find(folder_of(learner))
+    if folder is None:
+        return None
+    checkpoint.load_marker(folder, learner.cfg.digest())
+    return torch.load(folder / "state.pt", weights_only=False)

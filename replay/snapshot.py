@@ -1,0 +1,113 @@
+"""Snapshots of the buffer D in the run folder, taken without stopping the server.
+
+Every --snapshot-every seconds the server forks: the child holds a copy-on-write image of the buffer
+as it was at that instant and writes it (proto/checkpoint.py: temporary files, fsync, rename, the
+marker last), while the parent goes on inserting and sampling; the parent pays only for the fork
+(the copy of its page tables). At a clean exit (the run's end, a signal) the server writes a last
+one itself. A crash loses the transitions inserted since the last complete snapshot, at most
+--snapshot-every seconds of them (docs/design.md, "Checkpoints").
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from proto import RunConfig, checkpoint
+from replay.buffer import RingBuffer
+
+log = logging.getLogger("replay")
+
+
+def folder_of(cfg: RunConfig) -> Path:
+    return cfg.run_path() / "checkpoints" / "replay"
+
+
+def write(cfg: RunConfig, buffer: RingBuffer) -> Path:
+    """The buffer's snapshot, written by this process (the child of a fork, or at exit)."""
+    rows = buffer.rows[:buffer.size] if buffer.obs_dim is not None else np.zeros((0, 0), np.float32)
+    state = {"size": buffer.size, "pos": buffer.pos, "inserts": buffer.inserts, "capacity": buffer.capacity,
+             "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "width": int(rows.shape[1]) if rows.ndim == 2 else 0,
+             "rng": buffer.rng.bit_generator.state}
+    return checkpoint.save(folder_of(cfg), {
+        "rows.f32": lambda f: f.write(np.ascontiguousarray(rows).data),
+        "state.json": lambda f: f.write(json.dumps(state).encode()),
+    }, {"role": "replay", "inserts": buffer.inserts, "size": buffer.size}, cfg.digest())
+
+
+def restore(cfg: RunConfig, buffer: RingBuffer) -> bool:
+    """Load the latest complete snapshot into an empty `buffer` of the run's dimensions; False if none."""
+    folder = checkpoint.find(folder_of(cfg))
+    if folder is None:
+        return False
+    checkpoint.load_marker(folder, cfg.digest())
+    state = json.loads((folder / "state.json").read_text())
+    if (state["capacity"], state["obs_dim"], state["act_dim"]) != (buffer.capacity, buffer.obs_dim, buffer.act_dim):
+        raise checkpoint.CheckpointError(f"the snapshot in {folder} holds another buffer: capacity "
+                                         f"{state['capacity']}, dims {state['obs_dim']}/{state['act_dim']}")
+    n = state["size"]
+    rows = np.fromfile(folder / "rows.f32", dtype=np.float32)
+    buffer.rows[:n] = rows.reshape(n, buffer.width) if n else rows.reshape(0, buffer.width)
+    buffer.size, buffer.pos, buffer.inserts = n, state["pos"], state["inserts"]
+    buffer.rng.bit_generator.state = state["rng"]
+    return True
+
+
+class Snapshots:
+    """Takes the periodic snapshot in a forked child and reaps it; `last` is the latest complete one's
+    (inserts, wall time of the fork, seconds the fork took)."""
+
+    def __init__(self, cfg: RunConfig, buffer: RingBuffer, every: float):
+        self.cfg = cfg
+        self.buffer = buffer
+        self.every = every
+        self.next = time.monotonic() + every
+        self.child: tuple[int, int, float] | None = None  # (pid, inserts at the fork, fork's monotonic time)
+        self.last: dict | None = None
+        self.last_fork_s = 0.0
+
+    def maybe(self) -> None:
+        """Reap a finished child; fork the next one when due. Called from the server's loop."""
+        now = time.monotonic()
+        if self.child is not None:
+            pid, inserts, t0 = self.child
+            done, status = os.waitpid(pid, os.WNOHANG)
+            if done == 0:
+                return
+            self.child = None
+            if os.waitstatus_to_exitcode(status) == 0:
+                self.last = {"inserts": inserts, "write_s": now - t0, "fork_s": self.last_fork_s}
+                log.info("snapshot of D: %d transitions (%d inserted in all), written in %.1f s; the fork took "
+                         "%.1f ms", min(inserts, self.buffer.capacity), inserts, now - t0, 1e3 * self.last_fork_s)
+            else:
+                log.warning("the snapshot of D failed (exit status %d); the previous one stays", status)
+        if self.every > 0 and now >= self.next:
+            self.next = now + self.every
+            self._fork()
+
+    def _fork(self) -> None:
+        t0 = time.perf_counter()
+        pid = os.fork()
+        if pid == 0:  # the child: write the image it inherited, then leave without any of the parent's cleanup
+            code = 1
+            try:
+                write(self.cfg, self.buffer)
+                code = 0
+            finally:
+                os._exit(code)
+        self.last_fork_s = time.perf_counter() - t0
+        self.child = (pid, self.buffer.inserts, time.monotonic())
+
+    def final(self) -> None:
+        """At a clean exit: wait for a child in flight, then write the buffer as it is now."""
+        if self.child is not None:
+            os.waitpid(self.child[0], 0)
+            self.child = None
+        t0 = time.monotonic()
+        write(self.cfg, self.buffer)
+        log.info("final snapshot of D: %d transitions in %.1f s", self.buffer.size, time.monotonic() - t0)

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import csv
 import json
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from chief.learners import LearnerView
-from proto import Guide, LearnerStatus, checkpoint
+from proto import Guide, LearnerStatus, RunConfig, checkpoint
 
 if TYPE_CHECKING:
     from chief.server import Chief
@@ -42,7 +43,14 @@ def save(chief: Chief) -> Path:
     guide = p.guide.encode() if p.guide is not None else b""
     return checkpoint.save(folder_of(chief), {"state.json": lambda f: f.write(json.dumps(state).encode()),
                                               "guide.msgpack": lambda f: f.write(guide)},
-                           {"role": "chief", "period": p.period}, chief.cfg.digest())
+                           {"role": "chief", "period": p.period, "env_steps": chief.learners.env_steps()},
+                           chief.cfg.digest())
+
+
+def peek(cfg: RunConfig) -> dict | None:
+    """The marker of the run's complete chief checkpoint (checked), or None if there is none."""
+    folder = checkpoint.find(cfg.run_path() / "checkpoints" / "chief")
+    return checkpoint.load_marker(folder, cfg.digest()) if folder is not None else None
 
 
 def restore(chief: Chief) -> bool:
@@ -61,6 +69,8 @@ def restore(chief: Chief) -> bool:
         chief.restore_guide(p.guide)
     chief.phase = state["phase"]
     chief.restored_run_s = state["run_s"]
+    if chief.phase == "run":  # guide 0 is out: the run goes on (learners ask for the restored guide)
+        chief.t0_run = time.monotonic()
     for key, s in state["learners"].items():
         v = chief.learners.view[int(key)]
         v.recent.extend(s["recent"])
@@ -68,11 +78,11 @@ def restore(chief: Chief) -> bool:
         v.steps, v.sent, v.starts = dict(s["steps"]), dict(s["sent"]), dict(s["starts"])
         v.evals = {int(k): r for k, r in s["evals"].items()}
         v.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
-    _cut_periods(chief.cfg.run_path() / "periods.jsonl", p.period)
+    chief.curve.resume(curve_rows(chief.cfg.run_path() / "curve.csv"))
     return True
 
 
-def _cut_periods(path: Path, period: int) -> None:
+def cut_periods(path: Path, period: int) -> None:
     """periods.jsonl without the rows after `period` (the restored chief takes those periods again)."""
     if not path.is_file():
         return

@@ -17,6 +17,15 @@ class Curve:
         self.records = records
         self.evals: dict[int, dict[int, EvalResult]] = collections.defaultdict(dict)
         self.written: set[int] = set()
+        self._resumed_best: float | None = None
+
+    def resume(self, rows: list[list[str]]) -> None:
+        """A restored chief: the rows curve.csv already holds stay as written, and evaluations of those
+        indices that come again (from learners restored to before them) are not written twice."""
+        for row in rows:
+            self.written.add(int(row[0]))
+        if rows:
+            self._resumed_best = float(rows[-1][2])
 
     def add(self, i: int, msg: EvalResult) -> None:
         self.evals[msg.index][i] = msg
@@ -25,7 +34,7 @@ class Curve:
     def best_eval(self) -> float | None:
         """The latest evaluation instant's max over learners."""
         if not self.evals:
-            return None
+            return self._resumed_best
         return max(e.mean_return for e in self.evals[max(self.evals)].values())
 
     def owed(self) -> int:

@@ -24,17 +24,21 @@ class RunRecords:
     """curve.csv (index, env_steps, max_return, learner0..N-1), periods.jsonl (one JSON row a period)
     and the TensorBoard scalars."""
 
-    def __init__(self, folder: Path, learners: int):
+    def __init__(self, folder: Path, learners: int, resume_at: int | None = None):
+        """`resume_at`: a chief restored from its checkpoint at that many environment steps appends to the
+        files as they are (TensorBoard drops what an earlier chief wrote from that step on)."""
         from torch.utils.tensorboard import SummaryWriter
 
         folder.mkdir(parents=True, exist_ok=True)
         self.learners = learners
-        self.tb = SummaryWriter(str(folder), flush_secs=5)
-        self._curve = open(folder / "curve.csv", "w", newline="")
+        self.tb = SummaryWriter(str(folder), flush_secs=5, purge_step=resume_at)
+        fresh = resume_at is None or not (folder / "curve.csv").is_file()
+        self._curve = open(folder / "curve.csv", "w" if fresh else "a", newline="")
         self._csv = csv.writer(self._curve)
-        self._csv.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(learners)])
-        _sync(self._curve)
-        self._periods = open(folder / "periods.jsonl", "w")
+        if fresh:
+            self._csv.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(learners)])
+            _sync(self._curve)
+        self._periods = open(folder / "periods.jsonl", "w" if resume_at is None else "a")
 
     def curve_row(self, index: int, env_steps: int, returns: dict[int, float]) -> None:
         """One evaluation instant (section 4.2): the max over learners of their 10-episode means."""

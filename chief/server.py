@@ -15,6 +15,7 @@ from typing import Any
 
 import zenoh
 
+from chief import checkpoint as chief_checkpoint
 from chief.curve import Curve
 from chief.learners import Learners
 from chief.logic import stop_time_step
@@ -40,6 +41,7 @@ from proto.transport import BLOCK
 
 log = logging.getLogger("chief")
 REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
+CHECKPOINT_S = 30.0  # eso, drl, single (no periods): how often the chief checkpoints
 
 
 class ChiefError(RuntimeError):
@@ -52,7 +54,10 @@ class Chief:
         self.rejects = RejectCounter(log)
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.method = METHODS[cfg.method]()
-        self.records = RunRecords(cfg.run_path(), cfg.learners)
+        marker = chief_checkpoint.peek(cfg) if cfg.resume else None
+        if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
+            chief_checkpoint.cut_periods(cfg.run_path() / "periods.jsonl", marker["period"])
+        self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=marker["env_steps"] if marker else None)
         self.learners = Learners(session, self.keys, cfg.learners, cfg.recent_episodes,
                                  lambda i, up: self.inbox.put(("alive", (i, up))))
         self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records)
@@ -65,6 +70,11 @@ class Chief:
         self.restored_run_s = 0.0  # seconds the run had run before a restart from a checkpoint
         self._guide_bytes: bytes | None = None
         self._final_best: int | None = None
+        if marker is not None:
+            chief_checkpoint.restore(self)
+            log.info("resumed run %s from its checkpoint at period %d (%s)", cfg.run, marker["period"],
+                     marker["written"])
+        self._saved_at = time.monotonic()
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
@@ -205,7 +215,7 @@ class Chief:
                                      else "no learner left", expected_transitions=self.learners.transitions_sent())
                              .encode())
         self.write_results()
-        secs = time.monotonic() - (self.t0_run or self.started_at)
+        secs = self.run_seconds()
         self.out(f"done: {total} of {self.cfg.env_steps} env steps in {secs:.1f} s "
                  f"({1e4 * secs / max(total, 1):.2f} s per 10k env steps), best eval {self.curve.best_eval()}, "
                  f"best learner {self._final_best}")
@@ -213,6 +223,10 @@ class Chief:
             log.error("the run ended with %d of %d env steps", total, self.cfg.env_steps)
             return 1
         return 0
+
+    def save(self) -> None:
+        chief_checkpoint.save(self)
+        self._saved_at = time.monotonic()
 
     def write_results(self) -> None:
         """At the end (or a signal): the curve rows still waiting for a learner."""
@@ -233,7 +247,10 @@ class Chief:
                 k = self.periods.next()
                 while self.method.periods and self.periods.ready(k):
                     self.out(period_line(self.periods.end(k), self.curve.best_eval()))
+                    self.save()  # after every period step (docs/design.md, "Checkpoints")
                     k += 1
+                if not self.method.periods and time.monotonic() - self._saved_at > CHECKPOINT_S:
+                    self.save()
                 if self.finished():
                     return self.finish()
                 if self.learners.live():

@@ -13,6 +13,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -37,20 +38,63 @@ def _say(msg: str) -> None:
     print(f"local.sh: {msg}", file=sys.stderr, flush=True)
 
 
+@dataclass
+class Role:
+    """One process of the run, as the launcher keeps it going."""
+
+    name: str  # "replay", "chief", "learner3"
+    module: str
+    extra: tuple[str, ...] = ()
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    restart_at: float | None = None  # when a restart is due (after the backoff)
+
+    @property
+    def log(self) -> str:
+        return f"{self.name}.log"
+
+
 class Run:
     def __init__(self, cfg: RunConfig, argv: list[str]):
         self.cfg = cfg
         self.argv = argv
         self.logs = cfg.run_path()
-        self.procs: list[subprocess.Popen] = []
+        self.roles: list[Role] = []
 
-    def start(self, module: str, *extra: str, log: str) -> subprocess.Popen:
-        out = open(self.logs / log, "w")
-        p = subprocess.Popen([sys.executable, "-m", module, *self.argv, *extra], cwd=ROOT, stdout=out,
-                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        out.close()
-        self.procs.append(p)
+    @property
+    def procs(self) -> list[subprocess.Popen]:
+        return [r.proc for r in self.roles if r.proc is not None]
+
+    def start(self, role: Role, resume: bool = False) -> subprocess.Popen:
+        """Start `role`'s process (with --resume when it is started again from its checkpoint)."""
+        args = [sys.executable, "-m", role.module, *self.argv, *role.extra]
+        if resume and "--resume" not in self.argv:
+            args.append("--resume")
+        again = resume or self.cfg.resume
+        if role.module == "chief":
+            err = open(self.logs / "chief.log", "a" if again else "w")
+            p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
+                                 text=True)
+            err.close()
+            threading.Thread(target=self._tee, args=(p, again), daemon=True).start()
+        else:
+            out = open(self.logs / role.log, "a" if again else "w")
+            p = subprocess.Popen(args, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            out.close()
+        role.proc = p
+        if role not in self.roles:
+            self.roles.append(role)
         return p
+
+    def _tee(self, p: subprocess.Popen, append: bool) -> None:
+        """The chief's one line per period into chief.out and onto this terminal."""
+        assert p.stdout is not None
+        with open(self.logs / "chief.out", "a" if append else "w") as out:
+            for line in p.stdout:
+                out.write(line)
+                out.flush()
+                sys.stdout.write(line)
+                sys.stdout.flush()
 
     def alive(self) -> list[subprocess.Popen]:
         return [p for p in self.procs if p.poll() is None]
@@ -75,26 +119,6 @@ class Run:
                 return replay.returncode
             time.sleep(0.1)  # the log line is the signal; nothing else to block on
         return None
-
-    def chief(self) -> subprocess.Popen:
-        """The chief, its one line per period into chief.out and onto this terminal."""
-        err = open(self.logs / "chief.log", "w")
-        p = subprocess.Popen([sys.executable, "-m", "chief", *self.argv], cwd=ROOT, stdout=subprocess.PIPE,
-                             stderr=err, stdin=subprocess.DEVNULL, text=True)
-        err.close()
-        self.procs.append(p)
-
-        def tee() -> None:
-            assert p.stdout is not None
-            with open(self.logs / "chief.out", "w") as out:
-                for line in p.stdout:
-                    out.write(line)
-                    out.flush()
-                    sys.stdout.write(line)
-                    sys.stdout.flush()
-
-        threading.Thread(target=tee, daemon=True).start()
-        return p
 
 
 def main(argv: list[str]) -> int:
@@ -139,25 +163,63 @@ def serial(cfg: RunConfig) -> int:
         return SerialRun(cfg, out=say).run()
 
 
+# Exit codes after which a process is not started again: done (0), bad input (2), or (the chief) a run that
+# ended short of its budget (1) or was stopped (130).
+FINAL = {"replay": {0, 2}, "chief": {0, 1, 2, 130}, "learner": {0, 2}}
+
+
 def supervise(run: Run) -> int:
+    """Start the run, keep its processes going (a process that dies abnormally is started again from its
+    checkpoint, with a backoff, at most --restarts times), and return the chief's exit code."""
     cfg = run.cfg
-    replay = run.start("replay", log="replay.log")
-    code = run.wait_replay(replay)
+    replay = Role("replay", "replay")
+    code = run.wait_replay(run.start(replay))
     if code is not None:  # it cannot listen (the endpoint is taken, ...): stop here with its code
         log = run.logs / "replay.log"
         last = log.read_text().strip().splitlines()[-1:] if log.exists() else []
         print(f"error: the replay server did not start (exit {code}):", *last, sep="\n", file=sys.stderr)
         return code
-    chief = run.chief()
+    chief = Role("chief", "chief")
+    run.start(chief)
     for i in range(cfg.learners):
-        run.start("learner", "--id", str(i), log=f"learner{i}.log")
+        run.start(Role(f"learner{i}", "learner", ("--id", str(i))))
     _say(f"run {cfg.run}: replay server, chief and {cfg.learners} learners started; logs in {run.logs}/")
     _say(f"watch it with: {sys.executable} -m chief.watch --run {cfg.run} --endpoint {cfg.endpoint}")
-    code = chief.wait()  # the chief decides when the run is over; its exit code is the run's
+    while True:
+        now = time.monotonic()
+        for role in run.roles:
+            p = role.proc
+            if role.restart_at is not None and now >= role.restart_at:
+                role.restart_at = None
+                run.start(role, resume=True)
+                _say(f"{role.name} started again from its checkpoint")
+            elif p is not None and role.restart_at is None and p.poll() is not None:
+                if role is chief and p.returncode in FINAL["chief"]:
+                    return _finish(run, p.returncode)
+                kind = "learner" if role.module == "learner" else role.module
+                if p.returncode in FINAL[kind]:
+                    continue
+                if role.restarts >= cfg.restarts:
+                    _say(f"{role.name} exited with {p.returncode}; it was started again {role.restarts} times "
+                         f"(--restarts {cfg.restarts}): leaving it down")
+                    if role is chief:
+                        return _finish(run, p.returncode)
+                    role.proc = None
+                    continue
+                role.restarts += 1
+                delay = 2.0 ** (role.restarts - 1)
+                role.restart_at = now + delay
+                _say(f"{role.name} exited with {p.returncode}; starting it again from its checkpoint in "
+                     f"{delay:.0f} s ({role.restarts} of {cfg.restarts})")
+        time.sleep(0.2)  # polling the processes: the supervisor's tick, not synchronisation
+
+
+def _finish(run: Run, code: int) -> int:
+    """The chief is done: the others exit on its exit message; whatever is left after a grace period is
+    stopped."""
     if code != 0:
         _say(f"the chief exited with {code}; last lines of its log:")
         print("\n".join((run.logs / "chief.log").read_text().splitlines()[-5:]), file=sys.stderr)
-    # The others exit on the chief's exit message; whatever is left after a grace period is stopped.
     deadline = time.monotonic() + 15.0
     while run.alive() and time.monotonic() < deadline:
         time.sleep(0.1)  # polling child exits: the grace period, not synchronisation

@@ -50,6 +50,7 @@ def main(args: list[str] | None = None) -> int:
             fail(str(exc), 1)
         if stop.is_set():
             log.info("stopped by signal at t = %d", learner.t)
+            learner.save()  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,

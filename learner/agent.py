@@ -19,6 +19,7 @@ import numpy as np
 import torch
 import zenoh
 
+from learner import checkpoint as learner_checkpoint
 from learner.algorithm import build_acting, build_algorithm
 from learner.batches import MIN_REPLY_BATCHES, BatchStream, Sampler
 from learner.device import configure_torch, resolve_device
@@ -96,11 +97,19 @@ class Learner:
         self.sampler = Sampler(session, self.keys, self.i, per_reply, cfg.batch_size, cfg.prefetch, timeout=10.0)
         self.batches = BatchStream(self.sampler, per_reply, self.device, self.scale, cfg.peer_timeout)
         self.status = StatusReporter(self)
-        self.envproc = EnvProcess(ActingSpec(cfg.env, self.seeds.env, self.seeds.actions, self.seeds.acting_noise,
-                                             self.acting), self.algo.policy) if env_process_wanted(cfg) else None
+        self.envproc: EnvProcess | None = None  # started with the run (learner/envproc.py)
         self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
                                   self.seeds.evaluation, self.links.evaluation)
                       if cfg.eval_every and self.method.evaluates() else None)
+        # --resume: go on from this learner's checkpoint (learner/checkpoint.py), its guide applied once
+        # the chief is heard. A restored learner is a new incarnation: its env steps count from 0.
+        self.restored: Guide | None = None
+        state = learner_checkpoint.load(cfg) if cfg.resume else None
+        if state is not None:
+            learner_checkpoint.restore(self, state)
+            self.restored = Guide.decode(state["guide"]) if state["guide"] is not None else None
+            log.info("resumed from its checkpoint at t = %d", self.t)
+        self.resumed = state is not None
 
     # --- phi in and out --------------------------------------------------------------------------
     def numpy_params(self) -> dict[str, np.ndarray]:
@@ -123,8 +132,11 @@ class Learner:
     def fetch_initial_guide(self, timeout: float) -> None:
         """Ask the chief for its current guide; a learner joining a running run takes the run's clock
         from it and starts its policy from phi^b."""
+        if self.restored is not None:
+            self.guides.offer(self.restored)  # the guide it held; the chief's current one follows
+            self._apply_newest()
         g = self.guides.fetch_initial(timeout)
-        if g is not None and g.period > 0:
+        if g is not None and g.period > 0 and not self.resumed:
             self.t = g.t
             self.algo.load_policy(self.torch_params(g.params), reset_optimizer=False)
             log.info("joined run %s at period %d (t = %d), policy initialised from learner %d",
@@ -197,9 +209,19 @@ class Learner:
         self.algo.end_of_step(t)
         self._last_update_at = time.monotonic()
 
+    def save(self) -> None:
+        """This learner's checkpoint, at its current time step (learner/checkpoint.py)."""
+        t0 = time.monotonic()
+        learner_checkpoint.save(self)
+        log.info("checkpoint at t = %d in %.2f s", self.t, time.monotonic() - t0)
+
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
-        obs = self.envproc.initial if self.envproc is not None else self.env.reset(seed=self.seeds.env)[0]
+        env_seed = self.seeds.env + self.t  # a restored learner starts a new episode, not the first one again
+        if env_process_wanted(cfg):
+            self.envproc = EnvProcess(ActingSpec(cfg.env, env_seed, self.seeds.actions, self.seeds.acting_noise,
+                                                 self.acting), self.algo.policy)
+        obs = self.envproc.initial if self.envproc is not None else self.env.reset(seed=env_seed)[0]
         if self.evals is not None:
             self.evals.index = (cfg.learners * self.t) // cfg.eval_every  # a late joiner's next one
         self.phase = "run"
@@ -232,6 +254,8 @@ class Learner:
             if t % cfg.period == 0:
                 self._period_end(t // cfg.period)
             self._apply_newest()
+            if t % cfg.checkpoint_steps == 0:  # after the period end's barrier and guide
+                self.save()
             self.guides.check_chief()
             self.status.maybe()
         if self.evals is not None and self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:

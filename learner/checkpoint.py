@@ -20,6 +20,7 @@ from proto import checkpoint
 
 if TYPE_CHECKING:
     from learner.agent import Learner
+    from proto import LearnerConfig
 
 COUNTERS = ("updates", "policy_steps")
 
@@ -60,8 +61,8 @@ def restore_algorithm(algo: Any, state: dict[str, Any]) -> None:
             setattr(algo, name, s)
 
 
-def folder_of(learner: Learner) -> Path:
-    return learner.cfg.run_path() / "checkpoints" / f"learner{learner.i}"
+def folder_of(cfg: LearnerConfig) -> Path:
+    return cfg.run_path() / "checkpoints" / f"learner{cfg.id}"
 
 
 def save(learner: Learner) -> Path:
@@ -81,15 +82,29 @@ def save(learner: Learner) -> Path:
     buf = io.BytesIO()
     torch.save(state, buf)
     data = buf.getvalue()
-    return checkpoint.save(folder_of(me), {"state.pt": lambda f: f.write(data)},
+    return checkpoint.save(folder_of(me.cfg), {"state.pt": lambda f: f.write(data)},
                            {"role": "learner", "learner": me.i, "t": me.t, "period": me.t // me.cfg.period},
                            me.cfg.digest())
 
 
-def load(learner: Learner) -> dict | None:
-    """The learner's latest complete checkpoint, checked against its config; None if there is none."""
-    folder = checkpoint.find(folder_of(learner))
+def load(cfg: LearnerConfig) -> dict | None:
+    """Learner `cfg.id`'s latest complete checkpoint, checked against its config; None if there is none."""
+    folder = checkpoint.find(folder_of(cfg))
     if folder is None:
         return None
-    checkpoint.load_marker(folder, learner.cfg.digest())
+    checkpoint.load_marker(folder, cfg.digest())
     return torch.load(folder / "state.pt", weights_only=False)
+
+
+def restore(learner: Learner, state: dict) -> None:
+    """Everything but the guide (applied once the learner hears its chief: Learner.restore)."""
+    me = learner
+    restore_algorithm(me.algo, state["algorithm"])
+    me.t = state["t"]
+    me.rng.bit_generator.state = state["acting_rng"]
+    me.env.action_space.np_random.bit_generator.state = state["action_space_rng"]
+    me.experience.episodes = state["experience"]["episodes"]
+    me.experience.last_reward = state["experience"]["last_reward"]
+    if me.evals is not None and state["evaluations"] is not None:
+        me.evals.index, me.evals.last = state["evaluations"]["index"], state["evaluations"]["last"]
+    me.update_s = state["update_s"]

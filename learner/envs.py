@@ -2,26 +2,12 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import gymnasium as gym
 import numpy as np
 
+from proto.envspec import EnvDims, env_dims
 
-class EnvDims(NamedTuple):
-    """What an algorithm's networks need of an env."""
-
-    obs_dim: int
-    act_dim: int  # length of the action vector D stores: the Box's dimension, 1 for a discrete action's index
-    n_actions: int  # discrete actions (dqn); 0 for a Box
-
-
-def env_dims(env: gym.Env) -> EnvDims:
-    space = env.action_space
-    obs_dim = int(env.observation_space.shape[0])  # type: ignore[index]  # make_env: a flat Box
-    if isinstance(space, gym.spaces.Discrete):
-        return EnvDims(obs_dim, 1, int(space.n))
-    return EnvDims(obs_dim, int(space.shape[0]), 0)  # type: ignore[index]
+__all__ = ["EnvDims", "env_dims", "EnvError", "make_env", "action_scale", "ActionScale", "DiscreteActions"]
 
 
 class EnvError(ValueError):

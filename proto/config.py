@@ -159,6 +159,20 @@ class RunConfig:
     # --- replay server -------------------------------------------------------------------------
     capacity: int = 1_000_000
     """Replay buffer capacity in transitions (FIFO ring)."""
+    snapshot_every: float = 300.0
+    """Seconds between snapshots of the buffer in the run folder (0: only at a stop by signal); a crash loses
+    the transitions since the last one."""
+
+    # --- faults and resuming (docs/design.md, "Checkpoints") ---------------------------------
+    resume: bool = False
+    """Start from the run folder's checkpoints (each process its own: the buffer's snapshot, the chief's and
+    each learner's checkpoint) instead of afresh; a process without one starts afresh."""
+    checkpoint_steps: int = 5000
+    """Learners checkpoint at every time step t that is a multiple of this (at a period end, after its guide);
+    the chief at every period end."""
+    restarts: int = 3
+    """deploy/local.sh: a process that dies abnormally is started again from its checkpoint, at most this
+    many times per process (with a backoff of 1, 2, 4, ... s)."""
 
     def validate(self) -> None:
         """Raise ValueError with one clear message for a configuration that cannot run."""
@@ -185,6 +199,8 @@ class RunConfig:
             raise ValueError("--eps-start and --eps-end must be in [0, 1], --eps-decay >= 0")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"--reward-scale must be > 0, got {self.reward_scale}")
+        if self.snapshot_every < 0 or self.checkpoint_steps < 1 or self.restarts < 0:
+            raise ValueError("--snapshot-every and --restarts must be >= 0, --checkpoint-steps >= 1")
         if not any(ch.isalnum() for ch in self.run):
             raise ValueError(f"--run needs at least one letter or digit: {self.run!r}")
 
@@ -239,6 +255,7 @@ class RunConfig:
 PROCESS_FIELDS = frozenset({
     "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads", "env_process",
     "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout", "serial",
+    "resume", "restarts", "snapshot_every", "checkpoint_steps",
 })
 
 

@@ -20,6 +20,8 @@ def main(args: list[str] | None = None) -> int:
     server = ReplayServer(cfg, session)
     try:
         code = server.serve(stop)
+        if stop.is_set():
+            server.snapshots.final()  # a run stopped by a signal resumes with D as it is now (--resume)
     finally:
         server.close()
         close_session(session)

@@ -16,11 +16,15 @@ from typing import Any
 import zenoh
 
 from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transition
-from proto.transport import BLOCK
+from proto.envspec import dims_of
+from proto.runtime import EXIT_PEER_MISSING
+from proto.transport import BLOCK, AliveSet
 from replay.buffer import RingBuffer
+from replay.snapshot import Snapshots, restore
 
 log = logging.getLogger("replay")
 MAX_CACHED_REQUESTS = 1024  # distinct (learner, batches, batch_size) requests remembered decoded
+INBOX_MAX = 1 << 16  # messages waiting for the worker thread
 # glibc malloc parameters (mallopt(3)): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -50,9 +54,19 @@ class ReplayServer:
         self.cfg = cfg
         self.session = session
         self.keys = Keys(cfg.run)
-        self.buffer = RingBuffer(cfg.capacity, seed=cfg.seed + 7919)
+        # The layout of D comes from the run's env, not from the first transition that arrives.
+        dims = dims_of(cfg.env)
+        self.buffer = RingBuffer(cfg.capacity, seed=cfg.seed + 7919, obs_dim=dims.obs_dim, act_dim=dims.act_dim)
         self.rejects = RejectCounter(log)
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # Bounded: a flood makes the Zenoh callbacks wait (back-pressure to the publishers) instead of
+        # growing the server's memory without end.
+        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)
+        if cfg.resume and restore(cfg, self.buffer):
+            log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
+                     self.buffer.inserts)
+        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every)
+        self.chief = AliveSet(session, self.keys.alive("chief", 0))
+        self._chief_gone_since = time.monotonic() + cfg.start_timeout  # the chief's first appearance
         self.sample_requests = 0
         self.batches_served = 0
         self.exit_msg: Control | None = None
@@ -135,6 +149,15 @@ class ReplayServer:
         except Exception:  # a message never kills the server
             log.exception("error while handling a %s message", kind)
 
+    def _chief_gone_too_long(self, now: float) -> bool:
+        """The chief has been gone for --peer-timeout (asked again: AliveSet.refresh)."""
+        if self.chief.snapshot():
+            self._chief_gone_since = now
+            return False
+        if now - self._chief_gone_since < self.cfg.peer_timeout:
+            return False
+        return not self.chief.refresh()
+
     def serve(self, stop) -> int:
         log.info("replay server for run %s: capacity %d, sampling on %s", self.cfg.run, self.cfg.capacity,
                  self.keys.replay_sample)
@@ -146,6 +169,12 @@ class ReplayServer:
             except queue.Empty:
                 pass
             now = time.monotonic()
+            self.snapshots.maybe()
+            if self.exit_msg is None and self._chief_gone_too_long(now):
+                log.error("the chief of run %s has been gone for %.0f s: stopping", self.cfg.run,
+                          self.cfg.peer_timeout)
+                self.snapshots.final()
+                return EXIT_PEER_MISSING
             if self.exit_msg is not None and drain_deadline is None:
                 drain_deadline = now + 10.0
                 log.info("exit requested (%s); expecting %d transitions, have %d", self.exit_msg.reason,
@@ -167,6 +196,7 @@ class ReplayServer:
         return 0
 
     def close(self) -> None:
+        self.chief.undeclare()
         self.token.undeclare()
         for d in self.decls:
             d.undeclare()

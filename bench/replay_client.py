@@ -131,7 +131,8 @@ def sampler(session: zenoh.Session, keys: Keys, learner: int) -> None:
 
 def payload_pool(learners: int, obs_dim: int, act_dim: int, per_learner: int = 64) -> list[list[bytes]]:
     """Distinct, pre-encoded Transitions per learner: the client then measures the server, not its
-    own encoder (a learner encodes one transition per environment step, far below these rates)."""
+    own encoder (a learner encodes one transition per environment step, far below these rates). Each has
+    an incarnation of its own, so the server never takes a pooled one sent again for a duplicate."""
     rng = np.random.default_rng(0)
     pool = []
     for i in range(learners):
@@ -141,7 +142,8 @@ def payload_pool(learners: int, obs_dim: int, act_dim: int, per_learner: int = 6
                                    action=rng.uniform(-1, 1, act_dim).astype(np.float32),
                                    reward=float(rng.standard_normal()),
                                    next_obs=rng.standard_normal(obs_dim, dtype=np.float32),
-                                   terminated=bool(t % 50 == 49), truncated=False).encode())
+                                   terminated=bool(t % 50 == 49), truncated=False,
+                                   incarnation=f"bench-{t}").encode())
         pool.append(msgs)
     return pool
 

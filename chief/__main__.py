@@ -7,6 +7,7 @@ from proto.runtime import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
     EXIT_PEER_MISSING,
+    exit_now,
     join_run,
     parse,
     refuse_if_alive,
@@ -21,7 +22,7 @@ def main(args: list[str] | None = None) -> int:
     log = setup_logging("chief")
     stop = stop_event()
     keys = Keys(cfg.run)
-    session = join_run(cfg)
+    session = join_run(cfg, "chief")
     chief = None
     token = None
     try:
@@ -53,4 +54,8 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        code = main()
+    except SystemExit as exc:  # fail(): its message is out, its code stands
+        code = exc.code if isinstance(exc.code, int) else 1
+    exit_now(code)

@@ -28,7 +28,7 @@ def folder_of(chief: Chief) -> Path:
 
 def _view_state(v: LearnerView) -> dict:
     return {"recent": list(v.recent), "episodes": v.episodes, "last_reward": v.last_reward, "steps": v.steps,
-            "sent": v.sent, "starts": v.starts, "t": v.t, "ever_alive": v.ever_alive,
+            "sent": v.sent, "starts": v.starts, "credited": sorted(v.credited), "t": v.t, "ever_alive": v.ever_alive,
             "evals": {str(k): r for k, r in v.evals.items()},
             "status": v.status.encode().hex() if v.status is not None else None}
 
@@ -76,6 +76,7 @@ def restore(chief: Chief) -> bool:
         v.recent.extend(s["recent"])
         v.episodes, v.last_reward, v.t, v.ever_alive = s["episodes"], s["last_reward"], s["t"], s["ever_alive"]
         v.steps, v.sent, v.starts = dict(s["steps"]), dict(s["sent"]), dict(s["starts"])
+        v.credited = set(s.get("credited", []))
         v.evals = {int(k): r for k, r in s["evals"].items()}
         v.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
     chief.curve.resume(curve_rows(chief.cfg.run_path() / "curve.csv"))

@@ -24,8 +24,10 @@ class LearnerView:
     # Per process incarnation (a learner restarted with the same id is a new one): steps and transitions.
     steps: dict[str, int] = field(default_factory=dict)
     sent: dict[str, int] = field(default_factory=dict)
-    # Per incarnation: the time step its count of steps began at (t - env_steps: 0, or a late joiner's t).
+    # Per incarnation: the time step its count of steps began at, t - env_steps as last heard (0, a late
+    # joiner's t, and later again if it took the run's clock from a guide: docs/design.md, "Liveliness").
     starts: dict[str, int] = field(default_factory=dict)
+    credited: set[str] = field(default_factory=set)  # incarnations whose resume point was counted
     t: int = 0
     ever_alive: bool = False
     evals: dict[int, float] = field(default_factory=dict)
@@ -39,9 +41,24 @@ class LearnerView:
         return self.status is not None and self.status.phase == "done"
 
     def count(self, incarnation: str, env_steps: int, t: int) -> None:
-        self.steps[incarnation] = max(self.steps.get(incarnation, 0), env_steps)
-        self.starts[incarnation] = min(self.starts.get(incarnation, t - env_steps), t - env_steps)
+        if env_steps >= self.steps.get(incarnation, 0):  # the newest word of it (statuses can cross reports)
+            self.steps[incarnation] = env_steps
+            self.starts[incarnation] = t - env_steps
         self.t = max(self.t, t)
+
+    def resumed(self, incarnation: str, at: int) -> None:
+        """Incarnation went on from its checkpoint at time step `at`: the steps its predecessors took up to
+        `at` that the chief never heard of (taken after their last word) are counted, once."""
+        if incarnation in self.credited:
+            return
+        self.credited.add(incarnation)
+        before = [inc for inc in self.starts if inc != incarnation]
+        if not before:
+            return
+        last = max(before, key=lambda inc: self.starts[inc] + self.steps[inc])
+        gap = at - (self.starts[last] + self.steps[last])
+        if gap > 0:
+            self.steps[last] += gap
 
     def steps_at(self, t: int, running: str | None) -> int:
         """Environment steps this learner had taken by time step t, over all its incarnations: one a
@@ -88,6 +105,8 @@ class Learners:
         v = self.view[i]
         v.status = msg
         v.count(msg.incarnation, msg.env_steps, msg.t)
+        if msg.resumed_at >= 0:
+            v.resumed(msg.incarnation, msg.resumed_at)
         v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
 
     # --- environment steps -------------------------------------------------------------------------

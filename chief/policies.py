@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 
@@ -12,8 +13,8 @@ from proto import Guide, Keys, PolicyReply, RejectCounter, layout_mismatch
 
 class PolicyFetcher:
     def __init__(self, session: zenoh.Session, keys: Keys, rejects: RejectCounter, live: Callable[[], set[int]],
-                 drain: Callable[[float], None], layout: Callable[[], Guide | None]):
-        self.session, self.keys, self.rejects = session, keys, rejects
+                 drain: Callable[[float], None], layout: Callable[[], Guide | None], stop: threading.Event):
+        self.session, self.keys, self.rejects, self.stop = session, keys, rejects, stop
         self.live = live  # the live learners
         self.drain = drain  # keeps the chief ingesting while it waits
         self.layout = layout  # the guide whose phi^b layout replies must have (None before guide 0)
@@ -22,7 +23,7 @@ class PolicyFetcher:
         """Ask learner i for phi^i (the snapshot it took at t = period * M when `period` is given)."""
         deadline = time.monotonic() + timeout
         guide = self.layout()
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and not self.stop.is_set():
             for reply in self.session.get(self.keys.policy(i), timeout=2.0):
                 if reply.ok is None:
                     continue

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 from typing import Any
 
@@ -35,11 +36,13 @@ from proto import (
     LearnerStatus,
     RejectCounter,
     RunConfig,
+    RunIdentity,
     TrainStats,
 )
 from proto.transport import BLOCK
 
 log = logging.getLogger("chief")
+INBOX_MAX = 1 << 16  # messages waiting for the chief's thread
 REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
 CHECKPOINT_S = 30.0  # eso, drl, single (no periods): how often the chief checkpoints
 
@@ -52,7 +55,7 @@ class Chief:
     def __init__(self, cfg: RunConfig, session: zenoh.Session, out=print):
         self.cfg, self.session, self.keys, self.out = cfg, session, Keys(cfg.run), out
         self.rejects = RejectCounter(log)
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)  # a flood waits (back-pressure), never grows
         self.method = METHODS[cfg.method]()
         marker = chief_checkpoint.peek(cfg) if cfg.resume else None
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
@@ -61,8 +64,9 @@ class Chief:
         self.learners = Learners(session, self.keys, cfg.learners, cfg.recent_episodes,
                                  lambda i, up: self.inbox.put(("alive", (i, up))))
         self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records)
+        self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, self.learners.live, self.drain,
-                                          lambda: self.periods.guide)
+                                          lambda: self.periods.guide, self.stop)
         self.periods = Periods(cfg, self.learners, self.method, self.records, self.fetch_policy, self._send_guide)
         self.phase = "start"
         self.started_at = time.monotonic()
@@ -75,6 +79,7 @@ class Chief:
             log.info("resumed run %s from its checkpoint at period %d (%s)", cfg.run, marker["period"],
                      marker["written"])
         self._saved_at = time.monotonic()
+        self._identity = RunIdentity(digest=cfg.digest(), config=cfg.run_fields()).encode()
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
@@ -86,6 +91,7 @@ class Chief:
             session.declare_subscriber(self.keys.learner_status("*"), lambda s: put((LearnerStatus, s))),
             session.declare_subscriber(self.keys.train_stats("*"), lambda s: put((TrainStats, s))),
             session.declare_queryable(self.keys.guide, self._on_guide_query),
+            session.declare_queryable(self.keys.identity, self._on_identity_query),
         ]
 
     # --- transport -------------------------------------------------------------------------------
@@ -93,6 +99,10 @@ class Chief:
         with query:
             if self._guide_bytes is not None:
                 query.reply(self.keys.guide, self._guide_bytes)
+
+    def _on_identity_query(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.keys.identity, self._identity)
 
     def run_seconds(self) -> float:
         """Seconds the run has been running, across restarts from checkpoints."""
@@ -203,7 +213,7 @@ class Chief:
         # An evaluation published just before a learner's final status can still be on its way:
         # the curve waits for every one the statuses promise (at most a few seconds).
         deadline = time.monotonic() + 10.0
-        while self.curve.owed() and time.monotonic() < deadline:
+        while self.curve.owed() and time.monotonic() < deadline and not self.stop.is_set():
             self.drain(0.05)
         if self.curve.owed():
             log.warning("%d evaluations announced by the learners never arrived", self.curve.owed())
@@ -232,7 +242,8 @@ class Chief:
         """At the end (or a signal): the curve rows still waiting for a learner."""
         self.curve.write(final=True)
 
-    def serve(self, stop) -> int:
+    def serve(self, stop: threading.Event) -> int:
+        self.stop = self.fetch_policy.stop = stop
         next_status = next_refresh = 0.0
         last_running = time.monotonic()
         while not stop.is_set():

@@ -285,7 +285,8 @@ def main(args: list[str] | None = None) -> int:
     where = ", ".join(cfg.connect or [cfg.endpoint])
     deadline = time.monotonic() + cfg.timeout
     try:
-        session = open_session(cfg, hub=False, wait_s=cfg.timeout, what=f"the router of run {cfg.run}")
+        session = open_session(cfg, hub=False, wait_s=cfg.timeout, what=f"the router of run {cfg.run}",
+                               role="watch")
     except TransportError as exc:
         fail(f"{exc} (is run {cfg.run} up, and is --endpoint right?)", EXIT_TRANSPORT)
     except KeyboardInterrupt:

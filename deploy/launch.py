@@ -71,6 +71,7 @@ class Run:
         if resume and "--resume" not in self.argv:
             args.append("--resume")
         again = resume or self.cfg.resume
+        p: subprocess.Popen
         if role.module == "chief":
             err = open(self.logs / "chief.log", "a" if again else "w")
             p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
@@ -99,15 +100,22 @@ class Run:
     def alive(self) -> list[subprocess.Popen]:
         return [p for p in self.procs if p.poll() is None]
 
-    def stop(self, grace: float = 5.0) -> None:
-        """TERM every process, KILL what is left after `grace` s, reap them all."""
+    def stop(self, grace: float = 5.0, replay_grace: float = 60.0) -> None:
+        """TERM every process, KILL what is left after `grace` s (the replay server, which writes its last
+        snapshot of D at a stop, after `replay_grace` s), reap them all."""
         for p in self.alive():
             p.terminate()
-        deadline = time.monotonic() + grace
-        while self.alive() and time.monotonic() < deadline:
-            time.sleep(0.1)  # polling child exits: a short grace period, not synchronisation
-        for p in self.alive():
-            p.kill()
+        start = time.monotonic()
+        for role in self.roles:
+            if role.proc is None:
+                continue
+            p = role.proc
+            limit = start + (replay_grace if role.module == "replay" else grace)
+            while p.poll() is None and time.monotonic() < limit:
+                time.sleep(0.1)  # polling child exits: a grace period, not synchronisation
+            if p.poll() is None:
+                _say(f"{role.name} did not stop within {limit - start:.0f} s of SIGTERM: killing it")
+                p.kill()
         for p in self.procs:
             p.wait()
 
@@ -181,9 +189,11 @@ def supervise(run: Run) -> int:
         return code
     chief = Role("chief", "chief")
     run.start(chief)
-    for i in range(cfg.learners):
+    here = cfg.learners if cfg.local_learners is None else cfg.local_learners
+    for i in range(here):
         run.start(Role(f"learner{i}", "learner", ("--id", str(i))))
-    _say(f"run {cfg.run}: replay server, chief and {cfg.learners} learners started; logs in {run.logs}/")
+    others = f" (learners {here}..{cfg.learners - 1} join from elsewhere)" if here < cfg.learners else ""
+    _say(f"run {cfg.run}: replay server, chief and {here} learners started{others}; logs in {run.logs}/")
     _say(f"watch it with: {sys.executable} -m chief.watch --run {cfg.run} --endpoint {cfg.endpoint}")
     while True:
         now = time.monotonic()

@@ -2,9 +2,10 @@
 
 A run's folder is `<out>/runs/<variant>__<env>__s<seed>/`. When its local.sh exits 0 the runner writes
 `complete.json` there (the command, exit code, wall time and commit); a run with that marker is never
-run again. A folder without it is an interrupted or failed run: the next pass starts it afresh (its
-old files move to `<out>/attempts/`). So a grid stopped anywhere, on any machine, is finished by
-running the same command again where its files are.
+run again. A folder without it is an interrupted or failed run: the next pass goes on from its
+checkpoints (`--resume`) where its chief left one, and starts it afresh otherwise (its old files move
+to `<out>/attempts/`). So a grid stopped anywhere, on any machine, is finished by running the same
+command again where its files are.
 
 Runs share the machine by cores: a run needs as many cores as it has learners doing updates (capped
 at the machine's), and runs start while their needs fit (`--jobs` caps how many at once). Each run
@@ -132,13 +133,24 @@ class Runner:
             self.say(f"{spec.name}: an earlier attempt did not complete; its files moved to "
                      f"{dest.relative_to(self.out)}")
 
+    def resumable(self, spec: RunSpec) -> bool:
+        """An interrupted run whose chief left a complete checkpoint goes on from the run's checkpoints."""
+        from proto import checkpoint
+
+        folder = self.folder(spec)
+        return (folder / "config.json").is_file() and checkpoint.find(folder / "checkpoints" / "chief") is not None
+
     def start(self, spec: RunSpec) -> Active:
-        self._clear_interrupted(spec)
-        self.folder(spec).mkdir(parents=True)
+        resume = self.resumable(spec)
+        if resume:
+            self.say(f"{spec.name}: an earlier attempt did not complete; going on from its checkpoints")
+        else:
+            self._clear_interrupted(spec)
+        self.folder(spec).mkdir(parents=True, exist_ok=resume)
         port = free_port()
         cmd = ["bash", str(self.local_sh), "--run", spec.name, "--run-dir", str(self.runs_dir),
-               "--endpoint", f"tcp/127.0.0.1:{port}", *spec.args()]
-        log = open(self.folder(spec) / "local.out", "w")
+               "--endpoint", f"tcp/127.0.0.1:{port}", *spec.args(), *(["--resume"] if resume else [])]
+        log = open(self.folder(spec) / "local.out", "a" if resume else "w")
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                 preexec_fn=_die_with_parent)
         log.close()

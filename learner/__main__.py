@@ -7,10 +7,12 @@ from proto.runtime import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_PEER_MISSING,
+    exit_now,
     fail,
     join_run,
     parse,
     refuse_if_alive,
+    refuse_if_foreign,
     setup_logging,
     stop_event,
 )
@@ -25,21 +27,24 @@ def main(args: list[str] | None = None) -> int:
     refuse_bad_input(cfg)  # before anything is started
     stop = stop_event()
     keys = Keys(cfg.run)
-    session = join_run(cfg)
+    session = join_run(cfg, f"learner{cfg.id}")
     learner = None
     token = None
     try:
         refuse_if_alive(session, keys.alive("learner", cfg.id), f"learner {cfg.id} of run {cfg.run}")
         log.info("waiting up to %.0f s for the chief of run %s", cfg.peer_timeout, cfg.run)
-        if not wait_alive(session, keys.alive("chief", 0), cfg.peer_timeout):
+        if not wait_alive(session, keys.alive("chief", 0), cfg.peer_timeout, stop):
+            if stop.is_set():
+                return EXIT_INTERRUPTED
             fail(f"the chief of run {cfg.run} did not appear within {cfg.peer_timeout:.0f} s "
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
+        refuse_if_foreign(session, cfg, cfg.peer_timeout)
         from learner.agent import Learner
         from learner.envproc import EnvProcessError
         from learner.guides import PeerLost
 
-        learner = Learner(cfg, session)
+        learner = Learner(cfg, session, stop)
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
         try:
             learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)
@@ -66,4 +71,8 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        code = main()
+    except SystemExit as exc:  # fail(): its message is out, its code stands
+        code = exc.code if isinstance(exc.code, int) else 1
+    exit_now(code)

@@ -27,7 +27,7 @@ from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_w
 from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
 from learner.experience import Experience
-from learner.guides import GuideInbox
+from learner.guides import GuideInbox, PeerLost, Stopped
 from learner.methods import METHODS
 from learner.seeds import LearnerSeeds
 from learner.status import StatusReporter
@@ -39,7 +39,7 @@ from proto import (
     PolicyReply,
     RejectCounter,
 )
-from proto.transport import BLOCK
+from proto.transport import BLOCK, PeerWatch
 
 log = logging.getLogger("learner")
 
@@ -61,8 +61,9 @@ class Links:
 
 
 class Learner:
-    def __init__(self, cfg: LearnerConfig, session: zenoh.Session):
+    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event | None = None):
         self.cfg, self.i, self.session, self.keys = cfg, cfg.id, session, Keys(cfg.run)
+        self.stop = stop if stop is not None else threading.Event()  # a signal: every wait ends
         self.rejects = RejectCounter(log)
         configure_torch(cfg.torch_threads)
         self.device = resolve_device(cfg.device)
@@ -86,15 +87,19 @@ class Learner:
         self._first_update_at: float | None = None
         self._last_update_at = 0.0
 
-        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes)
+        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes,
+                                 self.stop)
+        self.replay = PeerWatch(session, self.keys.alive("replay", 0))
+        self._departures_seen = 0  # the replay server's departures this learner has sent again after
         self._policy_reply = b""
         self.snapshot_policy()
         self.links = Links(session, self.keys, self.i, self._on_policy_query)
-        self.experience = Experience(session, self.keys, self.i)
+        self.experience = Experience(session, self.keys, self.i, self.incarnation)
         self.method = METHODS[cfg.method](self)
         self.n_updates = cfg.n_updates if self.method.updates() else 0
         per_reply = max(self.n_updates, MIN_REPLY_BATCHES)
-        self.sampler = Sampler(session, self.keys, self.i, per_reply, cfg.batch_size, cfg.prefetch, timeout=10.0)
+        self.sampler = Sampler(session, self.keys, self.i, per_reply, cfg.batch_size, cfg.prefetch, timeout=10.0,
+                               stop=self.stop)
         self.batches = BatchStream(self.sampler, per_reply, self.device, self.scale, cfg.peer_timeout)
         self.status = StatusReporter(self)
         self.envproc: EnvProcess | None = None  # started with the run (learner/envproc.py)
@@ -110,6 +115,7 @@ class Learner:
             self.restored = Guide.decode(state["guide"]) if state["guide"] is not None else None
             log.info("resumed from its checkpoint at t = %d", self.t)
         self.resumed = state is not None
+        self.resumed_at = self.t if self.resumed else -1
 
     # --- phi in and out --------------------------------------------------------------------------
     def numpy_params(self) -> dict[str, np.ndarray]:
@@ -190,7 +196,21 @@ class Learner:
     # --- the time-step loop ----------------------------------------------------------------------
     def _store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
                terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
-        """Transition t into the shared D (line 11), the episode's books; the next state."""
+        """Transition t into the shared D (line 11), the episode's books; the next state. While the replay
+        server is away (restarting) the learner waits for it, at most --peer-timeout s: a transition
+        published with no server would be lost."""
+        if not self.replay.present or self.replay.departures != self._departures_seen:
+            if not self.replay.present:
+                log.warning("t = %d: the replay server of run %s is gone; waiting for it (at most %.0f s)", t,
+                            self.cfg.run, self.cfg.peer_timeout)
+            if not self.replay.wait(self.cfg.peer_timeout, self.stop):
+                if self.stop.is_set():
+                    raise Stopped
+                raise PeerLost(f"the replay server of run {self.cfg.run} has been gone for "
+                               f"{self.cfg.peer_timeout:.0f} s")
+            self._departures_seen = self.replay.departures
+            log.info("t = %d: the replay server is back", t)
+            self.experience.resend(self.cfg.peer_timeout, self.stop)
         if not self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated):
             return next_obs
         return reset_obs if reset_obs is not None else self.env.reset()[0]
@@ -215,6 +235,41 @@ class Learner:
         learner_checkpoint.save(self)
         log.info("checkpoint at t = %d in %.2f s", self.t, time.monotonic() - t0)
 
+    def _time_step(self, obs):
+        """One time step t of Algorithm 1 for this learner (lines 4-29); the next state."""
+        cfg = self.cfg
+        self.t += 1
+        t = self.t
+        updating = t >= cfg.t_initial and self.n_updates > 0
+        if t >= cfg.t_initial:
+            self.method.before_act(t)
+        if self.envproc is not None:
+            # Lines 6-10 in the env process while this one runs the time step's updates (envproc.py).
+            self.envproc.act(explore=t < cfg.t_initial, version=self.algo.policy_steps, t=t)
+            if updating:
+                self._update(t)
+            env_action, s_next, r, term, trunc, reset_obs = self.envproc.collect()
+            obs = self._store(t, obs, env_action, s_next, r, term, trunc, reset_obs)
+        else:
+            env_action = choose_action(self.acting, self.algo.policy, obs, t < cfg.t_initial,
+                                       self.env.action_space, self.rng, t, self.scale)
+            next_obs, reward, terminated, truncated, _ = self.env.step(self.scale.step_action(env_action))
+            obs = self._store(t, obs, env_action, next_obs, float(reward), terminated, truncated, None)
+            if updating:
+                self._update(t)
+        self.method.after_step(t)
+        # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
+        if self.evals is not None and self.evals.due(t):
+            self.evals.evaluate(t, (cfg.learners * t) // cfg.eval_every)
+        if t % cfg.period == 0:
+            self._period_end(t // cfg.period)
+        self._apply_newest()
+        if t % cfg.checkpoint_steps == 0:  # after the period end's barrier and guide
+            self.save()
+        self.guides.check_chief()
+        self.status.maybe()
+        return obs
+
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
         env_seed = self.seeds.env + self.t  # a restored learner starts a new episode, not the first one again
@@ -227,37 +282,13 @@ class Learner:
         self.phase = "run"
         log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
                  self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, self.t_stop, self.n_updates)
-        while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
-            self.t += 1
-            t = self.t
-            updating = t >= cfg.t_initial and self.n_updates > 0
-            if t >= cfg.t_initial:
-                self.method.before_act(t)
-            if self.envproc is not None:
-                # Lines 6-10 in the env process while this one runs the time step's updates (envproc.py).
-                self.envproc.act(explore=t < cfg.t_initial, version=self.algo.policy_steps, t=t)
-                if updating:
-                    self._update(t)
-                env_action, s_next, r, term, trunc, reset_obs = self.envproc.collect()
-                obs = self._store(t, obs, env_action, s_next, r, term, trunc, reset_obs)
-            else:
-                env_action = choose_action(self.acting, self.algo.policy, obs, t < cfg.t_initial,
-                                           self.env.action_space, self.rng, t, self.scale)
-                next_obs, reward, terminated, truncated, _ = self.env.step(self.scale.step_action(env_action))
-                obs = self._store(t, obs, env_action, next_obs, float(reward), terminated, truncated, None)
-                if updating:
-                    self._update(t)
-            self.method.after_step(t)
-            # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
-            if self.evals is not None and self.evals.due(t):
-                self.evals.evaluate(t, (cfg.learners * t) // cfg.eval_every)
-            if t % cfg.period == 0:
-                self._period_end(t // cfg.period)
-            self._apply_newest()
-            if t % cfg.checkpoint_steps == 0:  # after the period end's barrier and guide
-                self.save()
-            self.guides.check_chief()
-            self.status.maybe()
+        try:
+            while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
+                obs = self._time_step(obs)
+        except Stopped:
+            return
+        if stop.is_set():
+            return
         if self.evals is not None and self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:
             self.evals.evaluate(self.t, self.evals.index + 1)  # the curve's last point: the end of the budget
         if self.evals is not None:
@@ -268,12 +299,14 @@ class Learner:
     def wait_exit(self, timeout: float) -> None:
         """After the budget: stay reachable (policy queries) until the chief says exit."""
         deadline = time.monotonic() + timeout
-        while not self.guides.exit_requested.wait(0.5):
+        while not self.guides.exit_requested.wait(0.2):
             self.status.maybe(force=True)
-            if time.monotonic() > deadline or self.guides.chief_gone:
+            if time.monotonic() > deadline or self.guides.chief_gone or self.stop.is_set():
                 break
 
     def close(self) -> None:
+        self.replay.undeclare()
+        self.experience.close()
         self.guides.close()
         self.method.close()
         self.links.close()

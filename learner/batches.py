@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import threading
 import time
 from collections.abc import Iterator
 
@@ -12,7 +13,7 @@ import numpy as np
 import torch
 import zenoh
 
-from learner.guides import PeerLost
+from learner.guides import PeerLost, Stopped
 from learner.nets import Batch
 from proto import Keys, RejectCounter, SampleReply, SampleRequest
 
@@ -28,7 +29,7 @@ class Sampler:
     """Keeps `depth` sample queries in flight so that an update never waits on the network."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, learner: int, batches: int, batch_size: int,
-                 depth: int, timeout: float):
+                 depth: int, timeout: float, stop: threading.Event):
         self.session = session
         self.key = keys.replay_sample
         self.request = SampleRequest(learner=learner, batches=batches, batch_size=batch_size).encode()
@@ -36,6 +37,9 @@ class Sampler:
         self.timeout = timeout
         self.pending: collections.deque = collections.deque()
         self.rejects = RejectCounter(log)
+        self.stop = stop
+        self._waiting_since: float | None = None
+        self._told = False
 
     def _issue(self) -> None:
         self.pending.append(self.session.get(self.key, payload=self.request, timeout=self.timeout))
@@ -53,9 +57,21 @@ class Sampler:
                     got = self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
                 break
             if got is not None:
+                if self._waiting_since is not None:
+                    log.info("sample replies again after %.0f s", time.monotonic() - self._waiting_since)
+                    self._waiting_since, self._told = None, False
                 return got
-            if time.monotonic() > give_up_at:
+            if self.stop.is_set():
+                raise Stopped
+            now = time.monotonic()
+            if now > give_up_at:
                 raise PeerLost("no sample reply from the replay server")
+            if self._waiting_since is None:
+                self._waiting_since = now
+            elif now - self._waiting_since > 5.0 and not self._told:
+                log.warning("no sample reply from the replay server for 5 s; asking again until %.0f s have passed",
+                            give_up_at - self._waiting_since)
+                self._told = True
             time.sleep(0.01)  # pacing while the buffer fills or the server restarts
 
 

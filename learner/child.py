@@ -17,8 +17,9 @@ def child_setup(name: str) -> None:
         pass  # elsewhere the pipe's EOF ends the process after its current job
 
 
-def stop_child(proc, conn, timeout: float = 5.0) -> None:
-    """Ask the child to end (None down the pipe), wait, kill it if it does not, close the pipe."""
+def stop_child(proc, conn, timeout: float = 0.2) -> None:
+    """Ask the child to end (None down the pipe), wait `timeout` s, kill it if it has not, close the pipe
+    (a child still starting up reads its pipe only once it is up: a signal must not wait for that)."""
     try:
         conn.send(None)
     except (OSError, ValueError):

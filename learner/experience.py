@@ -1,34 +1,106 @@
 """What a learner adds to the run's experience: each transition into the shared buffer D (Algorithm 1,
-line 11) and each episode's return to the chief (the best learner is chosen on them, section 3)."""
+line 11) and each episode's return to the chief (the best learner is chosen on them, section 3).
+
+Nothing sent is lost to a lapse or to a restart of the replay server: the learner keeps every
+transition it sent after the last one the server's snapshot holds (the server's status says which:
+ReplayStatus.durable), and after the server was gone it sends again those the server has not taken
+(ReplayStatus.received) before anything new. The server drops what it already holds (the same
+incarnation and a t not above the last it took)."""
 
 from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
 
 import numpy as np
 import zenoh
 
-from proto import EpisodeReward, Keys, Transition
+from proto import EpisodeReward, Keys, RejectCounter, ReplayStatus, Transition
 from proto.transport import BLOCK
+
+log = logging.getLogger("learner")
+
+KEEP_MAX = 1 << 18
+"""Transitions kept for sending again (Hopper: ~300 B each, 80 MB at most; the server's snapshot every
+300 s acknowledges them long before that at this machine's speed)."""
 
 
 class Experience:
-    def __init__(self, session: zenoh.Session, keys: Keys, i: int):
+    def __init__(self, session: zenoh.Session, keys: Keys, i: int, incarnation: str):
         self.i = i
+        self.incarnation = incarnation
         self._transition = session.declare_publisher(keys.transitions(i), congestion_control=BLOCK)
         self._episode = session.declare_publisher(keys.episode(i), congestion_control=BLOCK)
         self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
         self.transitions_sent = 0
+        self.resent = 0
         self.episodes = 0
         self.last_reward: float | None = None
         self._return, self._length = 0.0, 0
+        self.kept: collections.deque[tuple[int, bytes]] = collections.deque()  # (t, payload) not yet durable
+        self.forgotten = 0  # kept ones dropped at KEEP_MAX: what a crash of the server could lose
+        self._acks = threading.Condition()
+        self._status: ReplayStatus | None = None
+        self._statuses = 0
+        self.rejects = RejectCounter(log)
+        self._sub = session.declare_subscriber(keys.replay_status, self._on_status)
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        st = self.rejects.decode(ReplayStatus, sample.payload.to_bytes(), str(sample.key_expr))
+        if st is not None:
+            with self._acks:
+                self._status = st
+                self._statuses += 1
+                self._acks.notify_all()
+
+    def _acknowledged(self, st: ReplayStatus | None, field: str) -> int:
+        """The last t of this incarnation that the server reports in `field` ('received' or 'durable')."""
+        if st is None or st.incarnations.get(str(self.i)) != self.incarnation:
+            return -1
+        return getattr(st, field).get(str(self.i), -1)
+
+    def _trim(self) -> None:
+        durable = self._acknowledged(self._status, "durable")
+        while self.kept and self.kept[0][0] <= durable:
+            self.kept.popleft()
+
+    def resend(self, timeout: float, stop: threading.Event) -> None:
+        """After the server was gone: wait for a status from it as it is now, then send again, in order,
+        what it has not taken. Nothing new is sent before, so the server sees each learner's t rising."""
+        with self._acks:
+            n0 = self._statuses
+            deadline = time.monotonic() + timeout
+            while self._statuses == n0:
+                if stop.is_set() or time.monotonic() > deadline:
+                    log.warning("no status from the replay server: sending again all %d kept transitions",
+                                len(self.kept))
+                    break
+                self._acks.wait(0.2)
+            received = self._acknowledged(self._status if self._statuses > n0 else None, "received")
+        again = [payload for t, payload in self.kept if t > received]
+        for payload in again:
+            self._transition.put(payload)
+        self.resent += len(again)
+        if again:
+            log.info("sent again %d transitions the replay server had not taken (after t = %d)", len(again),
+                     received)
 
     def store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
               terminated: bool, truncated: bool) -> bool:
         """Publish transition t and keep the episode's books; True when the episode ended."""
         # Both flags travel: the TD target bootstraps through a truncation (eq. 5).
-        self._transition.put(Transition(
+        payload = Transition(
             learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
             reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
-            truncated=bool(truncated)).encode())
+            truncated=bool(truncated), incarnation=self.incarnation).encode()
+        self._transition.put(payload)
+        self._trim()
+        self.kept.append((t, payload))
+        if len(self.kept) > KEEP_MAX:
+            self.kept.popleft()
+            self.forgotten += 1
         self.transitions_sent += 1
         self.env_steps += 1
         self._return += float(reward)
@@ -41,3 +113,6 @@ class Experience:
                                         length=self._length).encode())
         self._return, self._length = 0.0, 0
         return True
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -19,15 +19,20 @@ from proto.transport import token_present
 
 log = logging.getLogger("learner")
 NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
+POLL_S = 0.2  # the longest a wait here sleeps before it looks at the stop event again (a signal)
 
 
 class PeerLost(RuntimeError):
     """The replay server or the chief is gone for longer than --peer-timeout."""
 
 
+class Stopped(Exception):
+    """SIGINT or SIGTERM while the learner waited: it stops where it is."""
+
+
 class GuideInbox:
     def __init__(self, session: zenoh.Session, keys: Keys, learners: int, period: int, peer_timeout: float,
-                 param_shapes: dict[str, tuple[int, ...]]):
+                 param_shapes: dict[str, tuple[int, ...]], stop: threading.Event):
         self.session = session
         self.keys = keys
         self.learners = learners
@@ -39,6 +44,7 @@ class GuideInbox:
         self.newest: Guide | None = None
         self.applied: Guide | None = None
         self.exit_requested = threading.Event()
+        self.stop = stop  # a signal: every wait here ends within POLL_S s
         self._chief_lost_at: float | None = None
         self._asked_at = 0.0
         self.decls = [
@@ -119,16 +125,16 @@ class GuideInbox:
 
     def wait(self, ready: Callable[[], bool], timeout: float, tick: Callable[[], None]) -> bool:
         """Wait until `ready()` (checked under the condition), the exit message, or `timeout` s;
-        `tick()` at least every 0.5 s (status). False on timeout. Raises PeerLost."""
+        `tick()` at least every POLL_S s (status). False on timeout. Raises PeerLost."""
         deadline = time.monotonic() + timeout
         while True:
             with self.cond:
-                if ready() or self.exit_requested.is_set():
+                if ready() or self.exit_requested.is_set() or self.stop.is_set():
                     return True
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
-                self.cond.wait(min(left, 0.5))
+                self.cond.wait(min(left, POLL_S))
             # Outside the condition: the Zenoh callbacks that take it must never wait on a query.
             self.check_chief()
             tick()
@@ -164,7 +170,7 @@ class GuideInbox:
     def fetch_initial(self, timeout: float) -> Guide | None:
         """Ask the chief for its current guide (a late joiner gets the run's current one)."""
         deadline = time.monotonic() + timeout
-        while self.newest is None and not self.exit_requested.is_set():
+        while self.newest is None and not self.exit_requested.is_set() and not self.stop.is_set():
             self.ask_current()
             if self.newest is not None:
                 break
@@ -172,7 +178,7 @@ class GuideInbox:
             if time.monotonic() > deadline:
                 raise PeerLost(f"the chief of run {self.keys.run} gave no guide within {timeout:.0f} s")
             with self.cond:
-                self.cond.wait(0.5)  # a published guide wakes us earlier
+                self.cond.wait(POLL_S)  # a published guide wakes us earlier
         return self.newest
 
     def close(self) -> None:

@@ -57,7 +57,7 @@ class StatusReporter:
             self.updates_per_s = (me.algo.updates - u0) / (now - t0)
             self.steps_per_s = (me.experience.env_steps - s0) / (now - t0)
             self._rate = (now, me.algo.updates, me.experience.env_steps)
-        rejected = {**me.guides.rejects.counts, **me.rejects.counts,
+        rejected = {**me.guides.rejects.counts, **me.rejects.counts, **me.experience.rejects.counts,
                     **{f"sample/{k}": n for k, n in me.sampler.rejects.counts.items()}}
         me.links.status.put(LearnerStatus(
             learner=me.i, t=me.t, env_steps=me.experience.env_steps, episodes=me.experience.episodes,
@@ -65,5 +65,6 @@ class StatusReporter:
             transitions_sent=me.experience.transitions_sent,
             guide_period=me.guides.applied.period if me.guides.applied else -1, rejected=rejected,
             last_reward=me.experience.last_reward, last_eval=me.evals.last if me.evals else None, phase=me.phase,
-            incarnation=me.incarnation, evals=me.evals.published if me.evals else 0, update_s=me.update_s).encode())
+            incarnation=me.incarnation, evals=me.evals.published if me.evals else 0, update_s=me.update_s,
+            resumed_at=me.resumed_at).encode())
         self._next = now + me.cfg.status_period

@@ -17,6 +17,7 @@ from proto.messages import (
     PolicyReply,
     RejectCounter,
     ReplayStatus,
+    RunIdentity,
     SampleReply,
     SampleRequest,
     TrainStats,
@@ -31,6 +32,7 @@ __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
     "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
-    "ReplayStatus", "SampleReply", "SampleRequest", "TrainStats", "Transition", "layout_mismatch", "params_digest",
+    "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "TrainStats", "Transition", "layout_mismatch",
+    "params_digest",
     "IS_IPE_PROTO",
 ]

@@ -49,7 +49,9 @@ class RunConfig:
     connect: list[str] | None = None
     """Override: endpoints this process connects to (default: the endpoint, none for the replay server)."""
     zenoh_config: str | None = None
-    """A Zenoh JSON5 config file applied first; --listen/--connect, when given, override its endpoints."""
+    """A Zenoh JSON5 config file, or a folder of one per role (replay.json5, chief.json5, learner<i>.json5 or
+    learner.json5, watch.json5; deploy/secure.py writes one): TLS, credentials, access control. The role's
+    mode, endpoints and lease apply where the file does not set them; --listen/--connect always apply."""
 
     # --- networks and updates: TD3's values (section 4.1); --algo, --method and --env presets (PRESETS) ---
     hidden: tuple[int, ...] = (400, 300)
@@ -160,8 +162,8 @@ class RunConfig:
     capacity: int = 1_000_000
     """Replay buffer capacity in transitions (FIFO ring)."""
     snapshot_every: float = 300.0
-    """Seconds between snapshots of the buffer in the run folder (0: only at a stop by signal); a crash loses
-    the transitions since the last one."""
+    """Seconds between snapshots of the buffer in the run folder (0: only at a clean stop). Learners keep what
+    they sent after the last one and send it again to a server restarted from it."""
 
     # --- faults and resuming (docs/design.md, "Checkpoints") ---------------------------------
     resume: bool = False
@@ -170,6 +172,9 @@ class RunConfig:
     checkpoint_steps: int = 5000
     """Learners checkpoint at every time step t that is a multiple of this (at a period end, after its guide);
     the chief at every period end."""
+    local_learners: int | None = None
+    """deploy/local.sh: start only learners 0..K-1 on this machine; the others join from other machines
+    (README "Running across machines"). All N by default."""
     restarts: int = 3
     """deploy/local.sh: a process that dies abnormally is started again from its checkpoint, at most this
     many times per process (with a backoff of 1, 2, 4, ... s)."""
@@ -199,6 +204,8 @@ class RunConfig:
             raise ValueError("--eps-start and --eps-end must be in [0, 1], --eps-decay >= 0")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"--reward-scale must be > 0, got {self.reward_scale}")
+        if self.local_learners is not None and not 0 <= self.local_learners <= self.learners:
+            raise ValueError(f"--local-learners must be in 0..--learners ({self.learners}), got {self.local_learners}")
         if self.snapshot_every < 0 or self.checkpoint_steps < 1 or self.restarts < 0:
             raise ValueError("--snapshot-every and --restarts must be >= 0, --checkpoint-steps >= 1")
         if not any(ch.isalnum() for ch in self.run):
@@ -231,13 +238,28 @@ class RunConfig:
         """T: the time-step budget when all N learners run (environment steps = N * t)."""
         return -(-self.env_steps // self.learners)
 
+    def run_fields(self) -> dict:
+        """What makes the run the run: every field but each process's own (PROCESS_FIELDS), as JSON values."""
+        run = {k: v for k, v in sorted(dataclasses.asdict(self).items()) if k not in PROCESS_FIELDS}
+        return json.loads(json.dumps(run, default=str))
+
     def digest(self) -> str:
-        """A fingerprint of what makes the run the run (every field but each process's own, PROCESS_FIELDS):
-        processes of one run, and a checkpoint and the run that loads it, must agree on it."""
+        """A fingerprint of run_fields(): processes of one run, and a checkpoint and the run that loads it,
+        must agree on it."""
         import hashlib
 
-        run = {k: v for k, v in sorted(dataclasses.asdict(self).items()) if k not in PROCESS_FIELDS}
-        return hashlib.sha256(json.dumps(run, sort_keys=True, default=str).encode()).hexdigest()[:16]
+        return hashlib.sha256(json.dumps(self.run_fields(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def differences(self, theirs: dict) -> list[str]:
+        """The run fields in which this config differs from `theirs` (another process's run_fields()),
+        as flags: '--period 500 (the run: 250)'."""
+        mine = self.run_fields()
+        out = []
+        for k in sorted(set(mine) | set(theirs)):
+            if mine.get(k) != theirs.get(k):
+                flag = "--" + k.replace("_", "-")
+                out.append(f"{flag} {_show(mine.get(k, '(unknown)'))} (the run: {_show(theirs.get(k, '(unknown)'))})")
+        return out
 
     def run_path(self) -> Path:
         return Path(self.run_dir) / self.run
@@ -250,12 +272,16 @@ class RunConfig:
         path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
 
+def _show(v) -> str:
+    return " ".join(map(str, v)) if isinstance(v, list) else str(v)
+
+
 # Fields that are one process's own business: they may differ between the processes of one run, and
 # between a run and its resumption (RunConfig.digest leaves them out).
 PROCESS_FIELDS = frozenset({
     "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads", "env_process",
     "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout", "serial",
-    "resume", "restarts", "snapshot_every", "checkpoint_steps",
+    "resume", "restarts", "snapshot_every", "checkpoint_steps", "local_learners",
 })
 
 
@@ -356,7 +382,7 @@ class WatchConfig:
     listen: list[str] | None = None
     """Override: endpoints to listen on (none by default)."""
     zenoh_config: str | None = None
-    """A Zenoh JSON5 config file applied first."""
+    """A Zenoh JSON5 config file, or a folder with a watch.json5 (as for a run)."""
     once: bool = False
     """Print one table as soon as the chief's status arrives, then exit (for scripts)."""
     timeout: float = 30.0

@@ -66,6 +66,11 @@ class Keys:
     def control(self) -> str:
         return f"{self.prefix}/chief/control"
 
+    @property
+    def identity(self) -> str:
+        """Queryable: the run's configuration, which a joining learner compares with its own."""
+        return f"{self.prefix}/chief/identity"
+
     # liveliness tokens
     def alive(self, role: str, i: int | str = 0) -> str:
         return f"{self.prefix}/alive/{role}/{i}"

@@ -224,6 +224,9 @@ class Transition(Message):
     next_obs: np.ndarray
     terminated: bool
     truncated: bool
+    incarnation: str = ""
+    """Random id of the learner process: the replay server drops a transition it already holds (same
+    incarnation, t not above the last it took), so that a learner may send again what a lapse lost."""
 
     def check(self) -> None:
         for name in ("obs", "action", "next_obs"):
@@ -338,6 +341,9 @@ class LearnerStatus(Message):
     """Evaluation results this process has published: the chief waits for them before it writes the curve."""
     update_s: float = 0.0
     """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
+    resumed_at: int = -1
+    """The t of the checkpoint this process went on from (-1: none): its predecessors took every step up to
+    it, also those the chief had not heard of when they ended."""
 
 
 @dataclass
@@ -456,6 +462,16 @@ class ChiefStatus(Message):
 
 
 @dataclass
+class RunIdentity(Message):
+    """The chief's reply on `chief/identity`: the run's configuration without each process's own fields
+    (RunConfig.run_fields) and its digest. A learner whose own differ refuses to join."""
+
+    KIND: ClassVar[str] = "run_identity"
+    digest: str
+    config: dict[str, Any]
+
+
+@dataclass
 class ReplayStatus(Message):
     """The replay server's counters."""
 
@@ -471,6 +487,15 @@ class ReplayStatus(Message):
     obs_dim: int = 0
     act_dim: int = 0
     phase: str = "run"
+    received: dict[str, int] = field(default_factory=dict)
+    """Per learner id: the last t taken from its current incarnation (`incarnations`)."""
+    durable: dict[str, int] = field(default_factory=dict)
+    """Per learner id: the last t of that incarnation in the last complete snapshot of D (what a crash of the
+    server cannot lose; `received` when snapshots are off). A learner keeps what it sent after it, to send
+    again to a server restarted from that snapshot."""
+    incarnations: dict[str, str] = field(default_factory=dict)
+    duplicates: int = 0
+    """Transitions dropped because D already held them (sent again after a lapse)."""
 
 
 # --- receiving side ------------------------------------------------------------------------------

@@ -7,6 +7,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 import typing
 from typing import Any, NoReturn, TypeVar, cast
 
@@ -65,17 +66,31 @@ def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
     return cls(**preset_values(algo, method, given.env))
 
 
+def exit_now(code: int) -> NoReturn:
+    """End the process with `code` once its own work is flushed, skipping the interpreter's teardown: with
+    torch and Zenoh loaded that took ~2 s, and a signal must end a process within a second."""
+    import os
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
+
+
 def fail(message: str, code: int) -> NoReturn:
     print(f"error: {message}", file=sys.stderr, flush=True)
     raise SystemExit(code)
 
 
-def join_run(cfg: Any) -> Any:
+def join_run(cfg: Any, role: str) -> Any:
     """Open a client session of the run, waiting up to --peer-timeout for its router (the replay server)."""
     from proto.transport import TransportError, open_session
 
     try:
-        return open_session(cfg, wait_s=cfg.peer_timeout)
+        return open_session(cfg, wait_s=cfg.peer_timeout, role=role)
     except TransportError as exc:
         fail(f"{exc} (after waiting {cfg.peer_timeout:.0f} s; is the replay server of run {cfg.run} up?)",
              EXIT_PEER_MISSING)
@@ -85,6 +100,33 @@ def refuse_if_alive(session: Any, key: str, what: str) -> None:
     """Exit 2 if a process already holds the liveliness token `key` (a second chief, or learner i twice)."""
     if any(r.ok is not None for r in session.liveliness().get(key, timeout=2.0)):
         fail(f"{what} is already running", EXIT_BAD_INPUT)
+
+
+def refuse_if_foreign(session: Any, cfg: Any, timeout: float) -> None:
+    """Exit 2, naming the flags, if the run's chief runs another configuration than `cfg` (a learner
+    started with other flags than its run would learn something else and skew the comparison)."""
+    from proto.keys import Keys
+    from proto.messages import DecodeError, RunIdentity
+
+    key = Keys(cfg.run).identity
+    deadline = time.monotonic() + timeout
+    while True:
+        for r in session.get(key, timeout=min(5.0, max(0.5, deadline - time.monotonic()))):
+            if r.ok is None:
+                continue
+            try:
+                ident = RunIdentity.decode(r.ok.payload.to_bytes())
+            except DecodeError as exc:
+                logging.getLogger("proto").warning("dropped a run identity: %s", exc)
+                continue
+            if ident.digest != cfg.digest():
+                diffs = cfg.differences(ident.config)
+                fail(f"this process's flags differ from those of run {cfg.run}: " + "; ".join(diffs or ["(digest)"]),
+                     EXIT_BAD_INPUT)
+            return
+        time.sleep(0.2)  # no queryable yet: a chief that is still starting
+        if time.monotonic() >= deadline:
+            fail(f"the chief of run {cfg.run} did not say its configuration within {timeout:.0f} s", EXIT_PEER_MISSING)
 
 
 def setup_logging(role: str) -> logging.Logger:

@@ -13,6 +13,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import zenoh
@@ -27,34 +28,65 @@ class TransportError(RuntimeError):
     """The Zenoh session could not be opened as configured (bad endpoint, port in use, ...)."""
 
 
-def zenoh_config(cfg: Any, hub: bool) -> zenoh.Config:
-    """Build the Zenoh config of one process. `hub`: this process is the run's router."""
+def config_file(path: str, role: str) -> Path:
+    """The Zenoh config file of `role` ('replay', 'chief', 'learner<i>', 'watch'): `path` itself, or, where
+    `path` is a folder (one file per role, as deploy/secure.py writes them), its `<role>.json5`, for a
+    learner its `learner.json5` when it has no `learner<i>.json5`."""
+    p = Path(path)
+    if not p.is_dir():
+        return p
+    names = [f"{role}.json5"] + (["learner.json5"] if role.startswith("learner") else [])
+    for name in names:
+        if (p / name).is_file():
+            return p / name
+    raise TransportError(f"the Zenoh config folder {p} has no {' or '.join(names)}")
+
+
+_DEFAULTS = zenoh.Config()
+
+
+def _set(conf: zenoh.Config, key: str, value: str, from_file: bool) -> None:
+    """Set `key` unless the config file gave it a value of its own (a value other than Zenoh's default)."""
+    if from_file and conf.get_json(key) != _DEFAULTS.get_json(key):
+        return
+    conf.insert_json5(key, value)
+
+
+def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
+    """Build the Zenoh config of one process. `hub`: this process is the run's router.
+
+    A `--zenoh-config` file (or a folder of one file per role) gives TLS, authentication, access
+    control and anything else; the role's mode, the endpoints and the lease below apply unless the
+    file sets them itself, and --listen/--connect always apply (README "Security")."""
+    role = role or ("replay" if hub else "chief")
     if getattr(cfg, "zenoh_config", None):
+        path = config_file(cfg.zenoh_config, role)
         try:
-            conf = zenoh.Config.from_file(cfg.zenoh_config)
+            conf = zenoh.Config.from_file(str(path))
         except Exception as exc:
-            raise TransportError(f"cannot read Zenoh config {cfg.zenoh_config}: {exc}") from None
+            raise TransportError(f"cannot read Zenoh config {path}: {exc}") from None
         from_file = True
     else:
         conf = zenoh.Config()
         from_file = False
     listen = cfg.listen
     connect = cfg.connect
-    if not from_file:
-        conf.insert_json5("mode", json.dumps("router" if hub else "client"))
-        if listen is None:
-            listen = [cfg.endpoint] if hub else []
-        if connect is None:
-            connect = [] if hub else [cfg.endpoint]
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
-        # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
-        # loaded machine into a departure (docs/design.md, "Liveliness and lapses").
-        conf.insert_json5("transport/link/tx/lease", str(LEASE_MS))
-        if not hub:
-            # Fail fast on a bad endpoint; processes retry opening themselves (open_session).
-            conf.insert_json5("connect/timeout_ms", "1000")
-            conf.insert_json5("connect/exit_on_failure", "true")
+    _set(conf, "mode", json.dumps("router" if hub else "client"), from_file)
+    _set(conf, "scouting/multicast/enabled", "false", from_file)
+    # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
+    # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
+    # loaded machine into a departure (docs/design.md, "Liveliness and lapses").
+    _set(conf, "transport/link/tx/lease", str(LEASE_MS), from_file)
+    if not hub:
+        # Fail fast on a bad endpoint; processes retry opening themselves (open_session).
+        _set(conf, "connect/timeout_ms", "1000", from_file)
+        _set(conf, "connect/exit_on_failure", "true", from_file)
+    file_listen = from_file and conf.get_json("listen/endpoints") != _DEFAULTS.get_json("listen/endpoints")
+    file_connect = from_file and conf.get_json("connect/endpoints") != _DEFAULTS.get_json("connect/endpoints")
+    if listen is None and not file_listen:
+        listen = [cfg.endpoint] if hub else []
+    if connect is None and not file_connect:
+        connect = [] if hub else [cfg.endpoint]
     try:
         if listen is not None:
             conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
@@ -65,13 +97,14 @@ def zenoh_config(cfg: Any, hub: bool) -> zenoh.Config:
     return conf
 
 
-def open_session(cfg: Any, hub: bool = False, wait_s: float = 0.0, what: str = "the replay server") -> zenoh.Session:
+def open_session(cfg: Any, hub: bool = False, wait_s: float = 0.0, what: str = "the replay server",
+                 role: str = "") -> zenoh.Session:
     """Open a session; a client retries for `wait_s` seconds while the router is not up yet."""
     conf_err = None
     deadline = time.monotonic() + wait_s
     told = False
     while True:
-        conf = zenoh_config(cfg, hub)
+        conf = zenoh_config(cfg, hub, role)
         try:
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError for unreachable or unbindable endpoints
@@ -93,8 +126,9 @@ def close_session(session: zenoh.Session, limit_s: float = 5.0) -> None:
     t.join(limit_s)
 
 
-def wait_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
-    """Block until a liveliness token matching `key` exists, or `timeout` passes."""
+def wait_alive(session: zenoh.Session, key: str, timeout: float, stop: threading.Event | None = None) -> bool:
+    """Block until a liveliness token matching `key` exists, `timeout` passes or `stop` is set (within
+    0.2 s: a SIGTERM is never kept waiting)."""
     seen = threading.Event()
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -102,10 +136,53 @@ def wait_alive(session: zenoh.Session, key: str, timeout: float) -> bool:
             seen.set()
 
     sub = session.liveliness().declare_subscriber(key, on_sample, history=True)
+    deadline = time.monotonic() + timeout
     try:
-        return seen.wait(timeout)
+        while not seen.wait(0.2):
+            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
+                return False
+        return True
     finally:
         sub.undeclare()
+
+
+class PeerWatch:
+    """Whether one peer (its liveliness token `key`) is there, kept current, and a wait for it that asks
+    the network again while it seems gone (after a lapse the router does not announce it again)."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self.session = session
+        self.key = key
+        self._present = threading.Event()
+        self.departures = 0
+        """How often the peer was seen to go (its token dropped, or this session's link to it lapsed)."""
+        self._sub = session.liveliness().declare_subscriber(key, self._on_sample, history=True)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._present.set()
+        else:
+            self.departures += 1
+            self._present.clear()
+
+    @property
+    def present(self) -> bool:
+        return self._present.is_set()
+
+    def wait(self, timeout: float, stop: threading.Event) -> bool:
+        """Until the peer is there (True), `timeout` s pass or `stop` is set (False)."""
+        deadline = time.monotonic() + timeout
+        while not self._present.is_set():
+            if token_present(self.session, self.key, timeout=1.0):
+                self._present.set()
+                break
+            if stop.is_set() or time.monotonic() > deadline:
+                return False
+            self._present.wait(0.2)
+        return True
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
 
 
 def token_present(session: zenoh.Session, key: str, timeout: float = 2.0) -> bool:

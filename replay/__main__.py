@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from proto import RunConfig
-from proto.runtime import EXIT_INTERRUPTED, EXIT_TRANSPORT, fail, parse, setup_logging, stop_event
+from proto.runtime import EXIT_INTERRUPTED, EXIT_TRANSPORT, exit_now, fail, parse, setup_logging, stop_event
 from proto.transport import TransportError, close_session, open_session
 
 
@@ -12,7 +12,7 @@ def main(args: list[str] | None = None) -> int:
     log = setup_logging("replay")
     stop = stop_event()
     try:
-        session = open_session(cfg, hub=True)
+        session = open_session(cfg, hub=True, role="replay")
     except TransportError as exc:
         fail(str(exc), EXIT_TRANSPORT)
     from replay.server import ReplayServer
@@ -32,4 +32,8 @@ def main(args: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        code = main()
+    except SystemExit as exc:  # fail(): its message is out, its code stands
+        code = exc.code if isinstance(exc.code, int) else 1
+    exit_now(code)

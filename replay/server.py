@@ -61,10 +61,13 @@ class ReplayServer:
         # Bounded: a flood makes the Zenoh callbacks wait (back-pressure to the publishers) instead of
         # growing the server's memory without end.
         self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)
-        if cfg.resume and restore(cfg, self.buffer):
+        # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
+        self.last: dict[int, tuple[str, int]] = {}
+        self.duplicates = 0
+        if cfg.resume and restore(cfg, self.buffer, self.last):
             log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
                      self.buffer.inserts)
-        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every)
+        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every, self.last)
         self.chief = AliveSet(session, self.keys.alive("chief", 0))
         self._chief_gone_since = time.monotonic() + cfg.start_timeout  # the chief's first appearance
         self.sample_requests = 0
@@ -95,7 +98,12 @@ class ReplayServer:
             self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
                                 f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
             return
+        last = self.last.get(msg.learner)
+        if last is not None and last[0] == msg.incarnation and msg.t <= last[1]:
+            self.duplicates += 1  # sent again after a lapse, and already here
+            return
         self.buffer.add(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)
+        self.last[msg.learner] = (msg.incarnation, msg.t)
 
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
@@ -135,6 +143,10 @@ class ReplayServer:
                             sample_requests=self.sample_requests, batches_served=self.batches_served,
                             insert_rate=self.insert_rate, sample_rate=self.sample_rate,
                             rejected=dict(self.rejects.counts), obs_dim=self.buffer.obs_dim or 0,
+                            received={str(i): t for i, (_, t) in self.last.items()},
+                            durable={str(i): t for i, (_, t) in self.snapshots.durable().items()},
+                            incarnations={str(i): inc for i, (inc, _) in self.last.items()},
+                            duplicates=self.duplicates,
                             act_dim=self.buffer.act_dim or 0, phase=phase)
 
     def _handle(self, item: tuple) -> None:

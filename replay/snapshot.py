@@ -4,8 +4,10 @@ Every --snapshot-every seconds the server forks: the child holds a copy-on-write
 as it was at that instant and writes it (proto/checkpoint.py: temporary files, fsync, rename, the
 marker last), while the parent goes on inserting and sampling; the parent pays only for the fork
 (the copy of its page tables). At a clean exit (the run's end, a signal) the server writes a last
-one itself. A crash loses the transitions inserted since the last complete snapshot, at most
---snapshot-every seconds of them (docs/design.md, "Checkpoints").
+one itself. The snapshot also holds the last transition taken from each learner; the server's status
+tells learners that, and each keeps what it sent since, to send again to a server restarted from the
+snapshot (learner/experience.py): a crash of the server loses nothing a learner still holds
+(docs/design.md, "Checkpoints").
 """
 
 from __future__ import annotations
@@ -28,20 +30,22 @@ def folder_of(cfg: RunConfig) -> Path:
     return cfg.run_path() / "checkpoints" / "replay"
 
 
-def write(cfg: RunConfig, buffer: RingBuffer) -> Path:
-    """The buffer's snapshot, written by this process (the child of a fork, or at exit)."""
+def write(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> Path:
+    """The buffer's snapshot, written by this process (the child of a fork, or at exit), with the last
+    transition taken from each learner (so that a restarted server knows what its learners must resend)."""
     rows = buffer.rows[:buffer.size] if buffer.obs_dim is not None else np.zeros((0, 0), np.float32)
     state = {"size": buffer.size, "pos": buffer.pos, "inserts": buffer.inserts, "capacity": buffer.capacity,
              "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "width": int(rows.shape[1]) if rows.ndim == 2 else 0,
-             "rng": buffer.rng.bit_generator.state}
+             "rng": buffer.rng.bit_generator.state, "last": {str(i): list(v) for i, v in last.items()}}
     return checkpoint.save(folder_of(cfg), {
         "rows.f32": lambda f: f.write(np.ascontiguousarray(rows).data),
         "state.json": lambda f: f.write(json.dumps(state).encode()),
     }, {"role": "replay", "inserts": buffer.inserts, "size": buffer.size}, cfg.digest())
 
 
-def restore(cfg: RunConfig, buffer: RingBuffer) -> bool:
-    """Load the latest complete snapshot into an empty `buffer` of the run's dimensions; False if none."""
+def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> bool:
+    """Load the latest complete snapshot into an empty `buffer` of the run's dimensions and the learners'
+    last transitions into `last`; False if there is none."""
     folder = checkpoint.find(folder_of(cfg))
     if folder is None:
         return False
@@ -55,6 +59,7 @@ def restore(cfg: RunConfig, buffer: RingBuffer) -> bool:
     buffer.rows[:n] = rows.reshape(n, buffer.width) if n else rows.reshape(0, buffer.width)
     buffer.size, buffer.pos, buffer.inserts = n, state["pos"], state["inserts"]
     buffer.rng.bit_generator.state = state["rng"]
+    last.update({int(i): (inc, int(t)) for i, (inc, t) in state.get("last", {}).items()})
     return True
 
 
@@ -62,14 +67,22 @@ class Snapshots:
     """Takes the periodic snapshot in a forked child and reaps it; `last` is the latest complete one's
     (inserts, wall time of the fork, seconds the fork took)."""
 
-    def __init__(self, cfg: RunConfig, buffer: RingBuffer, every: float):
+    def __init__(self, cfg: RunConfig, buffer: RingBuffer, every: float, taken: dict[int, tuple[str, int]]):
         self.cfg = cfg
         self.buffer = buffer
         self.every = every
+        self.taken = taken  # the server's per-learner (incarnation, last t), live
         self.next = time.monotonic() + every
         self.child: tuple[int, int, float] | None = None  # (pid, inserts at the fork, fork's monotonic time)
+        self._forked_taken: dict[int, tuple[str, int]] = {}
+        self._durable: dict[int, tuple[str, int]] = dict(taken)  # what the snapshot on disk holds
         self.last: dict | None = None
         self.last_fork_s = 0.0
+
+    def durable(self) -> dict[int, tuple[str, int]]:
+        """Per learner, the last transition a crash of the server cannot lose: in the last complete
+        snapshot, or everything taken when snapshots are off (--snapshot-every 0)."""
+        return self._durable if self.every > 0 else self.taken
 
     def maybe(self) -> None:
         """Reap a finished child; fork the next one when due. Called from the server's loop."""
@@ -81,6 +94,7 @@ class Snapshots:
                 return
             self.child = None
             if os.waitstatus_to_exitcode(status) == 0:
+                self._durable = self._forked_taken
                 self.last = {"inserts": inserts, "write_s": now - t0, "fork_s": self.last_fork_s}
                 log.info("snapshot of D: %d transitions (%d inserted in all), written in %.1f s; the fork took "
                          "%.1f ms", min(inserts, self.buffer.capacity), inserts, now - t0, 1e3 * self.last_fork_s)
@@ -96,11 +110,12 @@ class Snapshots:
         if pid == 0:  # the child: write the image it inherited, then leave without any of the parent's cleanup
             code = 1
             try:
-                write(self.cfg, self.buffer)
+                write(self.cfg, self.buffer, self.taken)
                 code = 0
             finally:
                 os._exit(code)
         self.last_fork_s = time.perf_counter() - t0
+        self._forked_taken = dict(self.taken)
         self.child = (pid, self.buffer.inserts, time.monotonic())
 
     def final(self) -> None:
@@ -109,5 +124,6 @@ class Snapshots:
             os.waitpid(self.child[0], 0)
             self.child = None
         t0 = time.monotonic()
-        write(self.cfg, self.buffer)
+        write(self.cfg, self.buffer, self.taken)
+        self._durable = dict(self.taken)
         log.info("final snapshot of D: %d transitions in %.1f s", self.buffer.size, time.monotonic() - t0)

@@ -41,12 +41,12 @@ def endpoint() -> str:
 class Observer:
     """An independent Zenoh client that records what a run publishes."""
 
-    def __init__(self, run: str, endpoint: str, wait_s: float = 60.0):
+    def __init__(self, run: str, endpoint: str, wait_s: float = 60.0, zenoh_config: str | None = None):
         import logging
 
         self.keys = Keys(run)
-        self.session = open_session(SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint),
-                                    wait_s=wait_s)
+        self.session = open_session(SimpleNamespace(zenoh_config=zenoh_config, listen=None, connect=None,
+                                                    endpoint=endpoint), wait_s=wait_s, role="watch")
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every message recorded
         self.guides: dict[int, Guide] = {}
@@ -236,3 +236,34 @@ def procs():
             except ProcessLookupError:
                 pass
             p.wait()
+
+
+def learn_until(p: subprocess.Popen, curve_csv: Path, target: float, timeout: float) -> list[tuple[int, float]]:
+    """A learning check: watch the run's curve.csv (appended as evaluations arrive) until a row's max
+    return reaches `target`, then stop the run (Ctrl-C, exit 130: what is left of its budget would only
+    confirm it); or until the run ends by itself. The (env_steps, max_return) rows seen."""
+    import csv
+    import time
+
+    deadline = time.monotonic() + timeout
+
+    def rows() -> list[tuple[int, float]]:
+        try:
+            with open(curve_csv) as f:
+                return [(int(r["env_steps"]), float(r["max_return"])) for r in csv.DictReader(f)]
+        except (OSError, KeyError, ValueError):
+            return []
+
+    while p.poll() is None:
+        if any(ret >= target for _, ret in rows()):
+            os.killpg(p.pid, signal.SIGINT)
+            code, out = finish(p, timeout=120)
+            assert code == 130, out[-3000:]
+            return rows()
+        if time.monotonic() > deadline:
+            os.killpg(p.pid, signal.SIGKILL)
+            raise AssertionError(f"no evaluation reached {target} within {timeout:.0f} s: {rows()}")
+        time.sleep(0.5)  # polling a file the run appends: nothing to block on
+    code, out = finish(p, timeout=60)
+    assert code == 0, out[-3000:]
+    return rows()

@@ -87,29 +87,31 @@ def test_learner_whose_chief_never_appears(endpoint, procs):
 def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
     run = "garbage"
     keys = Keys(run)
-    replay = module("replay", ["--run", run, "--endpoint", endpoint, "--learners", "2", "--status-period", "0.1"])
+    # InvertedPendulum-v5: the buffer is laid out for 4-dim observations and 1-dim actions.
+    replay = module("replay", ["--run", run, "--endpoint", endpoint, "--learners", "2", "--status-period", "0.1",
+                               "--env", "InvertedPendulum-v5"])
     procs.append(replay)
     obs = Observer(run, endpoint)
     try:
         s = obs.session
         obs.wait(lambda: len(obs.replay) > 0, 30, "the replay server's status")
-        ok = Transition(learner=0, t=1, obs=np.zeros(3, np.float32), action=np.zeros(1, np.float32), reward=1.0,
-                        next_obs=np.ones(3, np.float32), terminated=False, truncated=True)
+        ok = Transition(learner=0, t=1, obs=np.zeros(4, np.float32), action=np.zeros(1, np.float32), reward=1.0,
+                        next_obs=np.ones(4, np.float32), terminated=False, truncated=True)
         pub0 = s.declare_publisher(keys.transitions(0), congestion_control=BLOCK)
         bad = [
             b"\xc1 not msgpack",
             b"\x93\x01\x02\x03",  # a msgpack list, not a map
             Transition(**{**ok.__dict__, "reward": float("nan")}).encode(),
-            Transition(**{**ok.__dict__, "obs": np.zeros(4, np.float32)}).encode(),  # obs/next_obs differ
+            Transition(**{**ok.__dict__, "obs": np.zeros(5, np.float32)}).encode(),  # obs/next_obs differ
             Transition(**{**ok.__dict__, "learner": 1}).encode(),  # id does not match the key
         ]
         pub0.put(ok.encode())
         for b in bad:
             pub0.put(b)
         s.put(keys.transitions(7), Transition(**{**ok.__dict__, "learner": 7}).encode(), congestion_control=BLOCK)
-        # A transition with other dimensions than the buffer's first one.
-        pub0.put(Transition(**{**ok.__dict__, "obs": np.zeros(5, np.float32),
-                               "next_obs": np.zeros(5, np.float32)}).encode())
+        # A transition with other dimensions than the env's.
+        pub0.put(Transition(**{**ok.__dict__, "obs": np.zeros(3, np.float32),
+                               "next_obs": np.zeros(3, np.float32)}).encode())
         s.put(keys.control, b"\x00garbage", congestion_control=BLOCK)
         pub0.put(Transition(**{**ok.__dict__, "t": 2}).encode())
         obs.wait(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transition", 0) == 7, 30,
@@ -122,8 +124,14 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
         replies = list(s.get(keys.replay_sample, payload=SampleRequest(learner=0, batches=2, batch_size=4).encode(),
                              timeout=5))
         batch = SampleReply.decode(replies[0].ok.payload.to_bytes())
-        assert batch.obs.shape == (2, 4, 3) and batch.size == 2
+        assert batch.obs.shape == (2, 4, 4) and batch.size == 2
         assert np.all(batch.next_obs == 1.0) and np.all(batch.terminated == 0.0)
+        # A transition sent again (the same incarnation, a t not above the last taken) is a duplicate, not a row.
+        again = Transition(**{**ok.__dict__, "t": 9, "incarnation": "x"})
+        for msg in (again, again, Transition(**{**again.__dict__, "t": 8}), Transition(**{**again.__dict__, "t": 10})):
+            pub0.put(msg.encode())
+        obs.wait(lambda: obs.replay[-1].inserts == 4 and obs.replay[-1].duplicates == 2, 30, "2 duplicates")
+        assert obs.replay[-1].received == {"0": 10} and obs.replay[-1].incarnations == {"0": "x"}
         assert replay.poll() is None, "the replay server died"
     finally:
         obs.close()
@@ -186,5 +194,28 @@ def test_a_second_chief_of_the_same_run_is_refused(tmp_path, endpoint, procs):
         assert rc == EXIT_BAD_INPUT, out
         assert "a chief of run twochiefs is already running" in out
         assert first.poll() is None
+    finally:
+        obs.close()
+
+
+def test_a_learner_with_other_flags_is_refused(tmp_path, endpoint, procs):
+    """A learner whose run flags differ from the chief's would learn another problem: it exits 2 naming
+    each flag, and the run never sees it (only each process's own flags, like --device, may differ)."""
+    run = "foreign"
+    common = ["--run", run, "--endpoint", endpoint, "--env", "InvertedPendulum-v5", "--run-dir", str(tmp_path)]
+    procs.append(module("replay", common))
+    procs.append(module("chief", [*common, "--learners", "1", "--status-period", "0.1"]))
+    obs = Observer(run, endpoint)
+    try:
+        obs.wait(lambda: len(obs.chief) > 0, 30, "the chief's status")
+        p = module("learner", [*common, "--id", "0", "--learners", "1", "--period", "500", "--seed", "7",
+                               "--device", "cpu", "--torch-threads", "1"])
+        procs.append(p)
+        rc, out = finish(p, timeout=120)
+        assert rc == EXIT_BAD_INPUT, out
+        assert "flags differ from those of run foreign" in out, out
+        assert "--period 500 (the run: 250)" in out and "--seed 7 (the run: 0)" in out, out
+        assert "--device" not in out and "--torch-threads" not in out, out
+        assert obs.chief[-1].learners[0]["alive"] is False and obs.chief[-1].phase == "start"
     finally:
         obs.close()

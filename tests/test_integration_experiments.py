@@ -1,5 +1,5 @@
 """python -m experiments run on a tiny grid of real runs: two at a time on distinct ports, complete
-runs skipped, an interrupted one started again, a stopped runner leaving no process behind."""
+runs skipped, an interrupted one going on from its checkpoints, a stopped runner leaving no process behind."""
 
 from __future__ import annotations
 
@@ -73,7 +73,9 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     _wait_for(lambda: new_port() is not None, 120, "the restarted run")
     endpoint = f"tcp/127.0.0.1:{new_port()}"
     _wait_for(lambda: len(pids_of(names[1], endpoint, "-m ")) >= 2, 120, "the run's processes")
-    os.killpg(p.pid, signal.SIGINT)
+    curve = out / "runs" / names[1] / "curve.csv"
+    _wait_for(lambda: curve.exists() and len(curve.read_text().splitlines()) >= 2, 120, "its first curve row")
+    os.killpg(p.pid, signal.SIGINT)  # mid-run: every process checkpoints
     code, text = finish(p, timeout=60)
     assert code == 130, text[-3000:]
     assert not pids_of(names[1], endpoint, "-m "), "a process of the run outlived the runner"
@@ -83,5 +85,10 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     assert code == 0, text[-3000:]
     assert (out / "runs" / names[1] / "complete.json").is_file()
     assert {n: (out / "runs" / n / "curve.csv").stat().st_mtime_ns for n in kept} == kept
-    assert len(list((out / "attempts").iterdir())) == 2  # both earlier attempts of run 1, kept aside
+    # The first attempt had ended without a checkpoint to go on from: moved aside, started afresh. The
+    # one stopped mid-run went on from its checkpoints, to one curve without a gap.
+    assert len(list((out / "attempts").iterdir())) == 1
+    assert (out / "runner.log").read_text().count(f"{names[1]}: an earlier attempt did not complete; going on") == 1
+    rows = (out / "runs" / names[1] / "curve.csv").read_text().splitlines()
+    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600"]
     assert "grid tiny: 3 runs, 2 already complete" in (out / "runner.log").read_text()

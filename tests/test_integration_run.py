@@ -93,7 +93,7 @@ def test_local_run_to_completion(tmp_path, observed_run):
 def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed_run):
     run = "it-kill"
     n, budget = 3, 4500
-    p, obs = observed_run(run, n, budget)
+    p, obs = observed_run(run, n, budget, "--restarts", "0")  # a learner that stays dead
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
     evaluator_pid(victim)
@@ -132,7 +132,7 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
 def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
     run = "it-rejoin"
     n, budget = 2, 3000
-    p, obs = observed_run(run, n, budget)
+    p, obs = observed_run(run, n, budget, "--restarts", "0")  # started again by hand, below
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 1)
     cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]

@@ -1,13 +1,12 @@
 """A learning check that is not a toy: IPE-TD3 (paper networks and hyperparameters), N = 2 learners
 as separate processes over loopback Zenoh, on InvertedPendulum-v5, must reach an evaluation return
-of at least 900 (the maximum is 1000) within 30k environment steps."""
+of at least 900 (the maximum is 1000) within 30k environment steps. The run is stopped as soon as an
+evaluation reaches it (conftest.learn_until)."""
 
 from __future__ import annotations
 
-import csv
-
 import pytest
-from conftest import finish, local_sh
+from conftest import learn_until, local_sh
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
@@ -17,10 +16,6 @@ def test_ipe_td3_learns_inverted_pendulum(tmp_path, endpoint, procs):
     p = local_sh(["--env", "InvertedPendulum-v5", "--learners", "2", "--env-steps", "30000", "--run", run,
                   "--endpoint", endpoint, "--run-dir", str(tmp_path), "--eval-every", "2000", "--seed", "1"])
     procs.append(p)
-    code, out = finish(p, timeout=900)
-    assert code == 0, out[-3000:]
-    rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
-    curve = [(int(r["env_steps"]), float(r["max_return"])) for r in rows]
-    assert [s for s, _ in curve] == list(range(2000, 30001, 2000))
-    best = max(ret for _, ret in curve)
-    assert best >= 900, f"IPE-TD3 did not learn InvertedPendulum-v5: curve {curve}"
+    curve = learn_until(p, tmp_path / run / "curve.csv", 900, timeout=900)
+    assert [s for s, _ in curve] == list(range(2000, 2000 * len(curve) + 1, 2000)) and curve[-1][0] <= 30000
+    assert max(ret for _, ret in curve) >= 900, f"IPE-TD3 did not learn InvertedPendulum-v5: curve {curve}"

@@ -4,16 +4,10 @@ CartPole-v1."""
 
 from __future__ import annotations
 
-import csv
-
 import pytest
-from conftest import finish, local_sh
+from conftest import learn_until, local_sh
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
-
-
-def curve(folder) -> list[tuple[int, float]]:
-    return [(int(r["env_steps"]), float(r["max_return"])) for r in csv.DictReader(open(folder / "curve.csv"))]
 
 
 def test_ipe_sac_learns_inverted_pendulum(tmp_path, endpoint, procs):
@@ -25,10 +19,8 @@ def test_ipe_sac_learns_inverted_pendulum(tmp_path, endpoint, procs):
                   "--tau", "0.02", "--run", run, "--endpoint", endpoint, "--run-dir", str(tmp_path),
                   "--eval-every", "2000", "--seed", "1"])
     procs.append(p)
-    code, out = finish(p, timeout=900)
-    assert code == 0, out[-3000:]
-    c = curve(tmp_path / run)
-    assert [s for s, _ in c] == list(range(2000, 14001, 2000))
+    c = learn_until(p, tmp_path / run / "curve.csv", 900, timeout=900)
+    assert [s for s, _ in c] == list(range(2000, 2000 * len(c) + 1, 2000)) and c[-1][0] <= 14000
     assert max(r for _, r in c) >= 900, f"IPE-SAC did not learn InvertedPendulum-v5: curve {c}"
 
 
@@ -37,8 +29,6 @@ def test_dqn_learns_cartpole(tmp_path, endpoint, procs):
     p = local_sh(["--algo", "dqn", "--method", "single", "--env-steps", "30000", "--run", run,
                   "--endpoint", endpoint, "--run-dir", str(tmp_path), "--eval-every", "2500", "--seed", "1"])
     procs.append(p)
-    code, out = finish(p, timeout=900)
-    assert code == 0, out[-3000:]
-    c = curve(tmp_path / run)
-    assert [s for s, _ in c] == list(range(2500, 30001, 2500))
+    c = learn_until(p, tmp_path / run / "curve.csv", 475, timeout=900)
+    assert [s for s, _ in c] == list(range(2500, 2500 * len(c) + 1, 2500)) and c[-1][0] <= 30000
     assert max(r for _, r in c) >= 475, f"DQN did not learn CartPole-v1: curve {c}"

@@ -144,3 +144,24 @@ def test_sampling_is_roughly_uniform_over_the_filled_rows():
     counts = np.bincount(which(buf.sample(10, 100)["reward"]).ravel(), minlength=10)
     assert len(counts) == 10 and counts.sum() == 1000
     assert counts.min() >= 1 and counts.max() <= 300
+
+
+def test_a_snapshot_restores_the_rows_the_counters_and_each_learners_last_transition(tmp_path):
+    from proto import RunConfig
+    from replay.snapshot import Snapshots, restore, write
+
+    cfg = RunConfig(run="snap", run_dir=str(tmp_path), capacity=8)
+    buf = filled(8, 11, obs_dim=OBS, act_dim=ACT)
+    taken = {0: ("inc-a", 40), 1: ("inc-b", 7)}
+    write(cfg, buf, taken)
+    again, last = RingBuffer(8, seed=5, obs_dim=OBS, act_dim=ACT), {}
+    assert restore(cfg, again, last)
+    assert last == taken
+    assert (again.size, again.pos, again.inserts) == (8, 3, 11)
+    np.testing.assert_array_equal(again.rows, buf.rows)
+    a, b = buf.sample(2, 4), again.sample(2, 4)  # the sampler's RNG state travels too
+    np.testing.assert_array_equal(a["reward"], b["reward"])
+    # What the status calls durable: the snapshot's when snapshots are on, everything taken when off.
+    on, off = Snapshots(cfg, buf, 300.0, dict(taken)), Snapshots(cfg, buf, 0.0, taken)
+    on.taken[0] = ("inc-a", 50)
+    assert on.durable()[0] == ("inc-a", 40) and off.durable() is taken

@@ -216,3 +216,25 @@ def test_committed_steps_counts_finished_learners_in_full():
     # With both running, both count at their report; a learner without a report counts as last heard.
     assert committed_steps(last_heard, at_report, running={0, 1}) == 1900
     assert committed_steps(last_heard, {1: 950}, running={0, 1}) == 1950
+
+
+def test_a_learner_resumed_from_its_checkpoint_adds_the_steps_its_predecessor_took_unheard():
+    import collections
+
+    from chief.learners import LearnerView
+
+    v = LearnerView(recent=collections.deque(maxlen=10))
+    v.count("old", 433, 433)  # the last the chief heard of the first process
+    v.count("new", 0, 439)  # its successor went on from its checkpoint at t = 439
+    v.resumed("new", 439)
+    v.count("new", 161, 600)
+    assert v.env_steps == 600 and v.steps_at(600, "new") == 600
+    v.resumed("new", 439)  # once
+    assert v.env_steps == 600
+    # A successor that went on from an older checkpoint redoes steps: they count as steps taken again.
+    w = LearnerView(recent=collections.deque(maxlen=10))
+    w.count("old", 433, 433)
+    w.count("new", 0, 400)
+    w.resumed("new", 400)
+    w.count("new", 200, 600)
+    assert w.env_steps == 633

@@ -27,6 +27,7 @@ from proto.messages import (
     PolicyReply,
     RejectCounter,
     ReplayStatus,
+    RunIdentity,
     SampleReply,
     SampleRequest,
     TrainStats,
@@ -72,7 +73,10 @@ def samples() -> list[Message]:
                     elapsed_s=12.5, phase="done"),
         ReplayStatus(size=10, capacity=100, inserts=10, sample_requests=2, batches_served=8, insert_rate=1.5,
                      sample_rate=0.5, rejected={"transition": 2, "sample_request": 1}, obs_dim=3, act_dim=2,
-                     phase="done"),
+                     phase="done", received={"0": 7, "1": 9}, durable={"0": 5, "1": 5},
+                     incarnations={"0": "a1", "1": "b2"}, duplicates=3),
+        RunIdentity(digest="0123456789abcdef", config={"env": "Hopper-v5", "hidden": [400, 300], "period": 250,
+                                                      "zenoh": None, "barrier": True, "tau": 0.005}),
         TrainStats(learner=1, t=500, updates=2000, updates_per_s=150.5,
                    means={"loss/critic": 0.25, "loss/policy": -3.5, "q": 3.25, "ipe/distance": 0.04},
                    incarnation="abc"),
@@ -106,7 +110,7 @@ def test_samples_cover_every_message_class():
 
     in_module = {c for c in all_subclasses(Message) if c.__module__ == pm.__name__}
     assert {type(m) for m in samples()} == in_module
-    assert len(in_module) == 13
+    assert len(in_module) == 14
 
 
 @pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)

@@ -1,0 +1,144 @@
+"""Faults over real processes: each role killed with SIGKILL in turn mid-run, a whole run stopped with
+Ctrl-C and resumed, and every wait ending within a second of SIGTERM (docs/design.md, "Checkpoints")."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import signal
+import time
+
+import pytest
+from conftest import SMALL_RUN, finish, learner_pid, local_sh, module, pids_of, wait_gone
+
+from proto.transport import token_present
+
+pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
+
+CHECKPOINTS = ["--checkpoint-steps", "200", "--snapshot-every", "2"]
+
+
+def _curve_is_continuous(folder, budget: int) -> None:
+    """One row per evaluation index, none twice, steps that only grow, the last at the budget."""
+    rows = list(csv.DictReader(open(folder / "curve.csv")))
+    assert [int(r["index"]) for r in rows] == list(range(1, len(rows) + 1)), [r["index"] for r in rows]
+    steps = [int(r["env_steps"]) for r in rows]
+    assert steps == sorted(set(steps)) and steps[-1] == budget, steps
+    periods = [json.loads(line)["period"] for line in open(folder / "periods.jsonl")]
+    assert periods == sorted(set(periods)), periods
+
+
+def _one(pids: list[int]) -> int:
+    assert len(pids) == 1, pids
+    return pids[0]
+
+
+def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, endpoint, observed_run):
+    run, n, budget = "it-faults", 2, 6000
+    p, obs = observed_run(run, n, budget, *CHECKPOINTS)
+    victims = (("learner1", lambda: learner_pid(run, endpoint, 1), 8),
+               ("chief", lambda: _one(pids_of(run, endpoint, "-m chief")), 20),
+               ("replay", lambda: _one(pids_of(run, endpoint, "-m replay")), 35))
+    for _name, pid_of, at in victims:
+        obs.wait(lambda at=at: max(obs.guides, default=-1) >= at, 240, f"guide {at}")
+        pid = pid_of()
+        os.kill(pid, signal.SIGKILL)
+        wait_gone(pid, 10)
+    code, out = finish(p, timeout=600)
+    assert code == 0, out[-4000:]
+    for name, _, _ in victims:
+        assert f"{name} exited with -9; starting it again from its checkpoint" in out, out[-4000:]
+    assert f"done: {budget} of {budget} env steps" in out
+    _curve_is_continuous(tmp_path / run, budget)
+    # The restarted chief took up the run where its checkpoint left it, and the learner its own.
+    assert "resumed run it-faults from its checkpoint" in (tmp_path / run / "chief.log").read_text()
+    assert "resumed from its checkpoint at t = " in (tmp_path / run / "learner1.log").read_text()
+    replay_log = (tmp_path / run / "replay.log").read_text()
+    assert "resumed D from its snapshot" in replay_log
+    # The loss bound: none. What the killed server had taken after its last snapshot, the learners still
+    # held and sent again to the restarted one (learner/experience.py); D ends with every env step.
+    assert re.findall(r"final: size \d+, inserts (\d+)", replay_log)[-1] == str(budget), replay_log[-2000:]
+    assert "promised transitions arrived" not in replay_log
+
+
+def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_twice(tmp_path, endpoint,
+                                                                                     observed_run):
+    run, n, budget = "it-resume", 2, 4000
+    p, obs = observed_run(run, n, budget, *CHECKPOINTS)
+    obs.wait(lambda: max(obs.guides, default=-1) >= 15, 240, "guide 15")
+    os.kill(p.pid, signal.SIGINT)
+    code, out = finish(p, timeout=60)
+    assert code == 130, out[-3000:]
+    folder = tmp_path / run
+    for name in ("chief", "learner0", "learner1", "replay"):
+        assert (folder / "checkpoints" / name / "complete.json").is_file(), name
+    rows_before = list(csv.DictReader(open(folder / "curve.csv")))
+    again = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                      "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--resume"])
+    code, out = finish(again, timeout=600)
+    assert code == 0, out[-3000:]
+    assert f"done: {budget} of {budget} env steps" in out
+    _curve_is_continuous(folder, budget)
+    rows = list(csv.DictReader(open(folder / "curve.csv")))
+    assert rows[:len(rows_before)] == rows_before  # the rows written before the stop stay as they were
+
+
+def _exits_within(pid: int, seconds: float) -> float:
+    t0 = time.monotonic()
+    os.kill(pid, signal.SIGTERM)
+    wait_gone(pid, seconds)
+    return time.monotonic() - t0
+
+
+def test_every_wait_ends_within_a_second_of_sigterm(endpoint, procs, tmp_path, observer_factory):
+    """A learner waiting for its chief, a learner waiting for guide 0 (its chief waits for the second
+    learner), the chief waiting for its learners, and the replay server waiting for its chief."""
+    base = ["--run", "it-term", "--endpoint", endpoint, "--run-dir", str(tmp_path), *SMALL_RUN, "--learners", "2"]
+    replay = module("replay", base)
+    procs.append(replay)
+    obs = observer_factory("it-term", endpoint)  # waits for the replay server, the run's router
+    lonely = module("learner", [*base, "--id", "1"])
+    procs.append(lonely)
+    _wait_log(lonely, "waiting up to")
+    assert _exits_within(lonely.pid, 1.0) < 1.0  # waiting for a chief that is not there
+
+    chief = module("chief", base)
+    procs.append(chief)
+    learner = module("learner", [*base, "--id", "0"])
+    procs.append(learner)
+    key = obs.keys.alive("learner", 0)  # declared just before it asks for guide 0
+    deadline = time.monotonic() + 120
+    while not token_present(obs.session, key, timeout=1.0):
+        assert time.monotonic() < deadline, "learner 0 never declared its token"
+    assert _exits_within(learner.pid, 1.0) < 1.0  # waiting for guide 0
+    assert _exits_within(chief.pid, 1.0) < 1.0  # waiting for its second learner (--start-timeout)
+    assert _exits_within(replay.pid, 1.0) < 1.0
+
+
+def _wait_log(p, needle: str, timeout: float = 60.0) -> None:
+    """Read the process's output until `needle` appears (its stdout is a pipe)."""
+    deadline = time.monotonic() + timeout
+    assert p.stdout is not None
+    while time.monotonic() < deadline:
+        line = p.stdout.readline()
+        if needle in line:
+            return
+        if not line and p.poll() is not None:
+            break
+    raise AssertionError(f"{needle!r} never appeared")
+
+
+def test_a_learner_at_the_barrier_ends_within_a_second_of_sigterm(tmp_path, endpoint, observed_run):
+    run = "it-barrier-term"
+    p, obs = observed_run(run, 2, 1_000_000, *CHECKPOINTS)
+    obs.wait(lambda: max(obs.guides, default=-1) >= 3, 240, "guide 3")
+    chief = _one(pids_of(run, endpoint, "-m chief"))
+    os.kill(chief, signal.SIGSTOP)  # no guide comes: both learners wait at their next barrier
+    try:
+        victim = learner_pid(run, endpoint, 0)
+        obs.wait(lambda: obs.learners[0][-1].phase == "wait", 60, "learner 0 at the barrier")
+        assert _exits_within(victim, 1.5) < 1.5  # 1 s and the checkpoint it writes on its way out
+    finally:
+        os.kill(chief, signal.SIGCONT)

@@ -1,0 +1,60 @@
+"""proto.transport.zenoh_config: a --zenoh-config file or folder adds to the role's settings; and
+RunConfig's run identity (what a joining learner must share with its chief)."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import pytest
+
+from proto import RunConfig
+from proto.transport import TransportError, config_file, zenoh_config
+
+
+def _cfg(path=None, listen=None, connect=None):
+    return SimpleNamespace(zenoh_config=str(path) if path else None, listen=listen, connect=connect,
+                           endpoint="tcp/127.0.0.1:7999")
+
+
+def test_without_a_file_the_role_sets_mode_endpoints_and_lease():
+    router, client = zenoh_config(_cfg(), hub=True), zenoh_config(_cfg(), hub=False)
+    assert json.loads(router.get_json("mode")) == "router" and json.loads(client.get_json("mode")) == "client"
+    assert json.loads(router.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(client.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(client.get_json("transport/link/tx/lease")) == 10000
+    assert json.loads(client.get_json("scouting/multicast/enabled")) is False
+
+
+def test_a_file_adds_to_the_role_and_wins_where_it_speaks(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text('{transport: {link: {tx: {lease: 3000}}}, connect: {endpoints: ["tcp/127.0.0.1:7001"]}}')
+    router, client = zenoh_config(_cfg(f), hub=True), zenoh_config(_cfg(f), hub=False)
+    assert json.loads(router.get_json("mode")) == "router"  # one file, and still the router
+    assert json.loads(client.get_json("mode")) == "client"
+    assert json.loads(client.get_json("transport/link/tx/lease")) == 3000  # the file's
+    assert json.loads(client.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7001"]
+    flagged = zenoh_config(_cfg(f, connect=["tcp/127.0.0.1:7002"]), hub=False)
+    assert json.loads(flagged.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7002"]  # --connect wins
+    f.write_text('{mode: "peer"}')
+    assert json.loads(zenoh_config(_cfg(f), hub=False).get_json("mode")) == "peer"
+
+
+def test_a_folder_holds_one_file_per_role(tmp_path):
+    (tmp_path / "chief.json5").write_text("{}")
+    (tmp_path / "learner.json5").write_text("{}")
+    (tmp_path / "learner2.json5").write_text("{}")
+    assert config_file(str(tmp_path), "chief") == tmp_path / "chief.json5"
+    assert config_file(str(tmp_path), "learner2") == tmp_path / "learner2.json5"
+    assert config_file(str(tmp_path), "learner0") == tmp_path / "learner.json5"
+    with pytest.raises(TransportError, match="has no replay.json5"):
+        config_file(str(tmp_path), "replay")
+
+
+def test_run_identity_names_each_differing_flag_and_ignores_a_processs_own():
+    run = RunConfig(env="Hopper-v5")
+    assert RunConfig(env="Hopper-v5", device="cpu", torch_threads=3, endpoint="tcp/1.2.3.4:1").digest() == run.digest()
+    other = RunConfig(env="Hopper-v5", period=500, hidden=(64, 64))
+    assert other.digest() != run.digest()
+    assert other.differences(run.run_fields()) == ["--hidden 64 64 (the run: 400 300)",
+                                                   "--period 500 (the run: 250)"]

@@ -2,14 +2,14 @@
 and publishes the guides, its status and the run's records.
 
 The shell here is the transport and the lifecycle (start: guide 0; serve; finish: the exit message);
-the parts are the learners' views (learners.py), the period step (periods.py), the curve (curve.py),
+the parts are the inbox of what learners send (inbox.py), the learners' views (learners.py), the
+period step (periods.py), the curve (curve.py),
 the run folder's files (records.py), and what the parallel method changes (methods/).
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from typing import Any
@@ -18,6 +18,7 @@ import zenoh
 
 from chief import checkpoint as chief_checkpoint
 from chief.curve import Curve
+from chief.inbox import Inbox
 from chief.learners import Learners
 from chief.logic import stop_time_step
 from chief.methods import METHODS
@@ -25,24 +26,10 @@ from chief.periods import Periods
 from chief.policies import PolicyFetcher
 from chief.records import RunRecords
 from chief.status import chief_status, period_line
-from proto import (
-    ChiefStatus,
-    Control,
-    DistanceReport,
-    EpisodeReward,
-    EvalResult,
-    Guide,
-    Keys,
-    LearnerStatus,
-    RejectCounter,
-    RunConfig,
-    RunIdentity,
-    TrainStats,
-)
+from proto import ChiefStatus, Control, Guide, Keys, RunConfig, RunIdentity
 from proto.transport import BLOCK
 
 log = logging.getLogger("chief")
-INBOX_MAX = 1 << 16  # messages waiting for the chief's thread
 REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
 CHECKPOINT_S = 30.0  # eso, drl, single (no periods): how often the chief checkpoints
 
@@ -54,15 +41,15 @@ class ChiefError(RuntimeError):
 class Chief:
     def __init__(self, cfg: RunConfig, session: zenoh.Session, out=print):
         self.cfg, self.session, self.keys, self.out = cfg, session, Keys(cfg.run), out
-        self.rejects = RejectCounter(log)
-        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)  # a flood waits (back-pressure), never grows
+        self.inbox = Inbox(self)
+        self.rejects, self.drain = self.inbox.rejects, self.inbox.drain
         self.method = METHODS[cfg.method]()
         marker = chief_checkpoint.peek(cfg) if cfg.resume else None
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
             chief_checkpoint.cut_periods(cfg.run_path() / "periods.jsonl", marker["period"])
         self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=marker["env_steps"] if marker else None)
         self.learners = Learners(session, self.keys, cfg.learners, cfg.recent_episodes,
-                                 lambda i, up: self.inbox.put(("alive", (i, up))))
+                                 self.inbox.alive)
         self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records)
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, self.learners.live, self.drain,
@@ -83,13 +70,8 @@ class Chief:
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
-        put = self.inbox.put  # Zenoh callbacks only enqueue; the chief's thread does the work
         self.decls: list[Any] = [
-            session.declare_subscriber(self.keys.episode("*"), lambda s: put((EpisodeReward, s))),
-            session.declare_subscriber(self.keys.report("*"), lambda s: put((DistanceReport, s))),
-            session.declare_subscriber(self.keys.evaluation("*"), lambda s: put((EvalResult, s))),
-            session.declare_subscriber(self.keys.learner_status("*"), lambda s: put((LearnerStatus, s))),
-            session.declare_subscriber(self.keys.train_stats("*"), lambda s: put((TrainStats, s))),
+            *self.inbox.subscribe(session, self.keys),
             session.declare_queryable(self.keys.guide, self._on_guide_query),
             session.declare_queryable(self.keys.identity, self._on_identity_query),
         ]
@@ -118,49 +100,6 @@ class Chief:
             self.pub_guide.put(self._guide_bytes)
         # eso, drl, single: no guide is ever published. Guide 0 (phi^init, t_stop) is still the
         # answer to a learner's start query: when the run starts and how long it runs.
-
-    def _ingest(self, item) -> None:
-        kind, obj = item
-        if kind == "alive":
-            i, up = obj
-            if 0 <= i < self.cfg.learners:
-                if up:
-                    self.learners.view[i].ever_alive = True
-                log.info("learner %d %s", i, "joined" if up else "is gone (liveliness token dropped)")
-            return
-        key = str(obj.key_expr)
-        msg = self.rejects.decode(kind, obj.payload.to_bytes(), key)
-        if msg is None:
-            return
-        i = msg.learner
-        if not 0 <= i < self.cfg.learners or Keys.last_chunk_int(key, 2) != i:
-            self.rejects.reject(kind.KIND, f"learner id {i} outside the run or not its key", key)
-        elif kind is EpisodeReward:
-            self.learners.episode(i, msg)
-        elif kind is DistanceReport:
-            if self.periods.add(i, msg):
-                self.learners.view[i].count(msg.incarnation, msg.env_steps, msg.t)
-        elif kind is LearnerStatus:
-            self.learners.status(i, msg)
-        elif kind is EvalResult:
-            self.curve.add(i, msg)
-        elif kind is TrainStats:
-            self.records.train_stats(i, msg.means, msg.updates_per_s, self.learners.steps_at(msg.t))
-
-    def drain(self, timeout: float) -> None:
-        try:
-            item = self.inbox.get(timeout=timeout)
-        except queue.Empty:
-            return
-        while True:
-            try:
-                self._ingest(item)
-            except Exception:  # a message never kills the chief
-                log.exception("error while handling a message")
-            try:
-                item = self.inbox.get_nowait()
-            except queue.Empty:
-                return
 
     # --- the run ---------------------------------------------------------------------------------
     def start(self) -> bool:

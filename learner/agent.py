@@ -27,7 +27,7 @@ from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_w
 from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
 from learner.experience import Experience
-from learner.guides import GuideInbox, PeerLost, Stopped
+from learner.guides import GuideInbox, Stopped
 from learner.methods import METHODS
 from learner.seeds import LearnerSeeds
 from learner.status import StatusReporter
@@ -39,22 +39,29 @@ from proto import (
     PolicyReply,
     RejectCounter,
 )
-from proto.transport import BLOCK, PeerWatch
+from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
 
 
 class Links:
-    """The learner's publishers to the chief and its policy queryable (proto/README.md, "Key
-    expressions"); transitions and episodes: learner/experience.py."""
+    """The learner's publishers to the chief and its policy queryable, which answers with the snapshot
+    of phi^i in `policy_reply` (proto/README.md, "Key expressions"); transitions and episodes:
+    learner/experience.py."""
 
-    def __init__(self, session: zenoh.Session, keys: Keys, i: int, policy_reply):
+    def __init__(self, session: zenoh.Session, keys: Keys, i: int):
         def pub(key: str):
             return session.declare_publisher(key, congestion_control=BLOCK)
 
         self.report, self.evaluation = pub(keys.report(i)), pub(keys.evaluation(i))
         self.status, self.stats = pub(keys.learner_status(i)), pub(keys.train_stats(i))
-        self.policy = session.declare_queryable(keys.policy(i), policy_reply)
+        self.policy_key = keys.policy(i)
+        self.policy_reply = b""
+        self.policy = session.declare_queryable(self.policy_key, self._on_policy_query)
+
+    def _on_policy_query(self, query: zenoh.Query) -> None:
+        with query:
+            query.reply(self.policy_key, self.policy_reply)
 
     def close(self) -> None:
         self.policy.undeclare()
@@ -82,19 +89,15 @@ class Learner:
         self.t = 0
         self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
         self.phase = "wait"
+        self.resumed_at = -1  # the t of the checkpoint this process went on from (learner_checkpoint.resume)
         self.update_s = 0.0  # wall time inside the updates (status: the learner's busy share)
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
-        self._first_update_at: float | None = None
-        self._last_update_at = 0.0
 
         self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes,
                                  self.stop)
-        self.replay = PeerWatch(session, self.keys.alive("replay", 0))
-        self._departures_seen = 0  # the replay server's departures this learner has sent again after
-        self._policy_reply = b""
+        self.links = Links(session, self.keys, self.i)
         self.snapshot_policy()
-        self.links = Links(session, self.keys, self.i, self._on_policy_query)
-        self.experience = Experience(session, self.keys, self.i, self.incarnation)
+        self.experience = Experience(session, self.keys, self.i, self.incarnation, cfg.run)
         self.method = METHODS[cfg.method](self)
         self.n_updates = cfg.n_updates if self.method.updates() else 0
         per_reply = max(self.n_updates, MIN_REPLY_BATCHES)
@@ -106,16 +109,9 @@ class Learner:
         self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
                                   self.seeds.evaluation, self.links.evaluation)
                       if cfg.eval_every and self.method.evaluates() else None)
-        # --resume: go on from this learner's checkpoint (learner/checkpoint.py), its guide applied once
-        # the chief is heard. A restored learner is a new incarnation: its env steps count from 0.
-        self.restored: Guide | None = None
-        state = learner_checkpoint.load(cfg) if cfg.resume else None
-        if state is not None:
-            learner_checkpoint.restore(self, state)
-            self.restored = Guide.decode(state["guide"]) if state["guide"] is not None else None
-            log.info("resumed from its checkpoint at t = %d", self.t)
-        self.resumed = state is not None
-        self.resumed_at = self.t if self.resumed else -1
+        # --resume: go on from this learner's checkpoint, its guide applied once the chief is heard.
+        self.restored: Guide | None = learner_checkpoint.resume(self) if cfg.resume else None
+        self.resumed = self.resumed_at >= 0
 
     # --- phi in and out --------------------------------------------------------------------------
     def numpy_params(self) -> dict[str, np.ndarray]:
@@ -127,12 +123,8 @@ class Learner:
 
     def snapshot_policy(self) -> None:
         """What a policy query answers from now on: phi^i as it is (taken at each period end)."""
-        self._policy_reply = PolicyReply(learner=self.i, t=self.t, period=self.t // self.cfg.period,
-                                         params=self.numpy_params()).encode()
-
-    def _on_policy_query(self, query: zenoh.Query) -> None:
-        with query:
-            query.reply(self.keys.policy(self.i), self._policy_reply)
+        self.links.policy_reply = PolicyReply(learner=self.i, t=self.t, period=self.t // self.cfg.period,
+                                              params=self.numpy_params()).encode()
 
     # --- guides ----------------------------------------------------------------------------------
     def fetch_initial_guide(self, timeout: float) -> None:
@@ -188,29 +180,12 @@ class Learner:
             self.barrier_s += time.monotonic() - t0
             self._apply_newest()
 
-    def mean_update_rate(self) -> float:
-        if self._first_update_at is None:
-            return 0.0
-        return self.algo.updates / max(self._last_update_at - self._first_update_at, 1e-9)
-
     # --- the time-step loop ----------------------------------------------------------------------
     def _store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
                terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
-        """Transition t into the shared D (line 11), the episode's books; the next state. While the replay
-        server is away (restarting) the learner waits for it, at most --peer-timeout s: a transition
-        published with no server would be lost."""
-        if not self.replay.present or self.replay.departures != self._departures_seen:
-            if not self.replay.present:
-                log.warning("t = %d: the replay server of run %s is gone; waiting for it (at most %.0f s)", t,
-                            self.cfg.run, self.cfg.peer_timeout)
-            if not self.replay.wait(self.cfg.peer_timeout, self.stop):
-                if self.stop.is_set():
-                    raise Stopped
-                raise PeerLost(f"the replay server of run {self.cfg.run} has been gone for "
-                               f"{self.cfg.peer_timeout:.0f} s")
-            self._departures_seen = self.replay.departures
-            log.info("t = %d: the replay server is back", t)
-            self.experience.resend(self.cfg.peer_timeout, self.stop)
+        """Transition t into the shared D (line 11), once the replay server is there (Experience.ensure_server);
+        the episode's books; the next state."""
+        self.experience.ensure_server(t, self.cfg.peer_timeout, self.stop)
         if not self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated):
             return next_obs
         return reset_obs if reset_obs is not None else self.env.reset()[0]
@@ -218,8 +193,7 @@ class Learner:
     def _update(self, t: int) -> None:
         """The time step's updates, each on its own mini-batch from D (lines 16-24)."""
         guided = self.method.guided(self.best)
-        if self._first_update_at is None:
-            self._first_update_at = time.monotonic()
+        self.status.updating()
         for _ in range(self.algo.updates_at(t, self.n_updates)):
             batch = self.batches.next()
             t0 = time.perf_counter()
@@ -227,7 +201,7 @@ class Learner:
             self.update_s += time.perf_counter() - t0
             self.status.add(out)
         self.algo.end_of_step(t)
-        self._last_update_at = time.monotonic()
+        self.status.updated()
 
     def save(self) -> None:
         """This learner's checkpoint, at its current time step (learner/checkpoint.py)."""
@@ -296,16 +270,7 @@ class Learner:
         self.phase = "done"
         self.status.maybe(force=True)
 
-    def wait_exit(self, timeout: float) -> None:
-        """After the budget: stay reachable (policy queries) until the chief says exit."""
-        deadline = time.monotonic() + timeout
-        while not self.guides.exit_requested.wait(0.2):
-            self.status.maybe(force=True)
-            if time.monotonic() > deadline or self.guides.chief_gone or self.stop.is_set():
-                break
-
     def close(self) -> None:
-        self.replay.undeclare()
         self.experience.close()
         self.guides.close()
         self.method.close()

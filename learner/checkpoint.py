@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import io
+import logging
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -94,6 +95,21 @@ def load(cfg: LearnerConfig) -> dict | None:
         return None
     checkpoint.load_marker(folder, cfg.digest())
     return torch.load(folder / "state.pt", weights_only=False)
+
+
+def resume(learner: Learner):
+    """--resume: load learner i's latest checkpoint into it, if there is one; the guide it held (to apply
+    once its chief is heard), or None. A restored learner is a new incarnation: its env steps count from
+    0, and `resumed_at` tells the chief from which t its predecessors' steps run."""
+    from proto import Guide
+
+    state = load(learner.cfg)
+    if state is None:
+        return None
+    restore(learner, state)
+    learner.resumed_at = learner.t
+    logging.getLogger("learner").info("resumed from its checkpoint at t = %d", learner.t)
+    return Guide.decode(state["guide"]) if state["guide"] is not None else None
 
 
 def restore(learner: Learner, state: dict) -> None:

@@ -17,8 +17,9 @@ import time
 import numpy as np
 import zenoh
 
+from learner.guides import PeerLost, Stopped
 from proto import EpisodeReward, Keys, RejectCounter, ReplayStatus, Transition
-from proto.transport import BLOCK
+from proto.transport import BLOCK, PeerWatch
 
 log = logging.getLogger("learner")
 
@@ -28,9 +29,12 @@ KEEP_MAX = 1 << 18
 
 
 class Experience:
-    def __init__(self, session: zenoh.Session, keys: Keys, i: int, incarnation: str):
+    def __init__(self, session: zenoh.Session, keys: Keys, i: int, incarnation: str, run: str = ""):
         self.i = i
         self.incarnation = incarnation
+        self.run = run
+        self.server = PeerWatch(session, keys.alive("replay", 0))
+        self._departures_seen = 0  # the server's departures this learner has sent again after
         self._transition = session.declare_publisher(keys.transitions(i), congestion_control=BLOCK)
         self._episode = session.declare_publisher(keys.episode(i), congestion_control=BLOCK)
         self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
@@ -65,6 +69,23 @@ class Experience:
         durable = self._acknowledged(self._status, "durable")
         while self.kept and self.kept[0][0] <= durable:
             self.kept.popleft()
+
+    def ensure_server(self, t: int, timeout: float, stop: threading.Event) -> None:
+        """Before transition t: while the replay server is away (restarting, or this link lapsed) wait for
+        it, at most `timeout` s (a transition published with no server would be lost); once it is back,
+        send again what it lost."""
+        if self.server.present and self.server.departures == self._departures_seen:
+            return
+        if not self.server.present:
+            log.warning("t = %d: the replay server of run %s is gone; waiting for it (at most %.0f s)", t,
+                        self.run, timeout)
+        if not self.server.wait(timeout, stop):
+            if stop.is_set():
+                raise Stopped
+            raise PeerLost(f"the replay server of run {self.run} has been gone for {timeout:.0f} s")
+        self._departures_seen = self.server.departures
+        log.info("t = %d: the replay server is back", t)
+        self.resend(timeout, stop)
 
     def resend(self, timeout: float, stop: threading.Event) -> None:
         """After the server was gone: wait for a status from it as it is now, then send again, in order,
@@ -116,3 +137,4 @@ class Experience:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self.server.undeclare()

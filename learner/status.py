@@ -24,6 +24,31 @@ class StatusReporter:
         # Sums and counts of what each update returns: 0-d tensors, so no device sync per update.
         self._sum: dict[str, torch.Tensor] = {}
         self._n: dict[str, int] = {}
+        self._first_update_at: float | None = None
+        self._last_update_at = 0.0
+
+    def updating(self) -> None:
+        """A time step's updates begin (the mean rate counts from the first)."""
+        if self._first_update_at is None:
+            self._first_update_at = time.monotonic()
+
+    def updated(self) -> None:
+        self._last_update_at = time.monotonic()
+
+    def mean_update_rate(self) -> float:
+        """Updates per second from the first update to the last."""
+        if self._first_update_at is None:
+            return 0.0
+        return self.learner.algo.updates / max(self._last_update_at - self._first_update_at, 1e-9)
+
+    def wait_exit(self, timeout: float) -> None:
+        """After the budget: stay reachable (policy queries) and say "done" until the chief says exit."""
+        me = self.learner
+        deadline = time.monotonic() + timeout
+        while not me.guides.exit_requested.wait(0.2):
+            self.maybe(force=True)
+            if time.monotonic() > deadline or me.guides.chief_gone or me.stop.is_set():
+                break
 
     def add(self, out: dict[str, torch.Tensor]) -> None:
         for k, v in out.items():

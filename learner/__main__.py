@@ -39,7 +39,7 @@ def main(args: list[str] | None = None) -> int:
             fail(f"the chief of run {cfg.run} did not appear within {cfg.peer_timeout:.0f} s "
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
-        refuse_if_foreign(session, cfg, cfg.peer_timeout)
+        refuse_if_foreign(session, cfg, cfg.peer_timeout, stop)
         from learner.agent import Learner
         from learner.envproc import EnvProcessError
         from learner.guides import PeerLost

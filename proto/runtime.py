@@ -102,7 +102,7 @@ def refuse_if_alive(session: Any, key: str, what: str) -> None:
         fail(f"{what} is already running", EXIT_BAD_INPUT)
 
 
-def refuse_if_foreign(session: Any, cfg: Any, timeout: float) -> None:
+def refuse_if_foreign(session: Any, cfg: Any, timeout: float, stop: threading.Event | None = None) -> None:
     """Exit 2, naming the flags, if the run's chief runs another configuration than `cfg` (a learner
     started with other flags than its run would learn something else and skew the comparison)."""
     from proto.keys import Keys
@@ -111,7 +111,7 @@ def refuse_if_foreign(session: Any, cfg: Any, timeout: float) -> None:
     key = Keys(cfg.run).identity
     deadline = time.monotonic() + timeout
     while True:
-        for r in session.get(key, timeout=min(5.0, max(0.5, deadline - time.monotonic()))):
+        for r in session.get(key, timeout=1.0):  # short: a SIGTERM is never kept waiting
             if r.ok is None:
                 continue
             try:
@@ -124,7 +124,8 @@ def refuse_if_foreign(session: Any, cfg: Any, timeout: float) -> None:
                 fail(f"this process's flags differ from those of run {cfg.run}: " + "; ".join(diffs or ["(digest)"]),
                      EXIT_BAD_INPUT)
             return
-        time.sleep(0.2)  # no queryable yet: a chief that is still starting
+        if stop is not None and stop.wait(0.2):  # no queryable yet: a chief that is still starting
+            raise SystemExit(EXIT_INTERRUPTED)
         if time.monotonic() >= deadline:
             fail(f"the chief of run {cfg.run} did not say its configuration within {timeout:.0f} s", EXIT_PEER_MISSING)
 

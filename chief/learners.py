@@ -25,7 +25,7 @@ class LearnerView:
     steps: dict[str, int] = field(default_factory=dict)
     sent: dict[str, int] = field(default_factory=dict)
     # Per incarnation: the time step its count of steps began at, t - env_steps as last heard (0, a late
-    # joiner's t, and later again if it took the run's clock from a guide: docs/design.md, "Liveliness").
+    # joiner's t, and later again if it took the run's clock from a guide: docs/design.md, "Liveliness and lapses").
     starts: dict[str, int] = field(default_factory=dict)
     credited: set[str] = field(default_factory=set)  # incarnations whose resume point was counted
     t: int = 0

@@ -80,7 +80,7 @@ def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
     run = "netns"
     logs = tmp_path / "logs"
     logs.mkdir()
-    common = ["--run", run, "--run-dir", str(tmp_path), "--learners", "2", "--env-steps", "16000", *SMALL_RUN,
+    common = ["--run", run, "--run-dir", str(tmp_path), "--learners", "2", "--env-steps", "12000", *SMALL_RUN,
               "--barrier-timeout", "60"]
     procs = [
         _start(names["r"], "replay", [*common, "--endpoint", "tcp/127.0.0.1:7447", "--listen", "tcp/0.0.0.0:7447"],

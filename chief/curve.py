@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import collections
 
+from chief.exports import Exports
 from chief.learners import Learners
 from chief.records import RunRecords
 from proto import EvalResult
 
 
 class Curve:
-    def __init__(self, learners: Learners, evaluators: set[int], records: RunRecords):
+    def __init__(self, learners: Learners, evaluators: set[int], records: RunRecords, exports: Exports | None = None):
         self.learners = learners
+        self.exports = exports  # the run's policy files, from each row's evaluated policies
         self.evaluators = evaluators  # the learners whose policies are evaluated (drl: learner 0 only)
         self.records = records
         self.evals: dict[int, dict[int, EvalResult]] = collections.defaultdict(dict)
@@ -72,3 +74,5 @@ class Curve:
             steps = self.learners.steps_at(max(e.t for e in ev.values()))
             self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})
             self.written.add(idx)
+            if self.exports is not None:
+                self.exports.row(ev, steps)

@@ -18,6 +18,7 @@ import zenoh
 
 from chief import checkpoint as chief_checkpoint
 from chief.curve import Curve
+from chief.exports import Exports
 from chief.inbox import Inbox
 from chief.learners import Learners
 from chief.logic import stop_time_step
@@ -50,7 +51,8 @@ class Chief:
         self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=marker["env_steps"] if marker else None)
         self.learners = Learners(session, self.keys, cfg.learners, cfg.recent_episodes,
                                  self.inbox.alive)
-        self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records)
+        self.exports = Exports(cfg)
+        self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records, self.exports)
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, self.learners.live, self.drain,
                                           lambda: self.periods.guide, self.stop)
@@ -164,6 +166,7 @@ class Chief:
                                      else "no learner left", expected_transitions=self.learners.transitions_sent())
                              .encode())
         self.write_results()
+        self.exports.final(self.learners.steps_at)
         secs = self.run_seconds()
         self.out(f"done: {total} of {self.cfg.env_steps} env steps in {secs:.1f} s "
                  f"({1e4 * secs / max(total, 1):.2f} s per 10k env steps), best eval {self.curve.best_eval()}, "

@@ -90,6 +90,7 @@ class Learner:
         self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
         self.phase = "wait"
         self.resumed_at = -1  # the t of the checkpoint this process went on from (learner_checkpoint.resume)
+        self._chief_returns_seen = 0
         self.update_s = 0.0  # wall time inside the updates (status: the learner's busy share)
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
 
@@ -241,6 +242,10 @@ class Learner:
         if t % cfg.checkpoint_steps == 0:  # after the period end's barrier and guide
             self.save()
         self.guides.check_chief()
+        if self.guides.chief_returns != self._chief_returns_seen:
+            self._chief_returns_seen = self.guides.chief_returns
+            if self.evals is not None:
+                self.evals.publish_again()
         self.status.maybe()
         return obs
 

@@ -14,10 +14,10 @@ class EnvError(ValueError):
     """The env cannot be used for this algorithm (unknown id, discrete actions, ...)."""
 
 
-def make_env(env_id: str, algo: str = "td3") -> gym.Env:
+def make_env(env_id: str, algo: str = "td3", render_mode: str | None = None) -> gym.Env:
     """The env for `algo`: td3 and sac need a bounded continuous (Box) action space, dqn a discrete one."""
     try:
-        env = gym.make(env_id)
+        env = gym.make(env_id, render_mode=render_mode)
     except gym.error.Error as exc:
         raise EnvError(f"gymnasium does not know env {env_id!r}: {exc}") from None
     except Exception as exc:  # missing optional dependencies surface as other errors

@@ -20,6 +20,7 @@ import numpy as np
 from learner.child import child_setup, stop_child
 
 log = logging.getLogger("learner")
+RESEND_EVALS = 4
 
 
 @dataclass
@@ -167,18 +168,33 @@ class Evaluations:
         self.index = 0
         self.published = 0
         self.last: float | None = None  # the last published mean return
+        self._jobs: dict[int, EvalJob] = {}  # evaluations in flight: their phi travels with the result
+        # The last results sent: published again when the chief comes back (what it missed while it was
+        # gone would leave a gap in the curve; it ignores what it already has).
+        self._recent: collections.deque[bytes] = collections.deque(maxlen=RESEND_EVALS)
         self.process = None if cfg.eval_inline else Evaluator(cfg.env, acting, cfg.eval_episodes)
 
     def publish(self, done: EvalDone) -> None:
         from proto import EvalResult
 
         mean = float(np.mean(done.returns))
-        self.publisher.put(EvalResult(learner=self.cfg.id, index=done.index, t=done.t, env_steps=done.env_steps,
-                                      mean_return=mean, returns=done.returns).encode())
+        job = self._jobs.pop(done.index, None)
+        payload = EvalResult(learner=self.cfg.id, index=done.index, t=done.t, env_steps=done.env_steps,
+                             mean_return=mean, returns=done.returns, params=job.params if job else {},
+                             seed=job.seed if job else 0).encode()
+        self.publisher.put(payload)
+        self._recent.append(payload)
         self.last = mean
         self.published += 1
         log.info("evaluation %d at t = %d: mean return %.1f over %d episodes", done.index, done.t, mean,
                  len(done.returns))
+
+    def publish_again(self) -> None:
+        """The chief is back after it was gone: the last results again."""
+        for payload in self._recent:
+            self.publisher.put(payload)
+        if self._recent:
+            log.info("the chief is back: sent the last %d evaluation results again", len(self._recent))
 
     def due(self, t: int) -> bool:
         """Time step t crosses the next multiple of R_eval environment steps (environment steps = N t)."""
@@ -189,6 +205,7 @@ class Evaluations:
         self.index = index
         job = EvalJob(index=index, t=t, env_steps=self.cfg.learners * t, seed=self.seed + 1000 * index,
                       params={k: v.numpy() for k, v in self.policy_params().items()})
+        self._jobs[index] = job
         if self.process is not None and self.process.alive:
             self.process.submit(job)
         else:

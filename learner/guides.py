@@ -46,6 +46,7 @@ class GuideInbox:
         self.exit_requested = threading.Event()
         self.stop = stop  # a signal: every wait here ends within POLL_S s
         self._chief_lost_at: float | None = None
+        self.chief_returns = 0  # how often the chief came back after it was gone (a restart, a lapse)
         self._asked_at = 0.0
         self.decls = [
             session.declare_subscriber(keys.guide, self._on_guide),
@@ -86,6 +87,8 @@ class GuideInbox:
 
     def _on_chief_alive(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
+            if self._chief_lost_at is not None:
+                self.chief_returns += 1
             self._chief_lost_at = None
         else:
             self._chief_lost_at = time.monotonic()
@@ -110,6 +113,7 @@ class GuideInbox:
             if token_present(self.session, self.keys.alive("chief", 0), timeout=1.0):
                 log.info("the chief of run %s is still there", self.keys.run)
                 self._chief_lost_at = None
+                self.chief_returns += 1
                 return
         if now - lost > self.peer_timeout:
             raise PeerLost(f"the chief of run {self.keys.run} has been gone for {self.peer_timeout:.0f} s")

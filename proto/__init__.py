@@ -1,5 +1,6 @@
 """Wire formats, key expressions, the shared run config and the Zenoh session helpers of IPE."""
 
+from proto import policyfile
 from proto.config import DEFAULT_ENDPOINT, LearnerConfig, RunConfig, WatchConfig
 from proto.keys import Keys
 from proto.messages import (
@@ -34,5 +35,5 @@ __all__ = [
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
     "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "TrainStats", "Transition", "layout_mismatch",
     "params_digest",
-    "IS_IPE_PROTO",
+    "IS_IPE_PROTO", "policyfile",
 ]

@@ -25,6 +25,20 @@ def env_dims(env: Any) -> EnvDims:
     return EnvDims(obs_dim, int(space.shape[0]), 0)
 
 
+def action_bounds(env_id: str) -> tuple[list[float] | None, list[float] | None]:
+    """The low and high bounds of env `env_id`'s Box action space, or (None, None) for a discrete one."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        space = env.action_space
+        if isinstance(space, gym.spaces.Box):
+            return [float(x) for x in space.low], [float(x) for x in space.high]
+        return None, None
+    finally:
+        env.close()
+
+
 def dims_of(env_id: str) -> EnvDims:
     """The dimensions of env `env_id` (made once, then closed); ValueError for an env gymnasium lacks."""
     import gymnasium as gym

@@ -313,6 +313,10 @@ class EvalResult(Message):
     env_steps: int
     mean_return: float
     returns: list[float]
+    params: dict[str, np.ndarray] = field(default_factory=dict)
+    """phi as it was evaluated (the chief writes the run's policy files from it: chief/exports.py)."""
+    seed: int = 0
+    """Episode e of the evaluation was reset with seed + e."""
 
 
 @dataclass

@@ -18,7 +18,7 @@ TINY = """
 name = "tiny"
 envs = ["InvertedPendulum-v5"]
 seeds = [0, 1, 2]
-env_steps = 600
+env_steps = 1200
 flags = {period = 50, eval-every = 300, eval-episodes = 2, hidden = [32, 32], status-period = 0.2}
 [variants.single]
 method = "single"
@@ -48,7 +48,7 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     code, text = finish(_runner(grid, out), timeout=600)
     assert code == 0, text[-3000:]
     markers = {n: json.loads((out / "runs" / n / "complete.json").read_text()) for n in names}
-    assert all(m["exit"] == 0 and m["env_steps"] == 600 for m in markers.values())
+    assert all(m["exit"] == 0 and m["env_steps"] == 1200 for m in markers.values())
     ports = [json.loads((out / "runs" / n / "attempt.json").read_text())["port"] for n in names]
     assert len(set(ports)) == 3
     log = (out / "runner.log").read_text().splitlines()
@@ -56,7 +56,7 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     completed = [k for k, line in enumerate(log) if "complete in" in line]
     assert started[1] < completed[0], "the first two runs did not run side by side"
     rows = (out / "runs" / names[2] / "curve.csv").read_text().splitlines()
-    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600"]
+    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600", "900", "1200"]
 
     # Run 1 loses its marker (as if cut off): the next pass runs it alone, the others stay as they are.
     (out / "runs" / names[1] / "complete.json").unlink()
@@ -90,5 +90,5 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     assert len(list((out / "attempts").iterdir())) == 1
     assert (out / "runner.log").read_text().count(f"{names[1]}: an earlier attempt did not complete; going on") == 1
     rows = (out / "runs" / names[1] / "curve.csv").read_text().splitlines()
-    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600"]
+    assert [r.split(",")[1] for r in rows[1:]] == ["300", "600", "900", "1200"]
     assert "grid tiny: 3 runs, 2 already complete" in (out / "runner.log").read_text()

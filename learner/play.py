@@ -62,6 +62,15 @@ def play(cfg: PlayConfig) -> list[float]:
     seed = cfg.seed if cfg.seed is not None else meta.get("eval_seed", 0)
     frames: list = []
     if cfg.video:
+        try:
+            env.reset(seed=seed)
+            env.render()
+        except Exception as exc:
+            env.close()
+            raise NoRendering(f"cannot record a video: MuJoCo's offscreen rendering did not start with "
+                              f"MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({type(exc).__name__}: {exc}); set "
+                              f"MUJOCO_GL=egl or MUJOCO_GL=osmesa where that library is installed, or play "
+                              f"without --video") from None
         env = _Recorder(env, frames)
     try:
         returns = run_episodes(env, acting, policy, scale, seed, episodes)
@@ -73,6 +82,10 @@ def play(cfg: PlayConfig) -> list[float]:
         fps = cfg.fps or int(env.metadata.get("render_fps", 30))
         imageio.mimsave(cfg.video, frames, fps=fps, macro_block_size=1)
     return returns
+
+
+class NoRendering(RuntimeError):
+    """This machine cannot render MuJoCo offscreen."""
 
 
 class _Recorder:
@@ -102,7 +115,7 @@ def main(args: list[str] | None = None) -> int:
         os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         returns = play(cfg)
-    except FileNotFoundError as exc:
+    except (FileNotFoundError, NoRendering) as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     except Exception as exc:  # an unusable file or a renderer that cannot start: one line, not a traceback
         fail(f"cannot play {cfg.target}: {type(exc).__name__}: {exc}", EXIT_BAD_INPUT)

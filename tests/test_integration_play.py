@@ -43,8 +43,8 @@ def test_the_best_policy_is_saved_and_plays_back_its_evaluation(tmp_path, observ
 
     video = tmp_path / "best.mp4"
     r = _play(str(folder / "best.safetensors"), "--episodes", "1", "--video", str(video))
-    if r.returncode != 0 and "OpenGL" in r.stderr:
-        pytest.skip(f"no offscreen rendering on this machine: {r.stderr.strip().splitlines()[-1]}")
+    if r.returncode == 2 and "cannot record a video: MuJoCo's offscreen rendering did not start" in r.stderr:
+        pytest.skip(f"no offscreen rendering on this machine: {r.stderr.strip().splitlines()[0]}")
     assert r.returncode == 0, r.stderr
     assert video.stat().st_size > 1000 and video.read_bytes()[4:8] == b"ftyp"  # an MP4 container
 

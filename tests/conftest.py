@@ -267,3 +267,14 @@ def learn_until(p: subprocess.Popen, curve_csv: Path, target: float, timeout: fl
     code, out = finish(p, timeout=60)
     assert code == 0, out[-3000:]
     return rows()
+
+
+def poll_until(pred: Callable[[], bool], timeout: float, what: str, every: float = 0.1) -> None:
+    """Until `pred()` holds, at most `timeout` s: for what only files or /proc show (a grid's folders, a
+    run in another network namespace), where there is nothing to block on."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, f"timed out after {timeout:.0f} s waiting for {what}"
+        time.sleep(every)

@@ -7,10 +7,9 @@ import json
 import os
 import signal
 import subprocess
-import time
 
 import pytest
-from conftest import PY, ROOT, finish, pids_of
+from conftest import PY, ROOT, finish, pids_of, poll_until
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
@@ -29,14 +28,6 @@ t-initial = 50
 def _runner(grid, out) -> subprocess.Popen:
     return subprocess.Popen([PY, "-m", "experiments", "run", str(grid), "--out", str(out), "--jobs", "2"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
-
-
-def _wait_for(pred, timeout: float, what: str) -> None:
-    """Poll the grid's files (nothing to block on) until `pred()` holds, at most `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out after {timeout:.0f} s waiting for {what}"
-        time.sleep(0.1)
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="two runs at a time need two cores")
@@ -70,11 +61,11 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
             return None
         return port if port != ports[1] else None
 
-    _wait_for(lambda: new_port() is not None, 120, "the restarted run")
+    poll_until(lambda: new_port() is not None, 120, "the restarted run")
     endpoint = f"tcp/127.0.0.1:{new_port()}"
-    _wait_for(lambda: len(pids_of(names[1], endpoint, "-m ")) >= 2, 120, "the run's processes")
+    poll_until(lambda: len(pids_of(names[1], endpoint, "-m ")) >= 2, 120, "the run's processes")
     curve = out / "runs" / names[1] / "curve.csv"
-    _wait_for(lambda: curve.exists() and len(curve.read_text().splitlines()) >= 2, 120, "its first curve row")
+    poll_until(lambda: curve.exists() and len(curve.read_text().splitlines()) >= 2, 120, "its first curve row")
     os.killpg(p.pid, signal.SIGINT)  # mid-run: every process checkpoints
     code, text = finish(p, timeout=60)
     assert code == 130, text[-3000:]

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, SMALL_RUN, finish
+from conftest import PY, ROOT, SMALL_RUN, finish, poll_until
 
 pytestmark = pytest.mark.slow
 
@@ -67,14 +67,6 @@ def _periods(path: Path) -> list[dict]:
         return []
 
 
-def _wait(pred, timeout: float, what: str) -> None:
-    """Poll files the run appends (there is no Zenoh route from this namespace to the run's)."""
-    deadline = time.monotonic() + timeout
-    while not pred():
-        assert time.monotonic() < deadline, f"timed out after {timeout:.0f} s waiting for {what}"
-        time.sleep(0.2)  # polling a file: nothing to block on
-
-
 def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
     names, tag = hosts
     run = "netns"
@@ -93,7 +85,7 @@ def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
     periods = tmp_path / run / "periods.jsonl"
     both = lambda row: set(row["reports"]) == {"0", "1"}  # noqa: E731
     try:
-        _wait(lambda: len(_periods(periods)) >= 3, 180, "3 periods with both learners")
+        poll_until(lambda: len(_periods(periods)) >= 3, 180, "3 periods with both learners")
         assert all(both(r) for r in _periods(periods))
 
         # 1. Learner 0's link down for 5 s (under the lease), then up.
@@ -101,7 +93,7 @@ def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
         _ip("-n", names["r"], "link", "set", f"{tag}ra", "down")
         time.sleep(5)  # the cut itself
         _ip("-n", names["r"], "link", "set", f"{tag}ra", "up")
-        _wait(lambda: len(_periods(periods)) >= cut_at + 5, 120, "5 periods after the short cut")
+        poll_until(lambda: len(_periods(periods)) >= cut_at + 5, 120, "5 periods after the short cut")
         chief_log = (logs / "chief.log").read_text()
         assert "within 60 s; going on" not in chief_log, chief_log[-3000:]
         assert "learner 0 is gone" not in chief_log
@@ -110,13 +102,13 @@ def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
         # 2. Learner 1's link down past the lease: the run goes on without it, then takes it back.
         cut_at = len(_periods(periods))
         _ip("-n", names["r"], "link", "set", f"{tag}rb", "down")
-        _wait(lambda: "learner 1 is gone" in (logs / "chief.log").read_text(), 3 * LEASE_S,
+        poll_until(lambda: "learner 1 is gone" in (logs / "chief.log").read_text(), 3 * LEASE_S,
               "the chief to see learner 1 go after the lease")
-        _wait(lambda: any(set(r["reports"]) == {"0"} for r in _periods(periods)[cut_at:]), 120,
+        poll_until(lambda: any(set(r["reports"]) == {"0"} for r in _periods(periods)[cut_at:]), 120,
               "a period closed without learner 1")
         _ip("-n", names["r"], "link", "set", f"{tag}rb", "up")
         back_from = len(_periods(periods))
-        _wait(lambda: any(both(r) for r in _periods(periods)[back_from:]), 180, "learner 1 to report again")
+        poll_until(lambda: any(both(r) for r in _periods(periods)[back_from:]), 180, "learner 1 to report again")
 
         code, out = finish(chief, timeout=600)
         assert code == 0, (logs / "chief.log").read_text()[-3000:]

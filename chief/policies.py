@@ -30,7 +30,11 @@ class PolicyFetcher:
                 pol = self.rejects.decode(PolicyReply, reply.ok.payload.to_bytes(), self.keys.policy(i))
                 if pol is None or pol.learner != i:
                     continue
-                bad = layout_mismatch(pol.params, {k: v.shape for k, v in guide.params.items()}) if guide else ""
+                if guide is not None:
+                    bad = layout_mismatch(pol.params, {k: v.shape for k, v in guide.params.items()})
+                else:  # guide 0's phi^init: its layout becomes the run's, so it must be one learners accept
+                    bad = layout_mismatch(pol.params, {k: v.shape for k, v in pol.params.items()}) \
+                        or ("" if pol.params else "no parameters")
                 if bad:
                     self.rejects.reject(PolicyReply.KIND, f"learner {i}'s policy does not fit phi^init's layout: {bad}")
                     return None

@@ -8,11 +8,14 @@ every learner's training statistics, go to a TensorBoard event file in the run f
 
 from __future__ import annotations
 
+import collections
 import csv
 import json
 import os
 from pathlib import Path
 from typing import IO
+
+HISTORY = 60  # curve rows and betas the chief's status carries for the watcher's charts
 
 
 def _sync(f: IO[str]) -> None:
@@ -39,14 +42,37 @@ class RunRecords:
             self._csv.writerow(["index", "env_steps", "max_return"] + [f"learner{i}" for i in range(learners)])
             _sync(self._curve)
         self._periods = open(folder / "periods.jsonl", "w" if resume_at is None else "a")
+        # The last HISTORY curve points [env_steps, max, mean] and betas (the chief's status carries them).
+        self.recent_curve: collections.deque[list[float]] = collections.deque(maxlen=HISTORY)
+        self.recent_betas: collections.deque[float] = collections.deque(maxlen=HISTORY)
+        if not fresh:
+            self._recall(folder)
+
+    def _recall(self, folder: Path) -> None:
+        """A resumed chief's history: the tails of the files it appends to (a torn last line is skipped)."""
+        with open(folder / "curve.csv", newline="") as f:
+            for row in list(csv.reader(f))[1:][-HISTORY:]:
+                try:
+                    returns = [float(x) for x in row[3:] if x != ""]
+                    self.recent_curve.append([float(row[1]), float(row[2]), sum(returns) / max(len(returns), 1)])
+                except (IndexError, ValueError):
+                    continue
+        path = folder / "periods.jsonl"
+        for line in (path.read_text().splitlines() if path.is_file() else [])[-HISTORY:]:
+            try:
+                self.recent_betas.append(float(json.loads(line)["beta"]))
+            except (ValueError, KeyError, TypeError):
+                continue
 
     def curve_row(self, index: int, env_steps: int, returns: dict[int, float]) -> None:
         """One evaluation instant (section 4.2): the max over learners of their 10-episode means."""
         self._csv.writerow([index, env_steps, max(returns.values())]
                            + [returns[i] if i in returns else "" for i in range(self.learners)])
         _sync(self._curve)
+        mean = sum(returns.values()) / len(returns)
+        self.recent_curve.append([float(env_steps), float(max(returns.values())), float(mean)])
         self.tb.add_scalar("eval/max_return", max(returns.values()), env_steps)
-        self.tb.add_scalar("eval/mean_return", sum(returns.values()) / len(returns), env_steps)
+        self.tb.add_scalar("eval/mean_return", mean, env_steps)
         for i, r in returns.items():
             self.tb.add_scalar(f"eval/learner{i}", r, env_steps)
 
@@ -54,6 +80,8 @@ class RunRecords:
         """One period step: beta, b, D_best, D_change of eq. (2)-(3) and each learner's mean reward."""
         self._periods.write(json.dumps(row) + "\n")
         _sync(self._periods)
+        if row.get("beta") is not None:
+            self.recent_betas.append(float(row["beta"]))
         step = row["env_steps"]
         for key in ("beta", "best", "d_best", "d_change"):
             if row.get(key) is not None:

@@ -26,7 +26,8 @@ def chief_status(chief: Chief) -> ChiefStatus:
                        env_steps=chief.learners.env_steps(), env_steps_budget=chief.cfg.env_steps, beta=p.beta,
                        best=chief.current_best(), learners=rows, d_best=p.d_best, d_change=p.d_change,
                        best_eval=chief.curve.best_eval(), elapsed_s=time.monotonic() - chief.started_at,
-                       phase=chief.phase, rejected=dict(chief.rejects.counts))
+                       phase=chief.phase, rejected=dict(chief.rejects.counts),
+                       curve=list(chief.records.recent_curve), betas=list(chief.records.recent_betas))
 
 
 def period_line(row: dict, best_eval: float | None) -> str:

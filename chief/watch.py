@@ -1,20 +1,25 @@
-"""python -m chief.watch --run NAME: a live view of a run, from the chief's and the replay server's status.
+"""ipe-watch [RUN] (python -m chief.watch): a live view of a run, from the chief's and the replay server's status.
 
-A Zenoh client of the run's router (the replay server) that only listens: it subscribes to
-``chief/status`` and ``replay/status`` (proto/README.md), keeps the newest of each, and redraws a
-`rich` table twice a second. It ends by itself when the chief's status says 'done' (exit 0), on
-Ctrl-C (exit 130), or, with --once, after printing one table (exit 0; 3 if no status came).
+RUN is a run folder or a run's name under --run-dir (its config.json says the endpoint), by default
+runs/latest; a run on another machine is `--run NAME --endpoint tcp/HOST:PORT`. A Zenoh client of the
+run's router (the replay server) that only listens: it subscribes to ``chief/status`` and
+``replay/status`` (proto/README.md), keeps the newest of each, and redraws a `rich` table twice a
+second, with sparkline charts of the evaluation curve and of beta (the status carries their last 60
+points) and an estimate of the time left. It ends by itself when the chief's status says 'done'
+(exit 0), on Ctrl-C (exit 130), or, with --once, after printing one table (exit 0; 3 if no status came).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import logging
 import math
 import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import zenoh
@@ -44,6 +49,8 @@ STALE_S = 5.0  # a chief status older than this is shown as stale (the chief pub
 REPLAY_DONE_WAIT_S = 3.0  # after the chief's 'done': how long to wait for the replay server's final counters
 
 PHASE_STYLE = {"start": "yellow", "wait": "yellow", "run": "green", "done": "cyan"}
+RATE_WINDOW_S = 120.0  # the time-left estimate uses the environment steps of the last two minutes
+SPARKS = "▁▂▃▄▅▆▇█"
 
 
 # --- rendering (pure: no Zenoh, no clock) ---------------------------------------------------------
@@ -79,7 +86,50 @@ def _line(*parts: Text) -> Text:
     return Text("  ").join(parts)
 
 
-def _header(st: ChiefStatus, run: str) -> Text:
+def sparkline(values: Sequence[float], width: int = 40) -> str:
+    """The last `width` values as block characters, lowest to highest (non-finite ones as spaces)."""
+    vals = [v for v in values[-width:] if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    finite = [v for v in vals if math.isfinite(v)]
+    if not finite:
+        return ""
+    lo, hi = min(finite), max(finite)
+    top = len(SPARKS) - 1
+    return "".join(" " if not math.isfinite(v) else SPARKS[0 if hi == lo else round((v - lo) / (hi - lo) * top)]
+                   for v in vals)
+
+
+def time_left(samples: Sequence[tuple[float, int]], budget: int) -> float | None:
+    """Seconds until `budget` environment steps, at the rate of `samples` ((time, env steps), oldest first);
+    None until the steps have moved."""
+    if len(samples) < 2 or budget <= 0:
+        return None
+    (t0, s0), (t1, s1) = samples[0], samples[-1]
+    if t1 <= t0 or s1 <= s0:
+        return None
+    return max(budget - s1, 0) / ((s1 - s0) / (t1 - t0))
+
+
+def _charts(st: ChiefStatus) -> Text | None:
+    """The evaluation curve (max and mean over learners) and beta over the last periods, as sparklines."""
+    lines = []
+    curve = [r for r in st.curve if isinstance(r, list) and len(r) == 3]
+    if curve:
+        span = f"  ({len(curve)} evaluations, env steps {_fmt(curve[0][0], '.0f')}..{_fmt(curve[-1][0], '.0f')})"
+        lines.append(Text.assemble(("eval max   ", "dim"), (sparkline([r[1] for r in curve]), "green"),
+                                   ("  last ", "dim"), (_fmt(curve[-1][1]), "bold"), (span, "dim")))
+        lines.append(Text.assemble(("eval mean  ", "dim"), (sparkline([r[2] for r in curve]), "cyan"),
+                                   ("  last ", "dim"), (_fmt(curve[-1][2]), "bold")))
+    betas = [b for b in st.betas if isinstance(b, (int, float)) and b > 0]
+    if betas:
+        # log10: beta moves by factors of 2 between 1e-3 and 1e3 (eq. 2)
+        lines.append(Text.assemble(("beta (log) ", "dim"), (sparkline([math.log10(b) for b in betas]), "magenta"),
+                                   ("  last ", "dim"), (_fmt(betas[-1], ".4g"), "bold"),
+                                   (f"  ({len(betas)} periods, {_fmt(min(betas), '.3g')}..{_fmt(max(betas), '.3g')})",
+                                    "dim")))
+    return Text("\n").join(lines) if lines else None
+
+
+def _header(st: ChiefStatus, run: str, left_s: float | None = None) -> Text:
     budget = st.env_steps_budget
     pct = f" ({100.0 * st.env_steps / budget:.1f}%)" if budget > 0 else ""
     progress = _line(
@@ -89,6 +139,7 @@ def _header(st: ChiefStatus, run: str) -> Text:
         _field("t", _fmt(st.t, "d")),
         _field("env steps", f"{_fmt(st.env_steps, 'd')} / {_fmt(budget, 'd')}{pct}"),
         _field("elapsed", _duration(st.elapsed_s)),
+        _field("left", "-" if left_s is None or st.phase == "done" else "~" + _duration(left_s)),
     )
     guide = _line(
         _field("beta", _fmt(st.beta, ".4g")),
@@ -158,17 +209,21 @@ def _replay_line(rp: ReplayStatus | None) -> Text:
 
 def render(chief: ChiefStatus | None, replay: ReplayStatus | None, run: str, endpoint: str, *,
            chief_age_s: float | None = None, chief_alive: bool | None = None,
-           dropped: dict[str, int] | None = None) -> RenderableType:
+           dropped: dict[str, int] | None = None, left_s: float | None = None) -> RenderableType:
     """The watcher's screen for the newest statuses (None: none received yet).
 
     `chief_age_s`: seconds since that chief status arrived; `chief_alive`: whether the chief's
-    liveliness token is present (None: unknown); `dropped`: malformed statuses this watcher dropped.
+    liveliness token is present (None: unknown); `dropped`: malformed statuses this watcher dropped;
+    `left_s`: the estimated seconds to the end of the budget (time_left).
     """
     parts: list[RenderableType] = []
     if chief is None:
         parts.append(Text(f"waiting for the chief of run {run} at {endpoint}", style="yellow"))
     else:
-        parts.append(_header(chief, run))
+        parts.append(_header(chief, run, left_s))
+        charts = _charts(chief)
+        if charts is not None:
+            parts.append(charts)
         if chief.phase != "done":
             if chief_alive is False:
                 parts.append(Text("the chief is gone (its liveliness token dropped) without finishing the run",
@@ -190,6 +245,8 @@ class _Latest:
     chief_at: float = 0.0
     replay: ReplayStatus | None = None
     chief_alive: bool | None = None
+    steps: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=4096))
+    """(monotonic time, env steps) of the chief statuses of the last RATE_WINDOW_S seconds."""
 
 
 class Watcher:
@@ -214,7 +271,13 @@ class Watcher:
         st = self.rejects.decode(ChiefStatus, sample.payload.to_bytes(), str(sample.key_expr))
         if st is None:
             return
-        self.latest.chief, self.latest.chief_at = st, time.monotonic()
+        now = time.monotonic()
+        self.latest.chief, self.latest.chief_at = st, now
+        steps = self.latest.steps
+        if isinstance(st.env_steps, int):
+            steps.append((now, st.env_steps))
+        while steps and steps[0][0] < now - RATE_WINDOW_S:
+            steps.popleft()
         self.got_chief.set()
         if st.phase == "done":
             self.chief_done.set()
@@ -234,8 +297,9 @@ class Watcher:
         s = self.latest
         age = time.monotonic() - s.chief_at if s.chief is not None else None
         try:
+            left = time_left(list(s.steps), s.chief.env_steps_budget) if s.chief is not None else None
             return render(s.chief, s.replay, run, endpoint, chief_age_s=age, chief_alive=s.chief_alive,
-                          dropped=dict(self.rejects.counts))
+                          dropped=dict(self.rejects.counts), left_s=left)
         except Exception as exc:  # a status that decodes but cannot be shown must not end the watcher
             if not self._render_failed:
                 log.exception("cannot render the status (shown once)")
@@ -272,9 +336,12 @@ def _wait(cond: Callable[[], bool], stop: threading.Event, timeout: float) -> bo
 
 
 def main(args: list[str] | None = None) -> int:
-    cfg = parse(WatchConfig, "Live view of an IPE run: the chief's and the replay server's status.", args)
+    cfg = parse(WatchConfig, "Live view of an IPE run: the chief's and the replay server's status.", args,
+                prog="ipe-watch")
     try:
-        RunConfig(run=cfg.run).validate()  # the same run-name rules as every process of the run
+        cfg.locate()  # the run's name and endpoint, from its folder where there is one
+        run = str(cfg.run)
+        RunConfig(run=run).validate()  # the same run-name rules as every process of the run
     except ValueError as exc:
         fail(str(exc), EXIT_BAD_INPUT)
     if not cfg.timeout > 0:
@@ -282,13 +349,13 @@ def main(args: list[str] | None = None) -> int:
     # Log through rich on stderr, so that a warning (a dropped status) prints above the live table.
     logging.basicConfig(level=logging.INFO, format="%(message)s",
                         handlers=[RichHandler(console=Console(stderr=True), show_path=False)])
-    where = ", ".join(cfg.connect or [cfg.endpoint])
+    where = ", ".join(cfg.connect or [str(cfg.endpoint)])
     deadline = time.monotonic() + cfg.timeout
     try:
-        session = open_session(cfg, hub=False, wait_s=cfg.timeout, what=f"the router of run {cfg.run}",
+        session = open_session(cfg, hub=False, wait_s=cfg.timeout, what=f"the router of run {run}",
                                role="watch")
     except TransportError as exc:
-        fail(f"{exc} (is run {cfg.run} up, and is --endpoint right?)", EXIT_TRANSPORT)
+        fail(f"{exc} (is run {run} up, and is --endpoint right?)", EXIT_TRANSPORT)
     except KeyboardInterrupt:
         return EXIT_INTERRUPTED
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -298,21 +365,21 @@ def main(args: list[str] | None = None) -> int:
     if not console.is_terminal and "COLUMNS" not in os.environ:
         console = Console(width=160)  # a pipe or a log file: one line per row rather than rich's 80 columns
     try:
-        watcher = Watcher(session, cfg.run)
+        watcher = Watcher(session, run)
         if cfg.once:
             # The first chief status (at least 2 s: statuses come every 0.5 s, the session may have
             # opened late), then a moment more for the replay server's.
             if not _wait(watcher.got_chief.is_set, stop, max(deadline - time.monotonic(), 2.0)):
                 if stop.is_set():
                     return EXIT_INTERRUPTED
-                others = [r for r in _runs_with_a_chief(session) if r != cfg.run]
+                others = [r for r in _runs_with_a_chief(session) if r != run]
                 hint = f"; runs with a chief there: {', '.join(others)}" if others else ""
-                fail(f"no status from the chief of run {cfg.run} at {where} within {cfg.timeout:g} s "
+                fail(f"no status from the chief of run {run} at {where} within {cfg.timeout:g} s "
                      f"(is the chief up, and is --run right?){hint}", EXIT_PEER_MISSING)
             _wait(lambda: watcher.latest.replay is not None, stop, 1.0)
-            console.print(watcher.screen(cfg.run, where))
+            console.print(watcher.screen(run, where))
             return EXIT_OK
-        with Live(console=console, get_renderable=lambda: watcher.screen(cfg.run, where),
+        with Live(console=console, get_renderable=lambda: watcher.screen(run, where),
                   refresh_per_second=2, transient=False):
             if _wait(watcher.chief_done.is_set, stop, math.inf):
                 # The final table with the replay server's final counters, when they come soon.

@@ -21,13 +21,13 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from proto import RunConfig  # noqa: E402
-from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, fail, parse  # noqa: E402
+from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRANSPORT, fail, parse  # noqa: E402
 
 DESCRIPTION = """Run a whole IPE job on this machine: the replay server, the chief and N learners.
 
 With no flags: IPE-TD3 on Hopper-v5, N = 4 learners, the paper's values (section 4.1; README
 "Presets"). Every flag below goes to every process; learner i gets --id i.
-Watch a run from another terminal: .venv/bin/python -m chief.watch --run NAME"""
+Watch the newest run from another terminal: .venv/bin/ipe-watch (or ipe-watch runs/NAME)."""
 
 
 class Interrupted(Exception):
@@ -60,6 +60,7 @@ class Run:
         self.argv = argv
         self.logs = cfg.run_path()
         self.roles: list[Role] = []
+        self.chose_endpoint = False  # the endpoint (argv's last value) is ours to move: the user did not give it
 
     @property
     def procs(self) -> list[subprocess.Popen]:
@@ -74,13 +75,13 @@ class Run:
         p: subprocess.Popen
         if role.module == "chief":
             err = open(self.logs / "chief.log", "a" if again else "w")
-            p = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
+            p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL,
                                  text=True)
             err.close()
             threading.Thread(target=self._tee, args=(p, again), daemon=True).start()
         else:
             out = open(self.logs / role.log, "a" if again else "w")
-            p = subprocess.Popen(args, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+            p = subprocess.Popen(args, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
             out.close()
         role.proc = p
         if role not in self.roles:
@@ -129,17 +130,18 @@ class Run:
         return None
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
     if any(a == "--id" or a.startswith("--id=") for a in argv):
-        fail("--id is chosen by local.sh (0..N-1)", EXIT_BAD_INPUT)
-    cfg = parse(RunConfig, DESCRIPTION, argv, prog="deploy/local.sh")
+        fail(f"--id is chosen by {prog} (0..N-1)", EXIT_BAD_INPUT)
+    cfg = parse(RunConfig, DESCRIPTION, argv, prog=prog)
     from learner.checks import refuse_bad_input
 
     refuse_bad_input(cfg)  # bad flags or an unusable env: one clear message, nothing started
+    argv, chose_endpoint = place(cfg, argv)
     if cfg.serial:
         return serial(cfg)
     run = Run(cfg, argv)
-    run.logs.mkdir(parents=True, exist_ok=True)
+    run.chose_endpoint = chose_endpoint
 
     def interrupted(signum, _frame) -> None:
         raise Interrupted  # unwinds whatever wait the main thread is in; main() stops the run
@@ -155,11 +157,106 @@ def main(argv: list[str]) -> int:
         return EXIT_INTERRUPTED
 
 
+def _given(argv: list[str], cfg: RunConfig, key: str) -> bool:
+    """Whether the run's `key` was chosen by the user: a flag on the command line or a key of its --config."""
+    flag = "--" + key.replace("_", "-")
+    if any(a == flag or a.startswith(flag + "=") for a in argv):
+        return True
+    if cfg.config is None:
+        return False
+    from proto.configfile import read_table
+
+    return any(str(k).replace("-", "_") == key for k in read_table(cfg.config))
+
+
+def place(cfg: RunConfig, argv: list[str]) -> tuple[list[str], bool]:
+    """Give the run a folder of its own and an endpoint that is free: the argv every process gets, and
+    whether the endpoint (its last value) was chosen here rather than by the user.
+
+    - A run without --run is named <env>__<algo>-<method>__s<seed>__<date>-<time> (RunConfig.default_run_name
+      and the start time; -2, -3, ... if that folder exists), so a new run never lands in an old one's
+      folder. A run named by the user whose folder already holds a run (its config.json) starts only
+      with --resume.
+    - `<run-dir>/latest` links to the newest run's folder (the watcher's and the play command's default).
+    - An endpoint on this machine that the user did not give on the command line (the default, or a
+      --config file's) is moved to a free port when its own is taken; it is written into the folder's
+      config.json, where the watcher and the play command find it.
+    """
+    taken = lambda: (cfg.run_path() / "config.json").exists() and not cfg.resume  # noqa: E731
+    on_command_line = any(a == "--run" or a.startswith("--run=") for a in argv)
+    if taken() and on_command_line:
+        fail(f"{cfg.run_path()} holds run {cfg.run} already: --resume to go on with it, or another --run "
+             f"(a new name, or none for a fresh one)", EXIT_BAD_INPUT)
+    if cfg.resume and not _given(argv, cfg, "run"):
+        fail("--resume goes on with a run: name it (--run NAME, or --config <run-dir>/NAME/config.json)",
+             EXIT_BAD_INPUT)
+    if not _given(argv, cfg, "run") or taken():
+        # No name given, or a --config file's (a run's config.json repeated): a fresh folder.
+        old = cfg.run
+        stem = f"{cfg.default_run_name()}__{time.strftime('%Y%m%d-%H%M%S')}" if not _given(argv, cfg, "run") \
+            else cfg.run
+        cfg.run, n = stem, 1
+        while taken():
+            n += 1
+            cfg.run = f"{stem}-{n}"
+        if _given(argv, cfg, "run") and cfg.run != old:
+            _say(f"{Path(cfg.run_dir) / old} holds run {old} already: this run is {cfg.run} "
+                 f"(--resume goes on with {old})")
+    ours = not any(a == "--endpoint" or a.startswith("--endpoint=") for a in argv) and cfg.listen is None
+    if ours:
+        cfg.endpoint = free_endpoint(cfg.endpoint)
+    cfg.run_path().mkdir(parents=True, exist_ok=True)
+    cfg.write(cfg.run_path() / "config.json")
+    link_latest(cfg)
+    return [*argv, "--run", cfg.run, "--endpoint", cfg.endpoint], ours
+
+
+LOOPBACK = ("127.0.0.1", "localhost", "[::1]")
+
+
+def free_endpoint(endpoint: str, taken: bool = False) -> str:
+    """`endpoint` if it is not a loopback TCP endpoint or its port can be bound now (and is not known to be
+    `taken`); else the same host on a port the system hands out as free."""
+    import socket
+
+    proto, _, hostport = endpoint.partition("/")
+    host, _, port = hostport.rpartition(":")
+    if proto != "tcp" or host not in LOOPBACK or not port.isdigit():
+        return endpoint
+    addr = "127.0.0.1" if host == "localhost" else host.strip("[]")
+    family = socket.AF_INET6 if ":" in addr else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            if not taken:
+                s.bind((addr, int(port)))
+                return endpoint
+        except OSError:
+            pass
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((addr, 0))
+        free = s.getsockname()[1]
+    _say(f"{endpoint} is taken (another run?): this run listens on port {free}")
+    return f"{proto}/{host}:{free}"
+
+
+def link_latest(cfg: RunConfig) -> None:
+    """`<run-dir>/latest` -> this run's folder, replaced atomically (a relative link: the folder may move)."""
+    import os
+
+    link = Path(cfg.run_dir) / "latest"
+    tmp = Path(cfg.run_dir) / f".latest.{os.getpid()}"
+    try:
+        tmp.unlink(missing_ok=True)
+        tmp.symlink_to(cfg.run, target_is_directory=True)
+        os.replace(tmp, link)
+    except OSError as exc:  # a file system without links: only the default of watch and play is lost
+        _say(f"cannot link {link} to the run ({exc})")
+
+
 def serial(cfg: RunConfig) -> int:
     """--serial: the whole run in this process (experiments/serial.py); chief.out as a run's."""
     from experiments.serial import SerialRun
 
-    cfg.write(cfg.run_path() / "config.json")
     with open(cfg.run_path() / "chief.out", "w") as out:
         def say(line: str) -> None:
             print(line, flush=True)
@@ -182,6 +279,13 @@ def supervise(run: Run) -> int:
     cfg = run.cfg
     replay = Role("replay", "replay")
     code = run.wait_replay(run.start(replay))
+    for _ in range(3):  # a port we chose, taken between our check and the bind (two runs started at once)
+        if code != EXIT_TRANSPORT or not run.chose_endpoint:
+            break
+        cfg.endpoint = free_endpoint(cfg.endpoint, taken=True)
+        run.argv[-1] = cfg.endpoint
+        cfg.write(cfg.run_path() / "config.json")
+        code = run.wait_replay(run.start(replay))
     if code is not None:  # it cannot listen (the endpoint is taken, ...): stop here with its code
         log = run.logs / "replay.log"
         last = log.read_text().strip().splitlines()[-1:] if log.exists() else []
@@ -194,7 +298,7 @@ def supervise(run: Run) -> int:
         run.start(Role(f"learner{i}", "learner", ("--id", str(i))))
     others = f" (learners {here}..{cfg.learners - 1} join from elsewhere)" if here < cfg.learners else ""
     _say(f"run {cfg.run}: replay server, chief and {here} learners started{others}; logs in {run.logs}/")
-    _say(f"watch it with: {sys.executable} -m chief.watch --run {cfg.run} --endpoint {cfg.endpoint}")
+    _say(f"watch it with: {Path(sys.executable).parent / 'ipe-watch'} {cfg.run_path()}")
     while True:
         now = time.monotonic()
         for role in run.roles:
@@ -235,6 +339,11 @@ def _finish(run: Run, code: int) -> int:
         time.sleep(0.1)  # polling child exits: the grace period, not synchronisation
     run.stop()
     return code
+
+
+def cli() -> int:
+    """The `ipe-run` console command: deploy/local.sh without its set-up step."""
+    return main(sys.argv[1:], prog="ipe-run")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""python -m learner.play RUN_OR_FILE: play a saved policy (proto/policyfile.py) for K episodes with
+"""ipe-play [RUN_OR_FILE] (python -m learner.play): play a saved policy (proto/policyfile.py) for K episodes with
 deterministic actions, print each return and the mean; `--video FILE.mp4` records them.
 
 RUN_OR_FILE is a policy file (`.safetensors` or its `.json`), a run folder (its `policies/best`), or a
@@ -24,8 +24,8 @@ from proto.runtime import EXIT_BAD_INPUT, EXIT_OK, fail
 
 @dataclass
 class PlayConfig:
-    target: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="RUN_OR_FILE")]
-    """A policy file, a run folder, or a run's name under --run-dir."""
+    target: Annotated[tyro.conf.Positional[str], tyro.conf.arg(metavar="RUN_OR_FILE")] = "latest"
+    """A policy file, a run folder, or a run's name under --run-dir (default: latest, the newest run)."""
     episodes: int | None = None
     """Episodes to play (default: as many as the evaluation the policy was saved at)."""
     seed: int | None = None
@@ -110,7 +110,7 @@ class _Recorder:
 
 
 def main(args: list[str] | None = None) -> int:
-    cfg = tyro.cli(PlayConfig, args=args, description=__doc__.split("\n\n")[0], prog="python -m learner.play")
+    cfg = tyro.cli(PlayConfig, args=args, description=__doc__.split("\n\n")[0], prog="ipe-play")
     if cfg.video:
         os.environ.setdefault("MUJOCO_GL", "egl")
     try:

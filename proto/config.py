@@ -13,7 +13,9 @@ import fnmatch
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
@@ -21,8 +23,12 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 @dataclass
 class RunConfig:
     # --- the run -------------------------------------------------------------------------------
-    run: str = "default"
-    """Run name: every key of the run lives under ipe/<run>/, logs under <run-dir>/<run>/."""
+    config: str | None = None
+    """A TOML, YAML or JSON file of flags (a run folder's config.json is one): its values over the presets,
+    the flags given here over it (proto/configfile.py)."""
+    run: str = ""
+    """Run name: every key of the run lives under ipe/<run>/, its files under <run-dir>/<run>/. Default:
+    <env>__<algo>-<method>__s<seed>, and deploy/local.sh adds __<date>-<time> so that no two runs share one."""
     env: str = "Hopper-v5"
     """Gymnasium environment id (continuous action space for td3)."""
     learners: int = 4
@@ -193,8 +199,9 @@ class RunConfig:
             raise ValueError("--t-initial and --eval-every must be >= 0, --eval-episodes >= 1")
         if not (0 < self.beta_min <= self.beta_init <= self.beta_max):
             raise ValueError("need 0 < --beta-min <= --beta-init <= --beta-max")
-        if not self.run or any(c in self.run for c in "/*$?# "):
-            raise ValueError(f"--run must be a non-empty name without '/', '*', '$', '?', '#' or spaces: {self.run!r}")
+        if not self.run or self.run == "latest" or any(c in self.run for c in "/*$?# "):
+            raise ValueError(f"--run must be a non-empty name other than 'latest' (the link to the newest run), "
+                             f"without '/', '*', '$', '?', '#' or spaces: {self.run!r}")
         if self.method == "single" and self.learners != 1:
             raise ValueError(f"--method single is one learner alone: --learners must be 1, got {self.learners}")
         for name in ("train_freq", "target_update", "actor_sync"):
@@ -264,8 +271,17 @@ class RunConfig:
     def run_path(self) -> Path:
         return Path(self.run_dir) / self.run
 
+    def default_run_name(self) -> str:
+        """The run name when --run is not given: what runs and on what, as CleanRL names its runs."""
+        return f"{self.env.replace('/', '-')}__{self.algo}-{self.method}__s{self.seed}"
+
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Every field but `config` and `resume`: a resolved config.json holds the values, not where they came
+        from, and given as --config it starts the run again rather than resuming it unasked."""
+        out = dataclasses.asdict(self)
+        out.pop("config", None)
+        out.pop("resume", None)
+        return out
 
     def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -279,9 +295,9 @@ def _show(v) -> str:
 # Fields that are one process's own business: they may differ between the processes of one run, and
 # between a run and its resumption (RunConfig.digest leaves them out).
 PROCESS_FIELDS = frozenset({
-    "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads", "env_process",
-    "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout", "serial",
-    "resume", "restarts", "snapshot_every", "checkpoint_steps", "local_learners",
+    "config", "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads",
+    "env_process", "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout",
+    "serial", "resume", "restarts", "snapshot_every", "checkpoint_steps", "local_learners",
 })
 
 
@@ -373,10 +389,15 @@ class LearnerConfig(RunConfig):
 
 @dataclass
 class WatchConfig:
-    run: str = "default"
-    """Run name to watch."""
-    endpoint: str = DEFAULT_ENDPOINT
-    """The run's Zenoh endpoint to connect to."""
+    target: Annotated[tyro.conf.Positional[str | None], tyro.conf.arg(metavar="[RUN]")] = None
+    """The run to watch: its folder, or its name under --run-dir (whose config.json says its endpoint), or
+    the name of a run elsewhere (with --endpoint). Default: <run-dir>/latest, the newest run started here."""
+    run: str | None = None
+    """The run's name (the form for a run on another machine: --run NAME --endpoint tcp/HOST:PORT)."""
+    run_dir: str = "runs"
+    """Where run names are looked up."""
+    endpoint: str | None = None
+    """The run's Zenoh endpoint (default: the run folder's, else tcp/127.0.0.1:7447)."""
     connect: list[str] | None = None
     """Override: endpoints to connect to."""
     listen: list[str] | None = None
@@ -387,3 +408,35 @@ class WatchConfig:
     """Print one table as soon as the chief's status arrives, then exit (for scripts)."""
     timeout: float = 30.0
     """With --once: seconds to wait for the first status before exiting with code 3."""
+
+    def locate(self) -> Path | None:
+        """Fill `run` and `endpoint` from the run's folder; the folder (None: a run known by name only).
+        ValueError says what was looked for."""
+        folder: Path | None = None
+        if self.target is not None:
+            for cand in (Path(self.target), Path(self.run_dir) / self.target):
+                if (cand / "config.json").is_file():
+                    folder = cand
+                    break
+            else:
+                if "/" in self.target or self.target in (".", ".."):
+                    raise ValueError(f"no run folder at {self.target} (no config.json there)")
+                self.run = self.target  # a run by name: on another machine, or started without a folder here
+        elif self.run is None:
+            latest = Path(self.run_dir) / "latest"
+            if not (latest / "config.json").is_file():
+                raise ValueError(f"no run to watch: {latest} does not exist; name a run folder or a run, "
+                                 f"or start one with deploy/local.sh")
+            folder = latest
+        elif (Path(self.run_dir) / self.run / "config.json").is_file():
+            folder = Path(self.run_dir) / self.run
+        if folder is not None:
+            try:
+                saved = json.loads((folder / "config.json").read_text())
+                run, endpoint = str(saved["run"]), str(saved["endpoint"])
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{folder / 'config.json'} is not a run's configuration ({exc})") from None
+            self.run = self.run or run
+            self.endpoint = self.endpoint or endpoint
+        self.endpoint = self.endpoint or DEFAULT_ENDPOINT
+        return folder

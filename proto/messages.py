@@ -450,6 +450,11 @@ class ChiefStatus(Message):
     """'start' (waiting for learners), 'run', 'done'."""
     rejected: dict[str, int] = field(default_factory=dict)
     """Malformed messages the chief dropped, per kind."""
+    curve: list[list[float]] = field(default_factory=list)
+    """The run's last (up to 60) curve.csv rows, oldest first: [environment steps, max return over learners,
+    mean return over learners] (what the watcher's charts show)."""
+    betas: list[float] = field(default_factory=list)
+    """beta of the last (up to 60) period steps, oldest first."""
 
     def rows(self) -> list[LearnerRow]:
         hints = _hints(LearnerRow)
@@ -463,6 +468,8 @@ class ChiefStatus(Message):
 
     def check(self) -> None:
         self.rows()
+        if len(self.curve) > 1024 or len(self.betas) > 1024 or any(len(r) != 3 for r in self.curve):
+            raise DecodeError(self.KIND, "curve rows must be [env_steps, max, mean], at most 1024 of them and of betas")
 
 
 @dataclass

@@ -25,8 +25,21 @@ C = TypeVar("C")
 
 
 def parse(cls: type[C], description: str, args: list[str] | None = None, prog: str | None = None) -> C:
-    """Parse flags into `cls`; a bad value gets one clear message and exit code 2."""
-    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=preset_defaults(cls, args), prog=prog))
+    """Parse flags into `cls`; a bad value gets one clear message and exit code 2.
+
+    A run config's defaults are, from the bottom up: RunConfig's own (the paper's IPE-TD3), the presets
+    of its --algo, --method and --env (PRESETS), a --config file's values; the flags given win over all.
+    A run without --run gets RunConfig.default_run_name()."""
+    args = list(sys.argv[1:] if args is None else args)
+    try:
+        default = preset_defaults(cls, args)
+    except ValueError as exc:  # the --config file: one line naming the key
+        fail(str(exc), EXIT_BAD_INPUT)
+    cfg = cast(C, tyro.cli(cls, description=description, args=args, default=default, prog=prog))
+    from proto.config import RunConfig
+
+    if isinstance(cfg, RunConfig) and not cfg.run:
+        cfg.run = cfg.default_run_name()
     validate = getattr(cfg, "validate", None)
     if validate is not None:
         try:
@@ -37,10 +50,11 @@ def parse(cls: type[C], description: str, args: list[str] | None = None, prog: s
 
 
 def _preset_keys(args: list[str]) -> argparse.Namespace | None:
-    """--algo, --method and --env as given on the command line (None where not given), read before the
-    full parse so that their presets become the defaults the full parse (and --help) shows."""
+    """--algo, --method, --env and --config as given on the command line (None where not given), read
+    before the full parse so that their presets and the file become the defaults the full parse (and
+    --help) shows."""
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False, exit_on_error=False)
-    for name in ("--algo", "--method", "--env"):
+    for name in ("--algo", "--method", "--env", "--config"):
         pre.add_argument(name)
     try:
         return pre.parse_known_args(args)[0]
@@ -50,8 +64,9 @@ def _preset_keys(args: list[str]) -> argparse.Namespace | None:
 
 def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
     """A run config whose defaults are the presets of its --algo, --method and --env (proto/config.py
-    PRESETS); flags given still override them. None for other configs or unknown names (tyro then
-    reports the bad choice)."""
+    PRESETS) under the values of its --config file; flags given still override them. None for other
+    configs or unknown names (tyro then reports the bad choice). ValueError for a bad config file."""
+    from proto import configfile
     from proto.config import RunConfig, preset_values
 
     if not (isinstance(cls, type) and issubclass(cls, RunConfig)):
@@ -59,11 +74,18 @@ def preset_defaults(cls: type[C], args: list[str] | None) -> C | None:
     given = _preset_keys(sys.argv[1:] if args is None else list(args))
     if given is None:
         return None
-    algo, method = given.algo or RunConfig.algo, given.method or RunConfig.method
+    from_file = configfile.load(given.config, cls) if given.config else {}
+    algo = given.algo or from_file.get("algo") or RunConfig.algo
+    method = given.method or from_file.get("method") or RunConfig.method
     hints = typing.get_type_hints(RunConfig)
     if algo not in typing.get_args(hints["algo"]) or method not in typing.get_args(hints["method"]):
         return None
-    return cls(**preset_values(algo, method, given.env))
+    values = preset_values(algo, method, given.env or from_file.get("env"))
+    values.update(from_file)
+    try:
+        return cls(**values)
+    except TypeError as exc:  # cannot happen for a file load() accepted: its keys are cls's fields
+        raise ValueError(f"--config {given.config}: {exc}") from None
 
 
 def exit_now(code: int) -> NoReturn:

@@ -3,8 +3,9 @@
 Every --snapshot-every seconds the server forks: the child holds a copy-on-write image of the buffer
 as it was at that instant and writes it (proto/checkpoint.py: temporary files, fsync, rename, the
 marker last), while the parent goes on inserting and sampling; the parent pays only for the fork
-(the copy of its page tables). At a clean exit (the run's end, a signal) the server writes a last
-one itself. The snapshot also holds the last transition taken from each learner; the server's status
+(the copy of its page tables). When a signal stops it, or the chief has been gone for --peer-timeout,
+the server writes a last one itself (a run that ended normally is never resumed: none then). The
+snapshot also holds the last transition taken from each learner; the server's status
 tells learners that, and each keeps what it sent since, to send again to a server restarted from the
 snapshot (learner/experience.py): a crash of the server loses nothing a learner still holds
 (docs/design.md, "Checkpoints").

@@ -209,3 +209,63 @@ def test_bad_run_name_exits_2():
     with pytest.raises(SystemExit) as exc:
         watch.main(["--run", "a*b", "--once"])
     assert exc.value.code == proto.runtime.EXIT_BAD_INPUT
+
+
+# --- charts, the time left, finding a run by its folder ---------------------------------------------
+
+def test_sparkline_maps_lowest_to_highest_block():
+    assert watch.sparkline([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]) == "▁▂▃▄▅▆▇█"
+    assert watch.sparkline([5.0, 5.0]) == "▁▁"  # flat: no division by a zero range
+    assert watch.sparkline([1.0, float("nan"), 3.0]) == "▁ █"
+    assert watch.sparkline(list(range(100)), width=10) == watch.sparkline(list(range(90, 100)))
+    assert watch.sparkline([]) == ""
+
+
+def test_time_left_from_the_recent_rate():
+    # 1000 env steps in 10 s: the 6000 left of a 10000 budget take 60 s.
+    assert watch.time_left([(0.0, 3000), (5.0, 3500), (10.0, 4000)], 10000) == pytest.approx(60.0)
+    assert watch.time_left([(0.0, 3000)], 10000) is None  # one sample: no rate yet
+    assert watch.time_left([(0.0, 3000), (10.0, 3000)], 10000) is None  # not moving (a barrier wait)
+    assert watch.time_left([(0.0, 9000), (1.0, 12000)], 10000) == 0.0
+
+
+def test_charts_of_the_curve_and_beta_and_the_time_left():
+    curve = [[1000.0 * (k + 1), 100.0 * k, 50.0 * k] for k in range(8)]
+    betas = [1.0, 0.5, 0.25, 0.5, 1.0, 2.0]
+    out = text(render(chief_status(curve=curve, betas=betas), replay_status(), RUN, ENDPOINT, left_s=3725.0))
+    assert "eval max   ▁▂▃▄▅▆▇█  last 700.0  (8 evaluations, env steps 1000..8000)" in out
+    assert "eval mean  ▁▂▃▄▅▆▇█  last 350.0" in out
+    # beta on a log scale: 0.25 lowest, 2 highest
+    assert "beta (log) " in out and "last 2  (6 periods, 0.25..2)" in out
+    assert out.split("beta (log) ")[1].startswith("▆▃▁▃▆█")
+    assert "left ~1:02:05" in out
+    plain = text(render(chief_status(), None, RUN, ENDPOINT))
+    assert "eval max" not in plain and "left -" in plain  # no history yet, no estimate yet
+
+
+def test_status_history_is_checked_on_decode():
+    with pytest.raises(proto.DecodeError):
+        chief_status(curve=[[1.0, 2.0]])  # a curve row is [env_steps, max, mean]
+
+
+def test_a_run_is_found_by_folder_name_or_latest(tmp_path):
+    from proto import RunConfig, WatchConfig
+
+    for name, port in (("a", 7501), ("b", 7502)):
+        RunConfig(run=name, run_dir=str(tmp_path), endpoint=f"tcp/127.0.0.1:{port}").write(
+            tmp_path / name / "config.json")
+    (tmp_path / "latest").symlink_to("b")
+    by_folder = WatchConfig(target=str(tmp_path / "a"))
+    assert by_folder.locate() == tmp_path / "a" and (by_folder.run, by_folder.endpoint) == ("a", "tcp/127.0.0.1:7501")
+    by_name = WatchConfig(target="a", run_dir=str(tmp_path), endpoint="tcp/10.0.0.9:7447")
+    by_name.locate()
+    assert (by_name.run, by_name.endpoint) == ("a", "tcp/10.0.0.9:7447")  # a flag given still wins
+    latest = WatchConfig(run_dir=str(tmp_path))
+    latest.locate()
+    assert (latest.run, latest.endpoint) == ("b", "tcp/127.0.0.1:7502")
+    remote = WatchConfig(target="elsewhere", run_dir=str(tmp_path))
+    assert remote.locate() is None and (remote.run, remote.endpoint) == ("elsewhere", "tcp/127.0.0.1:7447")
+    with pytest.raises(ValueError, match="does not exist"):
+        WatchConfig(run_dir=str(tmp_path / "none")).locate()
+    with pytest.raises(ValueError, match="no run folder at"):
+        WatchConfig(target=str(tmp_path / "none")).locate()

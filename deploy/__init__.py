@@ -1,0 +1,1 @@
+"""Launching runs: deploy/local.sh (launch.py), the secure setup (secure.py)."""

@@ -1,0 +1,422 @@
+"""The rules a program taking part in a run must know beyond the message formats (proto/README.md,
+"Rules a client must know"), asserted on the chief's own classes with a stand-in for the Zenoh
+session: guide 0 and the policy query, the distance reports and eq. (3), the barrier, the best
+learner (section 3), the budget and t_stop. No process, no network, no torch."""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from chief.inbox import Inbox
+from chief.learners import Learners
+from chief.logic import update_beta
+from chief.methods.ipe import IPE
+from chief.periods import Periods
+from chief.policies import PolicyFetcher
+from chief.server import Chief
+from proto import (
+    Control,
+    DistanceReport,
+    EpisodeReward,
+    Guide,
+    Keys,
+    LearnerStatus,
+    PolicyReply,
+    RejectCounter,
+    RunConfig,
+)
+
+RUN = "rules"
+KEYS = Keys(RUN)
+M = 50
+LOG = logging.getLogger("test")
+
+
+# --- a stand-in for the Zenoh session ------------------------------------------------------------
+
+class _Liveliness:
+    def declare_subscriber(self, key, callback, history=False):
+        return SimpleNamespace(undeclare=lambda: None)
+
+    def get(self, key, timeout=2.0):
+        return []  # Chief.finished asks the network again: nothing more is there
+
+
+class FakeSession:
+    """Answers policy queries from `policies` ({learner: [payload bytes]}); `on_get(i)` runs first."""
+
+    def __init__(self):
+        self.policies: dict[int, list[bytes]] = {}
+        self.asked: list[int] = []
+        self.on_get = lambda i: None
+
+    def liveliness(self):
+        return _Liveliness()
+
+    def get(self, key, timeout=2.0):
+        i = Keys.last_chunk_int(key, 2)
+        self.asked.append(i)
+        self.on_get(i)
+        return [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(to_bytes=lambda b=b: b), key_expr=key))
+                for b in self.policies.get(i, [])]
+
+
+def params(scale: float = 0.0, dtype=np.float32) -> dict[str, np.ndarray]:
+    return {"net.0.weight": np.full((4, 3), scale, dtype), "net.0.bias": np.full((4,), scale, dtype)}
+
+
+def cfg_of(n: int = 3, **kw) -> RunConfig:
+    return RunConfig(run=RUN, learners=n, period=M, t_initial=M, env_steps=3000, **kw)
+
+
+def learners_of(session: FakeSession, n: int, alive=None, recent_episodes: int = 10) -> Learners:
+    ls = Learners(session, KEYS, n, recent_episodes, None)
+    for i in range(n) if alive is None else alive:
+        ls.alive._set(i, True)
+    return ls
+
+
+def status(i: int, phase: str, t: int = 0, env_steps: int = 0) -> LearnerStatus:
+    return LearnerStatus(learner=i, t=t, env_steps=env_steps, episodes=0, updates=0, updates_per_s=0.0,
+                         steps_per_s=0.0, transitions_sent=env_steps, guide_period=0, phase=phase,
+                         incarnation=f"inc{i}")
+
+
+def report(i: int, k: int, distance: float, ref_period: int | None = None, env_steps: int | None = None):
+    return DistanceReport(learner=i, period=k, t=k * M, ref_period=k - 1 if ref_period is None else ref_period,
+                          distance=distance, env_steps=k * M if env_steps is None else env_steps, updates=0,
+                          incarnation=f"inc{i}")
+
+
+def episode(i: int, reward: float, t: int = M) -> EpisodeReward:
+    return EpisodeReward(learner=i, t=t, episode=1, reward=reward, length=10)
+
+
+def fetcher(session: FakeSession, learners: Learners, layout, rejects: RejectCounter | None = None) -> PolicyFetcher:
+    """The chief's policy query; `layout()` is the guide whose phi^b replies must fit (None before guide 0)."""
+    return PolicyFetcher(session, KEYS, rejects or RejectCounter(LOG), learners.live, lambda s: None, layout,
+                         threading.Event())
+
+
+class Harness:
+    """The chief's period step (chief/periods.py) on real Learners, with guide 0 already out.
+
+    `fetch_policy` answers for every learner in `answering` with its period-k snapshot, and records
+    whom it was asked for."""
+
+    def __init__(self, n: int = 3, alive=None, prev_best: int = -1, **cfg_kw):
+        self.cfg = cfg_of(n, **cfg_kw)
+        self.learners = learners_of(FakeSession(), n, alive, self.cfg.recent_episodes)
+        self.rows: list[dict] = []
+        self.guides: list[Guide] = []
+        self.asked: list[int] = []
+        self.answering = set(range(n))
+        self.periods = Periods(self.cfg, self.learners, IPE(), SimpleNamespace(period_row=self.rows.append),
+                               self._fetch, self.guides.append)
+        self.periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000))
+        self.periods.best = prev_best
+
+    def _fetch(self, i: int, period: int | None) -> PolicyReply | None:
+        self.asked.append(i)
+        if i not in self.answering:
+            return None
+        return PolicyReply(learner=i, t=(period or 0) * M, period=period or 0, params=params(float(i + 1)))
+
+    def reports(self, k: int, distances: dict[int, float]) -> None:
+        for i, d in distances.items():
+            assert self.periods.add(i, report(i, k, d))
+
+
+# --- 1 and 2: d_best and d_change (eq. 3) ----------------------------------------------------------
+
+def test_first_guide_after_guide_0_has_no_d_change_and_beta_counts_it_as_0():
+    # Guide 0 names no best learner (b = -1): nobody moved "unguided", so the first period step has no
+    # D_change; D_best is the mean over every report, and eq. (2) runs with D_change = 0.
+    h = Harness()
+    h.reports(1, {0: 0.01, 1: 0.02, 2: 0.03})
+    h.periods.end(1)
+    g = h.guides[-1]
+    assert (g.period, g.t) == (1, M)
+    assert g.d_change is None
+    assert g.d_best == pytest.approx(0.02)
+    assert g.beta == update_beta(1.0, g.d_best, 0.0, h.cfg.d_search, h.cfg.rho)
+
+
+def test_d_best_and_d_change_are_measured_against_the_previous_guides_best():
+    # Learner 1 was b in guide 1, so the period-2 reports measured the distance to its phi (eq. 3):
+    # D_change is learner 1's own report and D_best the mean of the others, even though guide 2
+    # names learner 0 as its new b.
+    h = Harness(prev_best=1)
+    for i, r in ((0, 500.0), (1, 100.0), (2, 10.0)):
+        h.learners.episode(i, episode(i, r))
+    h.reports(2, {0: 0.3, 1: 0.07, 2: 0.1})
+    h.periods.end(2)
+    g = h.guides[-1]
+    assert g.best == 0
+    assert g.d_change == 0.07
+    assert g.d_best == pytest.approx((0.3 + 0.1) / 2)
+
+
+def test_no_d_best_leaves_beta_as_it_was():
+    # Only b reported: no learner i != b, no D_best, so eq. (2) is not applied this period.
+    h = Harness(prev_best=1)
+    h.periods.beta = 4.0
+    h.reports(2, {1: 0.5})
+    h.periods.end(2)
+    g = h.guides[-1]
+    assert (g.d_best, g.d_change, g.beta) == (None, 0.5, 4.0)
+
+
+# --- 3: guide 0 and the policy query -------------------------------------------------------------
+
+def test_guide_0_takes_phi_from_the_lowest_live_learner_that_answers_with_float32_params():
+    # Algorithm 1, line 1: every learner starts from the same phi, so any one's t = 0 policy is phi^init.
+    # The chief asks the live learners in id order; learner 1 dies while asked, learner 2 answers with
+    # float64 arrays (refused: no learner would accept a guide built from them), so learner 3's reply
+    # is taken. Its names, shapes, t and period are taken as they are, and its layout becomes the run's.
+    session = FakeSession()
+    cfg = cfg_of(4, start_timeout=0.0)
+    learners = learners_of(session, 4, alive=[1, 2, 3])
+    session.policies[2] = [PolicyReply(learner=2, t=0, period=0, params={"w": np.ones((2, 2), np.float64)}).encode()]
+    session.policies[3] = [PolicyReply(learner=3, t=350, period=7, params={"w": np.ones((2, 2), np.float32)}).encode()]
+    session.on_get = lambda i: learners.alive._set(1, False) if i == 1 else None
+    guides: list[Guide] = []
+    ns = SimpleNamespace(cfg=cfg, learners=learners, started_at=time.monotonic(), phase="start", t0_run=None)
+    ns.periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, guides.append)
+    ns.fetch_policy = fetcher(session, learners, lambda: ns.periods.guide)
+    assert Chief.start(ns)
+    assert session.asked[:3] == [1, 2, 3]
+    (g,) = guides
+    assert (g.period, g.t, g.best, g.beta) == (0, 0, -1, cfg.beta_init)
+    assert (g.d_best, g.d_change) == (None, None)
+    assert set(g.params) == {"w"} and g.params["w"].dtype == np.float32
+    # t_stop shares the budget among the learners live at the start (3 of 4 here), rounded up.
+    assert g.t_stop == math.ceil(cfg.env_steps / 3)
+
+
+def test_policy_reply_after_guide_0_must_fit_guide_0s_layout():
+    session = FakeSession()
+    learners = learners_of(session, 3)
+    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000)
+    rejects = RejectCounter(LOG)
+    fetch = fetcher(session, learners, lambda: g0, rejects)
+    bad = {
+        0: {"net.0.weight": np.zeros((4, 3), np.float32)},  # a name missing
+        1: {"net.0.weight": np.zeros((4, 4), np.float32), "net.0.bias": np.zeros(4, np.float32)},  # a shape
+        2: params(dtype=np.float64),  # the dtype (float32 only)
+    }
+    for i, p in bad.items():
+        session.policies[i] = [PolicyReply(learner=i, t=M, period=1, params=p).encode()]
+        assert fetch(i, 1, timeout=5.0) is None  # refused at once, not asked again
+    assert rejects.counts == {"policy": 3}
+    session.policies[0] = [PolicyReply(learner=0, t=M, period=1, params=params(1.0)).encode()]
+    assert fetch(0, 1, timeout=5.0).params["net.0.weight"][0, 0] == 1.0
+
+
+def test_policy_reply_must_name_the_asked_learner_and_with_the_barrier_be_of_period_k_or_later():
+    session = FakeSession()
+    learners = learners_of(session, 3)
+    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000)
+    fetch = fetcher(session, learners, lambda: g0)
+    session.policies[1] = [PolicyReply(learner=2, t=3 * M, period=3, params=params()).encode()]
+    assert fetch(1, 3, timeout=0.3) is None  # another learner's policy on learner 1's key
+    session.policies[1] = [PolicyReply(learner=1, t=2 * M, period=2, params=params()).encode()]
+    assert fetch(1, 3, timeout=0.3) is None  # an older snapshot: asked again until the timeout
+    assert fetch(1, None, timeout=0.3).period == 2  # --no-barrier (period None): any snapshot
+    session.policies[1] = [PolicyReply(learner=1, t=0, period=4, params=params()).encode()]
+    assert fetch(1, 3, timeout=0.3).period == 4  # a later period is accepted; `t` is never checked
+
+
+# --- 4: the budget: t_stop and the end of the run ------------------------------------------------
+
+def test_t_stop_at_a_period_end_shares_what_is_left_among_the_running_learners():
+    # Learner 2 died after 40 steps; learner 1 is done (counted in full, not sharing). At k = 2
+    # (t = 100) learners 0 and 3 report 100 steps each: 3000 - (100 + 150 + 40 + 100) = 2610 left,
+    # 1305 each, so t_stop = 100 + 1305.
+    h = Harness(n=4, alive=[0, 1, 3])
+    h.learners.status(1, status(1, "done", t=150, env_steps=150))
+    h.learners.status(2, status(2, "run", t=40, env_steps=40))
+    h.reports(2, {0: 0.1, 3: 0.1})
+    h.periods.end(2)
+    assert h.guides[-1].t_stop == 2 * M + math.ceil((3000 - 390) / 2)
+
+
+def test_t_stop_is_kept_when_no_learner_is_running():
+    h = Harness(n=2)
+    for i in range(2):
+        h.learners.status(i, status(i, "done", t=M, env_steps=M))
+    assert h.periods.add(0, report(0, 1, 0.1))
+    h.periods.end(1)
+    assert h.guides[-1].t_stop == 1000  # guide 0's
+
+
+def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control]) -> SimpleNamespace:
+    return SimpleNamespace(
+        cfg=cfg, phase="run", learners=learners, stop=threading.Event(), drain=lambda s: None,
+        curve=SimpleNamespace(owed=lambda: 0, best_eval=lambda: None), current_best=lambda: 0,
+        status=lambda: SimpleNamespace(encode=lambda: b""), write_results=lambda: None,
+        exports=SimpleNamespace(final=lambda steps_at: None), run_seconds=lambda: 1.0, out=lambda line: None,
+        pub_status=SimpleNamespace(put=lambda b: None),
+        pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))))
+
+
+def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
+    # The chief never compares t with t_stop: a learner that reached it says so with phase "done".
+    cfg = cfg_of(2)
+    learners = learners_of(FakeSession(), 2)
+    for i in range(2):
+        learners.view[i].ever_alive = True
+    ns = chief_ns(learners, cfg, [])
+    assert not Chief.finished(ns)  # live learners without a status count as running
+    learners.status(0, status(0, "done", t=1500, env_steps=1500))
+    learners.status(1, status(1, "wait", t=1450, env_steps=1450))
+    assert not Chief.finished(ns)  # "wait" is running too
+    learners.alive._set(1, False)
+    assert Chief.finished(ns)  # learner 1 gone, learner 0 done
+
+
+@pytest.mark.parametrize("steps,reason,code", [((1500, 1500), "budget reached", 0),
+                                               ((1500, 1499), "no learner left", 1)])
+def test_budget_reached_means_the_counted_env_steps_reach_the_budget(steps, reason, code):
+    # Environment steps are summed over learners (section 4.1: environment steps = N t when all run),
+    # from what their statuses and reports said; the exit code follows the reason.
+    cfg = cfg_of(2)
+    learners = learners_of(FakeSession(), 2)
+    for i, n in enumerate(steps):
+        learners.status(i, status(i, "done", t=n, env_steps=n))
+    controls: list[Control] = []
+    assert Chief.finish(chief_ns(learners, cfg, controls)) == code
+    assert [(c.command, c.reason, c.expected_transitions) for c in controls] == [("exit", reason, sum(steps))]
+
+
+# --- 5: reports ----------------------------------------------------------------------------------
+
+def test_ref_period_is_not_checked_and_a_report_of_an_ended_period_is_dropped():
+    # A report measured against an older guide (ref_period 0 while guide 1 was out: a learner that
+    # missed guide 1) counts in eq. (3) exactly as one measured against guide 1's b.
+    h = Harness(prev_best=1)
+    assert h.periods.add(0, report(0, 2, 0.2, ref_period=0))
+    assert h.periods.add(2, report(2, 2, 0.4, ref_period=1))
+    h.periods.end(2)
+    assert h.guides[-1].d_best == pytest.approx(0.3)
+    # Period 2 has ended: its reports (a barrier nudge sent again) are dropped, and so are earlier ones.
+    assert not h.periods.add(1, report(1, 2, 9.0))
+    assert not h.periods.add(1, report(1, 1, 9.0))
+    assert 2 not in h.periods.reports and 1 not in h.periods.reports
+
+
+def test_a_dropped_report_does_not_count_env_steps():
+    h = Harness()
+    chief = SimpleNamespace(cfg=h.cfg, learners=h.learners, periods=h.periods)
+    inbox = Inbox(chief)
+
+    def deliver(msg: DistanceReport) -> None:
+        inbox._ingest((DistanceReport, SimpleNamespace(key_expr=KEYS.report(msg.learner),
+                                                       payload=SimpleNamespace(to_bytes=msg.encode))))
+
+    deliver(report(0, 1, 0.1, env_steps=50))
+    assert h.learners.view[0].env_steps == 50
+    h.periods.end(1)
+    deliver(report(0, 1, 0.1, env_steps=70))  # period 1 is over: not kept, its steps not counted
+    assert h.learners.view[0].env_steps == 50
+    deliver(report(0, 2, 0.1, env_steps=100))
+    assert h.learners.view[0].env_steps == 100
+
+
+# --- 6: whom the chief waits for at a period end -------------------------------------------------
+
+def test_the_chief_waits_for_every_live_learner_that_is_not_done():
+    # Learner 3 is gone (no token), learner 2 is done: neither is waited for. Learner 0 ("wait") and
+    # learner 1 (no status yet) are.
+    h = Harness(n=4, alive=[0, 1, 2])
+    h.learners.status(0, status(0, "wait"))
+    h.learners.status(2, status(2, "done"))
+    assert not h.periods.ready(1)  # no report yet
+    h.reports(1, {0: 0.1})
+    assert not h.periods.ready(1)
+    h.reports(1, {1: 0.1})
+    assert h.periods.ready(1)
+
+
+def test_the_chief_goes_on_barrier_timeout_after_the_first_report():
+    h = Harness(n=2, barrier_timeout=0.05)
+    h.reports(1, {0: 0.1})
+    assert not h.periods.ready(1)
+    time.sleep(0.1)
+    assert h.periods.ready(1)
+
+
+def test_a_period_without_any_report_closes_once_a_later_period_is_reported():
+    h = Harness(n=2)
+    assert not h.periods.ready(1)
+    h.reports(2, {0: 0.1})
+    assert h.periods.ready(1)
+
+
+# --- 7 and 8: the best learner (section 3: highest mean of the last E_r episodic rewards) ---------
+
+def test_best_is_chosen_among_the_live_learners_that_reported():
+    # Learner 2 has the best rewards but did not report period 1 (or is gone): it cannot be b.
+    h = Harness(n=3)
+    for i, r in ((0, 1.0), (1, 2.0), (2, 9.0)):
+        h.learners.episode(i, episode(i, r))
+    h.reports(1, {0: 0.1, 1: 0.1})
+    h.periods.end(1)
+    assert h.guides[-1].best == 1
+    # A learner that is done but still live (its token up) may still be b.
+    h.learners.status(2, status(2, "done"))
+    h.reports(2, {0: 0.1, 2: 0.1})
+    h.periods.end(2)
+    assert h.guides[-1].best == 2
+
+
+def test_without_episodes_the_previous_best_stays_else_the_lowest_id():
+    h = Harness(n=3, prev_best=2)
+    h.reports(1, {0: 0.1, 1: 0.1, 2: 0.1})
+    h.periods.end(1)
+    assert h.guides[-1].best == 2  # no learner has an episode: b is kept
+    h.learners.alive._set(2, False)
+    h.reports(2, {0: 0.1, 1: 0.1})
+    h.periods.end(2)
+    assert h.guides[-1].best == 0  # the previous b is no candidate: the lowest id
+
+
+def test_a_best_learner_that_does_not_answer_is_replaced_by_the_next_best():
+    h = Harness(n=3)
+    for i, r in ((0, 1.0), (1, 3.0), (2, 2.0)):
+        h.learners.episode(i, episode(i, r))
+    h.answering = {0}
+    h.reports(1, {0: 0.1, 1: 0.1, 2: 0.1})
+    h.periods.end(1)
+    assert h.asked == [1, 2, 0] and h.guides[-1].best == 0
+    assert h.guides[-1].params["net.0.weight"][0, 0] == 1.0  # learner 0's phi
+    # Nobody answers: the previous b and its phi^b stay.
+    h.answering = set()
+    h.reports(2, {0: 0.1, 1: 0.1, 2: 0.1})
+    h.periods.end(2)
+    assert h.guides[-1].best == 0 and h.guides[-1].params is h.guides[-2].params
+
+
+def test_episodes_count_when_they_arrive_whatever_their_t():
+    # The chief keeps each learner's last E_r returns as they arrive and selects b when it takes the
+    # period step: an episode ingested before that counts for period k even if it ended after kM (a
+    # learner past its barrier's timeout, --no-barrier); one ingested after it counts from k+1 on.
+    h = Harness(n=2)
+    h.learners.episode(0, episode(0, 5.0, t=M))
+    h.reports(1, {0: 0.1, 1: 0.1})
+    h.learners.episode(1, episode(1, 6.0, t=M + 20))  # after both reports, t > M
+    h.periods.end(1)
+    assert h.guides[-1].best == 1
+    h.learners.episode(0, episode(0, 100.0, t=M + 30))
+    assert h.guides[-1].best == 1  # published already
+    h.reports(2, {0: 0.1, 1: 0.1})
+    h.periods.end(2)
+    assert h.guides[-1].best == 0  # mean(5, 100) > 6
+

@@ -50,6 +50,9 @@ class BenchConfig:
     """Row 2 (needs stable-baselines3: pip install -c constraints.txt -e '.[bench]')."""
     replay: bool = True
     """Rows 3 and 5."""
+    floor: bool = True
+    """Row 6: every algorithm's update against its matrix products' floor (bench/floor.py; also writes
+    FLOOR.md and floor.json beside --out)."""
     max_steal: float = 0.02
     """A repetition of rows 1 and 2 in which the hypervisor took more than this many cores from the
     machine (steal time, /proc/stat) in any window is run again (another tenant's work, not ours)."""
@@ -280,6 +283,20 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
                 f"{m['data_bytes'] / 2**20:,.0f} MiB of data; the server before any insert (the interpreter, numpy "
                 f"and Zenoh) was {m['rss_empty_bytes'] / 2**20:,.0f} MiB, so the data costs "
                 f"{(m['rss_bytes'] - m['rss_empty_bytes']) / m['data_bytes']:.2f} bytes per byte it needs."]
+    if "floor" in res:
+        fl = res["floor"]
+        out += ["", "## 6. The update against its floor", "",
+                "Each algorithm's update() at its paper batch size against the time its matrix products alone "
+                "take at this core's GEMM rate, measured in the same run (`python -m bench.floor`: the count, "
+                f"the method and every figure in FLOOR.md); one thread. Goal: at most {fl['goal_ratio']} for TD3 "
+                "and SAC.", "",
+                "| algorithm | network, B | MACs / update | GEMM rate (GFLOP/s) | floor (ms) | update (ms) | "
+                "update / floor | B = 1 (ms) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for name, c in fl["cases"].items():
+            f = c["summary"]["cpu"]
+            out.append(f"| {name} | {'-'.join(map(str, c['hidden']))}, {c['batch_size']} | {c['macs'] / 1e6:.1f} M | "
+                       f"{f['mix_gflops']:.1f} | {f['floor_ms']:.2f} | {f['update_ms']:.2f} | **{f['ratio']:.2f}** | "
+                       f"{f['b1_ms']:.2f} |")
     return "\n".join(out) + "\n"
 
 
@@ -296,6 +313,11 @@ def main() -> int:
         ours = med(res["learner"]["runs"]["1 update per time step"]["system"])
         res["replay"] = run_replay_bench(cfg.quick, rate=ours, log=log)
     res["scaling"] = scaling_rows(cfg, log)
+    if cfg.floor:
+        from bench import floor
+
+        res["floor"] = floor.main([*(["--quick"] if cfg.quick else []), "--out", str(cfg.out.parent / "FLOOR.md"),
+                                   "--json-out", str(cfg.out.parent / "floor.json")])
     md = markdown(cfg, res, time.monotonic() - t0)
     print(md, end="")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)

@@ -29,7 +29,8 @@ def mlp(inp: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
 
 
 class Critic(nn.Module):
-    """Q_theta1 and Q_theta2 (clipped double-Q), each ReLU hidden layers with a linear output."""
+    """Q_theta1 and Q_theta2 (clipped double-Q), each ReLU hidden layers with a linear output: the plain
+    form, two MLPs (TwinCritic computes the same in half the operations; the tests hold them equal)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
         super().__init__()
@@ -39,6 +40,69 @@ class Critic(nn.Module):
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         sa = torch.cat([obs, action], dim=-1)
         return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
+
+    def first(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q_theta1 alone (TD3's policy step, eq. 6)."""
+        return self.q1(torch.cat([obs, action], dim=-1)).squeeze(-1)
+
+
+class TwinCritic(nn.Module):
+    """Q_theta1 and Q_theta2 as one batched network: each layer's two weight matrices stacked,
+    [2, in, out], and applied with one batched product (torch.baddbmm) instead of two, so the
+    critic path runs half the operations (forward and backward) of two separate MLPs.
+
+    Initialised exactly as Critic from the same generator state (two MLPs drawn in the same order,
+    then stacked), so a run's networks do not depend on the form."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        plain = Critic(obs_dim, act_dim, hidden)
+        pairs = [(a, b) for a, b in zip(plain.q1, plain.q2, strict=True)
+                 if isinstance(a, nn.Linear) and isinstance(b, nn.Linear)]
+        # weights as [2, in, out] (x @ W), biases as [2, 1, out] (broadcast over the batch)
+        self.weights = nn.ParameterList(
+            nn.Parameter(torch.stack([a.weight.detach().T, b.weight.detach().T]).contiguous()) for a, b in pairs)
+        self.biases = nn.ParameterList(
+            nn.Parameter(torch.stack([a.bias.detach(), b.bias.detach()]).unsqueeze(1).contiguous()) for a, b in pairs)
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        sa = torch.cat([obs, action], dim=-1)
+        ws, bs = list(self.weights), list(self.biases)
+        h = torch.baddbmm(bs[0], sa.expand(2, *sa.shape), ws[0])
+        for w, b in zip(ws[1:-1], bs[1:-1], strict=True):
+            h = torch.baddbmm(b, torch.relu(h), w)
+        # The 1-wide output layer as a multiply and a sum over the hidden units: a batched product
+        # with one output column is several times slower here than the same arithmetic elementwise.
+        q = (torch.relu(h) * ws[-1].transpose(1, 2)).sum(-1) + bs[-1].squeeze(-1)
+        return q[0], q[1]
+
+    def first(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q_theta1 alone (TD3's policy step, eq. 6): the first slice of every layer, no Q_theta2 work."""
+        h = torch.cat([obs, action], dim=-1)
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = torch.addmm(b[0], h, w[0])
+            if k < last:
+                h = torch.relu(h)
+        return h.squeeze(-1)
+
+    def plain_state(self) -> dict[str, torch.Tensor]:
+        """The parameters in Critic's layout (q1.0.weight, ...): to compare the two forms."""
+        out = {}
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            for j, name in enumerate(("q1", "q2")):
+                out[f"{name}.{2 * k}.weight"] = w[j].T.detach()
+                out[f"{name}.{2 * k}.bias"] = b[j, 0].detach()
+        return out
+
+
+TwinQ = Critic | TwinCritic
+
+
+def twin_q(obs_dim: int, act_dim: int, hidden: tuple[int, ...], batched: bool = True) -> TwinQ:
+    """The twin Q critic: batched (TwinCritic, the default) or plain (Critic; the reference the
+    batched form is tested against)."""
+    return (TwinCritic if batched else Critic)(obs_dim, act_dim, hidden)
 
 
 def policy_distance(a: torch.Tensor, b: torch.Tensor, mode: str = "sum") -> torch.Tensor:

@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from learner.envs import EnvDims
     from proto import RunConfig
 
-from learner.nets import Batch, Critic, adam, mlp, policy_distance
+from learner.nets import Batch, TwinQ, adam, mlp, policy_distance, twin_q
 
 
 @dataclass
@@ -54,6 +54,7 @@ class SACParams:
     tau: float
     reward_scale: float  # r/alpha of eq. (17)
     distance: str  # as nets.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
+    batched_critic: bool = True  # the twin Q nets as one batched network (nets.TwinCritic); False: two MLPs
 
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -107,7 +108,7 @@ def squashed_sample(mean: torch.Tensor, log_std: torch.Tensor,
     return torch.tanh(u), (log_normal - log_det).sum(dim=-1)
 
 
-def _sample_min_q(policy: GaussianPolicy, critic: Critic, obs: torch.Tensor,
+def _sample_min_q(policy: GaussianPolicy, critic: TwinQ, obs: torch.Tensor,
                   eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """a ~ pi_phi(.|s) reparameterised by eps; returns (pre-tanh mean, log pi(a|s), Q-bar(s, a))."""
     mean, log_std = policy(obs)
@@ -140,7 +141,7 @@ def sac_q_target(batch: Batch, value_t: nn.Module, gamma: float, reward_scale: f
         return reward_scale * batch.reward + gamma * (1.0 - batch.terminated) * value_t(batch.next_obs)
 
 
-def sac_value_loss(value: nn.Module, policy: GaussianPolicy, critic: Critic, obs: torch.Tensor,
+def sac_value_loss(value: nn.Module, policy: GaussianPolicy, critic: TwinQ, obs: torch.Tensor,
                    eps: torch.Tensor) -> torch.Tensor:
     """Eq. (16): E_s[1/2 (V_psi(s) - (Q-bar(s, a) - log pi(a|s)))^2], a ~ pi_phi(.|s) freshly drawn.
 
@@ -151,13 +152,13 @@ def sac_value_loss(value: nn.Module, policy: GaussianPolicy, critic: Critic, obs
     return _value_loss(value(obs), q_min - log_pi)
 
 
-def sac_q_loss(critic: Critic, batch: Batch, y: torch.Tensor) -> torch.Tensor:
+def sac_q_loss(critic: TwinQ, batch: Batch, y: torch.Tensor) -> torch.Tensor:
     """Eq. (17) for j = 1, 2, summed: E[1/2 (Q_theta1(s, a) - y)^2] + E[1/2 (Q_theta2(s, a) - y)^2]."""
     q1, q2 = critic(batch.obs, batch.action)
     return 0.5 * (q1 - y).pow(2).mean() + 0.5 * (q2 - y).pow(2).mean()
 
 
-def sac_policy_loss(policy: GaussianPolicy, critic: Critic, obs: torch.Tensor, eps: torch.Tensor,
+def sac_policy_loss(policy: GaussianPolicy, critic: TwinQ, obs: torch.Tensor, eps: torch.Tensor,
                     ref_mean: torch.Tensor | None, beta: float,
                     distance: str = "sum") -> tuple[torch.Tensor, torch.Tensor | None]:
     """Eq. (18): E_s[log pi(a|s) - Q-bar(s, a) + 1{i != b} (beta/2) ||tanh(mu^i(s)) - tanh(mu^b(s))||^2].
@@ -228,7 +229,7 @@ class SAC(_PolicySide):
             torch.manual_seed(init_seed)
             self.policy = GaussianPolicy(obs_dim, act_dim, params.hidden).to(self.device)
             self.value = ValueNet(obs_dim, params.hidden).to(self.device)
-            self.critic = Critic(obs_dim, act_dim, params.hidden).to(self.device)
+            self.critic = twin_q(obs_dim, act_dim, params.hidden, params.batched_critic).to(self.device)
         self.value_t = copy.deepcopy(self.value).requires_grad_(False)
         # The reference pi^b: phi^b of the latest guide (guide 0: the common initialisation).
         self.ref = copy.deepcopy(self.policy).requires_grad_(False)
@@ -303,11 +304,12 @@ class SAC2Params:
     gamma: float
     tau: float
     distance: str  # as nets.policy_distance: "sum" = 1/2 ||.||^2 (paper), "mean" = / act_dim
+    batched_critic: bool = True  # the twin Q nets as one batched network (nets.TwinCritic); False: two MLPs
     init_alpha: float = 1.0  # 2018b's start (no flag)
     target_entropy: float | None = None  # None: -act_dim, 2018b's heuristic (no flag)
 
 
-def sac2_q_target(batch: Batch, policy: GaussianPolicy, critic_t: Critic, alpha: float | torch.Tensor,
+def sac2_q_target(batch: Batch, policy: GaussianPolicy, critic_t: TwinQ, alpha: float | torch.Tensor,
                   gamma: float, eps_next: torch.Tensor) -> torch.Tensor:
     """y = r + gamma * (1 - terminated) * (min_j Q'_j(s', a') - alpha log pi(a'|s')), a' ~ pi_phi(.|s').
 
@@ -325,7 +327,7 @@ def sac2_q_target(batch: Batch, policy: GaussianPolicy, critic_t: Critic, alpha:
         return batch.reward + gamma * (1.0 - batch.terminated) * soft_v
 
 
-def sac2_policy_loss(policy: GaussianPolicy, critic: Critic, obs: torch.Tensor, eps: torch.Tensor,
+def sac2_policy_loss(policy: GaussianPolicy, critic: TwinQ, obs: torch.Tensor, eps: torch.Tensor,
                      alpha: float | torch.Tensor, ref_mean: torch.Tensor | None, beta: float,
                      distance: str = "sum") -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """E_s[alpha log pi(a|s) - min_j Q_j(s, a)] (2018b eq. (7), reparameterised as its eq. (9)) plus
@@ -370,7 +372,7 @@ class SAC2(_PolicySide):
         with torch.random.fork_rng(devices=[]):  # leave the process's global generator alone
             torch.manual_seed(init_seed)
             self.policy = GaussianPolicy(obs_dim, act_dim, params.hidden).to(self.device)
-            self.critic = Critic(obs_dim, act_dim, params.hidden).to(self.device)
+            self.critic = twin_q(obs_dim, act_dim, params.hidden, params.batched_critic).to(self.device)
         self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
         # The reference pi^b: phi^b of the latest guide (guide 0: the common initialisation).
         self.ref = copy.deepcopy(self.policy).requires_grad_(False)

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from learner.nets import Batch, Critic, adam, mlp, policy_distance
+from learner.nets import Batch, TwinQ, adam, mlp, policy_distance, twin_q
 
 if TYPE_CHECKING:
     from learner.envs import EnvDims
@@ -33,6 +33,7 @@ class TD3Params:
     target_noise: float  # sigma~
     noise_clip: float  # c
     distance: str  # "sum": eq. (4) as printed; "mean": per-dimension mean (P3S code)
+    batched_critic: bool = True  # Q_theta1, Q_theta2 as one batched network (nets.TwinCritic); False: two MLPs
 
 
 class Actor(nn.Module):
@@ -46,7 +47,7 @@ class Actor(nn.Module):
         return torch.tanh(self.net(obs))
 
 
-def td3_target(batch: Batch, actor_t: Actor, critic_t: Critic, gamma: float, target_noise: float,
+def td3_target(batch: Batch, actor_t: Actor, critic_t: TwinQ, gamma: float, target_noise: float,
                noise_clip: float, generator: torch.Generator | None = None) -> torch.Tensor:
     """y = r + gamma * (1 - terminated) * min_j Q'_j(s', pi'(s') + eps), eps ~ clip(N(0, s~^2), -c, c).
 
@@ -61,7 +62,7 @@ def td3_target(batch: Batch, actor_t: Actor, critic_t: Critic, gamma: float, tar
         return batch.reward + gamma * (1.0 - batch.terminated) * torch.min(q1_t, q2_t)
 
 
-def ipe_policy_loss(actor: Actor, critic: Critic, obs: torch.Tensor, ref_action: torch.Tensor | None,
+def ipe_policy_loss(actor: Actor, critic: TwinQ, obs: torch.Tensor, ref_action: torch.Tensor | None,
                     beta: float, distance: str = "sum") -> tuple[torch.Tensor, torch.Tensor | None]:
     """Eq. (6): E_s[-Q_theta1(s, pi(s)) + 1{i != b} (beta/2) ||pi(s) - pi^b(s)||^2].
 
@@ -69,7 +70,7 @@ def ipe_policy_loss(actor: Actor, critic: Critic, obs: torch.Tensor, ref_action:
     Returns the loss and the mean distance (None for the best learner).
     """
     a = actor(obs)
-    q1, _ = critic(obs, a)
+    q1 = critic.first(obs, a)  # Q_theta1 only: eq. (6) has no Q_theta2
     loss = -q1.mean()
     dist = None
     if ref_action is not None:
@@ -89,7 +90,7 @@ class TD3:
         with torch.random.fork_rng(devices=[]):  # leave the process's global generator alone
             torch.manual_seed(init_seed)
             self.actor = Actor(obs_dim, act_dim, params.hidden).to(self.device)
-            self.critic = Critic(obs_dim, act_dim, params.hidden).to(self.device)
+            self.critic = twin_q(obs_dim, act_dim, params.hidden, params.batched_critic).to(self.device)
         self.policy = self.actor  # the algorithm interface's name for phi (learner/algos.py)
         self.actor_t = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)

@@ -56,3 +56,7 @@ def test_quick_benchmark_writes_every_row(tmp_path):
     assert m["env"] == "Ant-v5" and m["transitions"] > 0 and m["rss_bytes"] > m["rss_empty_bytes"] > 0
     assert m["data_bytes"] == m["transitions"] * (2 * 105 + 8 + 2) * 4
     assert "## 5. Replay server memory" in md
+    # 6. every algorithm's update against its floor, with FLOOR.md beside the results
+    assert set(res["floor"]["cases"]) == {"td3", "sac-v1", "sac-v2", "dqn"}
+    assert all(positive(c["summary"]["cpu"]["ratio"]) for c in res["floor"]["cases"].values())
+    assert "## 6. The update against its floor" in md and (tmp_path / "FLOOR.md").is_file()

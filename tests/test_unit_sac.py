@@ -17,7 +17,7 @@ import pytest
 import torch
 from torch.distributions import Normal, TanhTransform, TransformedDistribution
 
-from learner.nets import Batch, Critic, policy_distance
+from learner.nets import Batch, Critic, TwinCritic, policy_distance
 from learner.sac import (
     LOG_STD_MAX,
     LOG_STD_MIN,
@@ -836,7 +836,7 @@ def test_sac2_defaults_and_initial_state():
     assert all(o.defaults["fused"] for o in (agent.policy_opt, agent.critic_opt, agent.alpha_opt))
     # the same policy class as SAC's: acting, evaluation and the env process work unchanged
     assert type(agent.policy) is GaussianPolicy and type(agent.ref) is GaussianPolicy
-    assert type(agent.critic) is Critic and type(agent.critic_t) is Critic
+    assert type(agent.critic) is TwinCritic and type(agent.critic_t) is TwinCritic
     assert not hasattr(agent, "value")  # no V net in the later SAC
     a = explore_action(agent.policy, np.zeros(OBS, np.float32), np.random.default_rng(0))
     assert a.shape == (ACT,) and greedy_action(agent.policy, np.zeros(OBS, np.float32)).shape == (ACT,)

@@ -314,10 +314,14 @@ def main() -> int:
         res["replay"] = run_replay_bench(cfg.quick, rate=ours, log=log)
     res["scaling"] = scaling_rows(cfg, log)
     if cfg.floor:
+        import contextlib
+
         from bench import floor
 
-        res["floor"] = floor.main([*(["--quick"] if cfg.quick else []), "--out", str(cfg.out.parent / "FLOOR.md"),
-                                   "--json-out", str(cfg.out.parent / "floor.json")])
+        with contextlib.redirect_stdout(sys.stderr):  # its own table goes to FLOOR.md; stdout is RESULTS.md's
+            res["floor"] = floor.main([*(["--quick"] if cfg.quick else []), "--out",
+                                       str(cfg.out.parent / "FLOOR.md"), "--json-out",
+                                       str(cfg.out.parent / "floor.json")])
     md = markdown(cfg, res, time.monotonic() - t0)
     print(md, end="")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)

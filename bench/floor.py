@@ -453,6 +453,7 @@ def measure_case(case: Case, cfg: FloorConfig, log: Callable[[str], None]) -> tu
     for t in timed.values():
         t.warm(cfg.warmup, cfg.seconds)
     flops = counted_flop(case, rc)
+    profile_shares = profile_update(algo, batches, cycle, 2 if cfg.quick else 25)
     info: dict[str, Any] = {
             "env": case.env, "obs_dim": case.dims.obs_dim, "act_dim": case.out_dim, "hidden": list(rc.hidden),
             "batch_size": rc.batch_size, "policy_delay": rc.policy_delay if case.algo == "td3" else None,
@@ -460,10 +461,42 @@ def measure_case(case: Case, cfg: FloorConfig, log: Callable[[str], None]) -> tu
             "products": [dataclasses.asdict(p) | {"shape": p.shape} for p in count.products],
             "largest": {"shape": big.shape, "macs": big.macs},
             "flop_counter": {"per_update": flops, "flop": sum(sum(u.values()) for u in flops) / len(flops)},
-            "window_items": {k: t.n for k, t in timed.items()}}
+            "window_items": {k: t.n for k, t in timed.items()}, "profile": profile_shares}
     log(f"{case.name}: {count.macs / 1e6:.3f} M MACs per update; FlopCounterMode "
         f"{info['flop_counter']['flop'] / 1e6:.3f} M FLOP against 2 x MAC = {count.flop / 1e6:.3f} M")
     return info, timed
+
+
+# What the profile's ops are, for "where the time goes": torch.profiler's self CPU time per op, grouped.
+PROFILE_GROUPS = {
+    "matrix products": ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm"),
+    "Adam and the target lerp": ("aten::_fused_adam_", "aten::lerp_", "aten::_foreach_lerp_"),
+}
+PROFILE_OTHER_OPS = "elementwise, reductions, copies, views"
+PROFILE_REST = "autograd engine, Python, dispatch"
+
+
+def profile_update(algo: Algorithm, batches: list[Batch], cycle: int, cycles: int) -> dict[str, float]:
+    """Shares of one update's time by kind of work, from torch.profiler over `cycles` cycles: the matrix
+    products, Adam and the lerp, the other aten ops (their self CPU time), and the rest (the
+    profiled wall time no aten op accounts for: the autograd engine's bookkeeping, Python, dispatch).
+    The profiler slows small ops more than big ones, so the shares lean towards the rest."""
+    from torch.profiler import ProfilerActivity, profile
+
+    run = _updates(algo, batches)
+    run(cycle)  # warm
+    t0 = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        run(cycle * cycles)
+    wall = time.perf_counter() - t0
+    groups = dict.fromkeys([*PROFILE_GROUPS, PROFILE_OTHER_OPS], 0.0)
+    for ev in prof.key_averages():
+        if not ev.key.startswith("aten::"):
+            continue  # annotations (Optimizer.step, autograd::engine...): their self time is the rest
+        group = next((g for g, ops in PROFILE_GROUPS.items() if ev.key in ops), PROFILE_OTHER_OPS)
+        groups[group] += ev.self_cpu_time_total / 1e6
+    groups[PROFILE_REST] = max(wall - sum(groups.values()), 0.0)
+    return {k: v / wall for k, v in groups.items()}
 
 
 def _quartiles(xs: list[float]) -> list[float]:
@@ -622,6 +655,10 @@ def render(res: dict) -> str:
             "| part | MACs per update | share |", "|---|---|---|",
         ]
         lines += [f"| {part} | {_m(v)} | {v / c['macs']:.1%} |" for part, v in c["parts"].items()]
+        lines += ["", "Where the time goes (torch.profiler over real updates; each share applied to the update's "
+                  "median time; the profiler slows small ops most, so the last rows read high):", "",
+                  "| work | share | ms per update |", "|---|---:|---:|"]
+        lines += [f"| {k} | {v:.1%} | {v * s['update_ms']:.2f} |" for k, v in c["profile"].items()]
         lines += ["", "By kind: " + "; ".join(f"{k} {_m(v)} ({v / c['macs']:.1%})" for k, v in c["kinds"].items())
                   + "."]
     return "\n".join(lines) + "\n"

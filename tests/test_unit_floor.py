@@ -123,8 +123,12 @@ def test_quick_run_writes_a_row_per_algorithm(tmp_path):
     assert "Goal: update time / floor ≤ 1.3 for TD3 and SAC." in md
     assert "What is counted" in md and "torch 2" in md and "1 thread" in md and "python -m bench.floor --quick" in md
     assert set(res["cases"]) == set(CASES)
+    assert md.count("Where the time goes") == len(CASES)
     for name, c in res["cases"].items():
         assert md.count(f"| {name} | ") == 1
+        shares = c["profile"]
+        assert set(shares) >= {"matrix products", "Adam and the target lerp"} and sum(shares.values()) <= 1.0001
+        assert shares["matrix products"] > 0  # every update multiplies matrices
         assert c["flop_counter"]["flop"] == c["flop"] == 2 * c["macs"]
         for clock in ("cpu", "wall"):
             s = c["summary"][clock]

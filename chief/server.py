@@ -150,7 +150,10 @@ class Chief:
         self.learners.alive.refresh()
         return not self.learners.running() and self.learners.any_done()
 
-    def finish(self) -> int:
+    def finish(self, gone: bool = False) -> int:
+        """The end of the run: the last curve rows, the exit message, the final policies. 0 when the
+        counted environment steps reached the budget; 1 when they did not, or when every learner has
+        been gone for --peer-timeout (`gone`: then the exit message says so, whatever was counted)."""
         # An evaluation published just before a learner's final status can still be on its way:
         # the curve waits for every one the statuses promise (at most a few seconds).
         deadline = time.monotonic() + 10.0
@@ -162,9 +165,10 @@ class Chief:
         self._final_best = self.current_best()  # eso, drl, single: picked once, here (section 4.3)
         self.phase = "done"
         self.pub_status.put(self.status().encode())
-        self.pub_control.put(Control(command="exit", reason="budget reached" if total >= self.cfg.env_steps
-                                     else "no learner left", expected_transitions=self.learners.transitions_sent())
-                             .encode())
+        reason = ("every learner gone for --peer-timeout" if gone
+                  else "budget reached" if total >= self.cfg.env_steps else "no learner left")
+        self.pub_control.put(Control(command="exit", reason=reason,
+                                     expected_transitions=self.learners.transitions_sent()).encode())
         self.write_results()
         self.exports.final(self.learners.steps_at)
         secs = self.run_seconds()
@@ -174,7 +178,7 @@ class Chief:
         if total < self.cfg.env_steps:
             log.error("the run ended with %d of %d env steps", total, self.cfg.env_steps)
             return 1
-        return 0
+        return 1 if gone else 0
 
     def save(self) -> None:
         chief_checkpoint.save(self)
@@ -210,7 +214,7 @@ class Chief:
                     last_running = time.monotonic()
                 elif time.monotonic() - last_running > self.cfg.peer_timeout:
                     log.error("no learner alive for %.0f s", self.cfg.peer_timeout)
-                    return self.finish() or 1
+                    return self.finish(gone=True)
             now = time.monotonic()
             if now >= next_status:
                 self.pub_status.put(self.status().encode())

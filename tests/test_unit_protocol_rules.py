@@ -296,6 +296,18 @@ def test_budget_reached_means_the_counted_env_steps_reach_the_budget(steps, reas
     assert [(c.command, c.reason, c.expected_transitions) for c in controls] == [("exit", reason, sum(steps))]
 
 
+def test_every_learner_gone_for_the_peer_timeout_ends_with_1_and_says_why():
+    # Even when the counted steps reached the budget: learners that vanish without a "done" are a
+    # failure of the run, and the exit message says which end it was.
+    cfg = cfg_of(2)
+    learners = learners_of(FakeSession(), 2)
+    for i in range(2):
+        learners.status(i, status(i, "run", t=1500, env_steps=1500))
+    controls: list[Control] = []
+    assert Chief.finish(chief_ns(learners, cfg, controls), gone=True) == 1
+    assert [c.reason for c in controls] == ["every learner gone for --peer-timeout"]
+
+
 # --- 5: reports ----------------------------------------------------------------------------------
 
 def test_ref_period_is_not_checked_and_a_report_of_an_ended_period_is_dropped():

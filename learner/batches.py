@@ -21,7 +21,8 @@ log = logging.getLogger("learner")
 
 # A reply carries the mini-batches of at least this many updates: at 1 update per time step a query
 # per step cost ~5% of the step (bench/NOTES.md). Each is still drawn uniformly from D when the server
-# answers, a few time steps before it is used.
+# answers, before it is used: with --prefetch 2, 2 time steps before at N = 4 (a reply covers a step),
+# 8-11 at N = 1 (a reply covers 4 steps). Algorithm 1 draws at the update itself (experiments/serial.py).
 MIN_REPLY_BATCHES = 4
 
 

@@ -12,8 +12,9 @@ GIL: measured slower); a process can:
 The child reads phi^i only between `act` and the reply, and the learner writes it only outside
 that window, so a_t comes from the policy as it stood after step t-1's updates: the same a_t as
 acting in-process. The updates' mini-batches were drawn from D before a_t existed (the sampler's
-prefetch), so they are the same either way. Same env, seeds, noise stream and transitions as the
-in-process path (tests/test_unit_envproc.py).
+prefetch); the one difference is that transition t is published after step t's updates rather than
+before them, so a query sent during them lacks one more of this learner's own newest transitions.
+Same env, seeds, noise stream and transitions as the in-process path (tests/test_unit_envproc.py).
 """
 
 from __future__ import annotations

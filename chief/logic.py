@@ -69,3 +69,15 @@ def stop_time_step(period_t: int, env_steps_done: int, budget: int, alive: int) 
     if remaining <= 0 or alive <= 0:
         return period_t
     return period_t + -(-remaining // alive)
+
+
+def spread_time_step(t_running: Mapping[int, int], env_steps_done: int, budget: int) -> int:
+    """The time step at which the running learners, now at the time steps `t_running`, have together
+    spent the rest of the budget: the t_stop with sum_i (t_stop - t_i) = budget - env_steps_done,
+    rounded up. For methods without a period step (eso, drl), whose learners are never at one t."""
+    remaining = budget - env_steps_done
+    if not t_running:
+        return 0
+    if remaining <= 0:
+        return max(t_running.values())
+    return -(-(remaining + sum(t_running.values())) // len(t_running))

@@ -6,12 +6,13 @@ time step at which the learners stop (the budget, shared among those running).""
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
 
 from chief.learners import Learners
-from chief.logic import period_distances, stop_time_step
+from chief.logic import period_distances, spread_time_step, stop_time_step
 from chief.methods import ChiefMethod
 from chief.records import RunRecords
 from proto import DistanceReport, Guide, PolicyReply, RunConfig
@@ -21,13 +22,15 @@ log = logging.getLogger("chief")
 
 class Periods:
     def __init__(self, cfg: RunConfig, learners: Learners, method: ChiefMethod, records: RunRecords,
-                 fetch_policy: Callable[[int, int | None], PolicyReply | None], send: Callable[[Guide], None]):
+                 fetch_policy: Callable[[int, int | None], PolicyReply | None], send: Callable[[Guide], None],
+                 announce: Callable[[Guide], None] | None = None):
         self.cfg = cfg
         self.learners = learners
         self.method = method
         self.records = records
         self.fetch_policy = fetch_policy  # (learner, period or None) -> its snapshot, or None
         self.send = send  # puts a guide on the wire (or only keeps it for queries: ChiefMethod.periods)
+        self.announce = announce or send  # on the wire whatever the method (respread)
         self.reports: dict[int, dict[int, DistanceReport]] = collections.defaultdict(dict)
         self.first_seen: dict[int, float] = {}
         self.beta = cfg.beta_init
@@ -36,10 +39,28 @@ class Periods:
         self.d_best: float | None = None
         self.d_change: float | None = None
         self.guide: Guide | None = None
+        self._running: set[int] | None = None  # the running learners the last t_stop was spread over
 
-    def publish(self, g: Guide) -> None:
+    def publish(self, g: Guide, announce: bool = False) -> None:
         self.guide = g
-        self.send(g)
+        (self.announce if announce else self.send)(g)
+
+    def respread(self) -> None:
+        """eso and drl have no period step to move t_stop: whenever the running learners change (one
+        died, finished, or came back), guide 0 goes out again with the t_stop at which those running
+        spend what is left of the budget, so a dead learner's share is spent by the others (learners
+        take a guide of the same period with another t_stop)."""
+        running = self.learners.running()
+        if running == self._running or self.guide is None:
+            return
+        self._running = running
+        if not running:
+            return
+        t_stop = spread_time_step({i: self.learners.view[i].t for i in running}, self.learners.env_steps(),
+                                  self.cfg.env_steps)
+        if t_stop != self.guide.t_stop:
+            log.info("learners %s run on: t_stop %d -> %d", sorted(running), self.guide.t_stop, t_stop)
+            self.publish(dataclasses.replace(self.guide, t_stop=t_stop), announce=True)
 
     def add(self, i: int, msg: DistanceReport) -> bool:
         """Keep learner i's report; False for one of a period that has ended (sent again by the

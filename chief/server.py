@@ -56,7 +56,8 @@ class Chief:
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, self.learners.live, self.drain,
                                           lambda: self.periods.guide, self.stop)
-        self.periods = Periods(cfg, self.learners, self.method, self.records, self.fetch_policy, self._send_guide)
+        self.periods = Periods(cfg, self.learners, self.method, self.records, self.fetch_policy, self._send_guide,
+                               lambda g: self._send_guide(g, announce=True))
         self.phase = "start"
         self.started_at = time.monotonic()
         self.t0_run: float | None = None
@@ -96,12 +97,12 @@ class Chief:
         """A restored chief answers guide queries with its checkpoint's guide until it publishes the next."""
         self._guide_bytes = g.encode()
 
-    def _send_guide(self, g: Guide) -> None:
+    def _send_guide(self, g: Guide, announce: bool = False) -> None:
         self._guide_bytes = g.encode()
-        if self.method.periods:
+        if self.method.periods or announce:
             self.pub_guide.put(self._guide_bytes)
-        # eso, drl, single: no guide is ever published. Guide 0 (phi^init, t_stop) is still the
-        # answer to a learner's start query: when the run starts and how long it runs.
+        # eso, drl, single: guide 0 (phi^init, t_stop) is the answer to a learner's start query: when
+        # the run starts and how long it runs; it goes out again only with a new t_stop (respread).
 
     # --- the run ---------------------------------------------------------------------------------
     def start(self) -> bool:
@@ -206,8 +207,10 @@ class Chief:
                     self.out(period_line(self.periods.end(k), self.curve.best_eval()))
                     self.save()  # after every period step (docs/design.md, "Checkpoints")
                     k += 1
-                if not self.method.periods and time.monotonic() - self._saved_at > CHECKPOINT_S:
-                    self.save()
+                if not self.method.periods:
+                    self.periods.respread()
+                    if time.monotonic() - self._saved_at > CHECKPOINT_S:
+                        self.save()
                 if self.finished():
                     return self.finish()
                 if self.learners.live():

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
+import signal
 import threading
 
 import pytest
-from conftest import finish, local_sh
+from conftest import finish, learner_pid, local_sh
 
 from proto import DistanceReport, Keys, PolicyReply, RejectCounter, params_digest
 
@@ -69,6 +71,25 @@ def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
     assert f"best learner {final.best}" in out
     for i in range(n):
         assert "policy reloaded" not in log_of(tmp_path / run, i)
+
+
+def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_run):
+    # No period step moves t_stop in eso: the chief sends guide 0 again with the t_stop at which the
+    # learners still running spend the rest of the budget (docs/design.md, "eso, drl, single").
+    run, n, budget = "it-eso-kill", 2, 2400
+    p, obs = observed_run(run, n, budget, "--method", "eso", "--restarts", "0")
+    obs.wait(lambda: any(r["learner"] == 1 and r["t"] >= 300 for st in obs.chief[-1:] for r in st.learners),
+             120, "learner 1 at t = 300")
+    os.kill(learner_pid(run, endpoint, 1), signal.SIGKILL)
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "no learner left"
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    final = obs.chief[-1]
+    rows = {r["learner"]: r for r in final.learners}
+    assert final.env_steps >= budget and rows[1]["alive"] is False
+    assert rows[0]["t"] > budget // n  # learner 0 ran past its own share
+    with obs.lock:
+        assert set(obs.guides) == {0} and obs.guides[0].t_stop > budget // n  # guide 0 again, t_stop moved
 
 
 def test_drl_actors_act_with_the_learners_published_policy(tmp_path, observed_run):

@@ -432,3 +432,42 @@ def test_episodes_count_when_they_arrive_whatever_their_t():
     h.periods.end(2)
     assert h.guides[-1].best == 0  # mean(5, 100) > 6
 
+
+
+# --- eso and drl: a dead learner's share of the budget -----------------------------------------------
+
+def test_spread_time_step_shares_what_is_left_among_learners_at_different_t():
+    from chief.logic import spread_time_step
+
+    # 500 steps left, learners at 100 and 120: both stop at 360, (360 - 100) + (360 - 120) = 500.
+    assert spread_time_step({0: 100, 1: 120}, 1000, 1500) == 360
+    assert spread_time_step({0: 100, 1: 121}, 1000, 1500) == 361  # rounded up: never short of the budget
+    assert spread_time_step({0: 700, 1: 650}, 1600, 1500) == 700  # spent already: stop now
+    assert spread_time_step({}, 0, 1500) == 0
+
+
+def test_without_periods_a_dead_learners_share_goes_to_the_others():
+    # eso, drl: no period step moves t_stop, so the chief sends guide 0 again with a new t_stop when the
+    # running learners change, on the wire (learners take a guide of the same period with another t_stop).
+    from chief.methods.eso import ESO
+
+    cfg = cfg_of(2)  # 3000 env steps: t_stop 1500 each
+    learners = learners_of(FakeSession(), 2)
+    quiet: list[Guide] = []
+    loud: list[Guide] = []
+    periods = Periods(cfg, learners, ESO(), SimpleNamespace(period_row=lambda row: None), None, quiet.append,
+                      loud.append)
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1500))
+    for i in range(2):
+        learners.status(i, status(i, "run", t=400, env_steps=400))
+    periods.respread()
+    assert len(quiet) == 1 and loud == []  # both running, as at the start: nothing to change
+    learners.alive._set(1, False)  # learner 1 dies at t = 400
+    periods.respread()
+    (g,) = loud
+    assert (g.period, g.t_stop) == (0, 400 + (3000 - 800))  # learner 0 alone spends the 2200 left
+    periods.respread()
+    assert len(loud) == 1  # the same learners: not sent again
+    learners.alive._set(1, True)  # it is back (restarted from a checkpoint at t = 400)
+    periods.respread()
+    assert loud[-1].t_stop == 1500  # shared by two again

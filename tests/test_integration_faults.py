@@ -21,7 +21,7 @@ CHECKPOINTS = ["--checkpoint-steps", "200", "--snapshot-every", "2"]
 
 
 def _curve_is_continuous(folder, budget: int) -> None:
-    """One row per evaluation index, none twice, steps that only grow, the last at the budget."""
+    """One row per evaluation index, none twice, steps that only grow, the last at the run's steps."""
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert [int(r["index"]) for r in rows] == list(range(1, len(rows) + 1)), [r["index"] for r in rows]
     steps = [int(r["env_steps"]) for r in rows]
@@ -50,8 +50,11 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     assert code == 0, out[-4000:]
     for name, _, _ in victims:
         assert f"{name} exited with -9; starting it again from its checkpoint" in out, out[-4000:]
-    assert f"done: {budget} of {budget} env steps" in out
-    _curve_is_continuous(tmp_path / run, budget)
+    # t_stop shares what is left among the running learners rounded up (chief/logic.py), so after the
+    # restarts the run may end up to n - 1 steps past its budget; never short of it.
+    done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+    assert budget <= done < budget + n, out[-2000:]
+    _curve_is_continuous(tmp_path / run, done)
     # The restarted chief took up the run where its checkpoint left it, and the learner its own.
     assert "resumed run it-faults from its checkpoint" in (tmp_path / run / "chief.log").read_text()
     assert "resumed from its checkpoint at t = " in (tmp_path / run / "learner1.log").read_text()
@@ -59,7 +62,7 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     assert "resumed D from its snapshot" in replay_log
     # The loss bound: none. What the killed server had taken after its last snapshot, the learners still
     # held and sent again to the restarted one (learner/experience.py); D ends with every env step.
-    assert re.findall(r"final: size \d+, inserts (\d+)", replay_log)[-1] == str(budget), replay_log[-2000:]
+    assert re.findall(r"final: size \d+, inserts (\d+)", replay_log)[-1] == str(done), replay_log[-2000:]
     assert "promised transitions arrived" not in replay_log
 
 

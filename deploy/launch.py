@@ -131,7 +131,7 @@ class Run:
 
 
 def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
-    if any(a == "--id" or a.startswith("--id=") for a in argv):
+    if _on_command_line(argv, "--id"):
         fail(f"--id is chosen by {prog} (0..N-1)", EXIT_BAD_INPUT)
     cfg = parse(RunConfig, DESCRIPTION, argv, prog=prog)
     from learner.checks import refuse_bad_input
@@ -157,10 +157,13 @@ def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
         return EXIT_INTERRUPTED
 
 
+def _on_command_line(argv: list[str], flag: str) -> bool:
+    return any(a == flag or a.startswith(flag + "=") for a in argv)
+
+
 def _given(argv: list[str], cfg: RunConfig, key: str) -> bool:
     """Whether the run's `key` was chosen by the user: a flag on the command line or a key of its --config."""
-    flag = "--" + key.replace("_", "-")
-    if any(a == flag or a.startswith(flag + "=") for a in argv):
+    if _on_command_line(argv, "--" + key.replace("_", "-")):
         return True
     if cfg.config is None:
         return False
@@ -183,26 +186,25 @@ def place(cfg: RunConfig, argv: list[str]) -> tuple[list[str], bool]:
       config.json, where the watcher and the play command find it.
     """
     taken = lambda: (cfg.run_path() / "config.json").exists() and not cfg.resume  # noqa: E731
-    on_command_line = any(a == "--run" or a.startswith("--run=") for a in argv)
-    if taken() and on_command_line:
+    named = _given(argv, cfg, "run")  # on the command line or in the --config file
+    if taken() and _on_command_line(argv, "--run"):
         fail(f"{cfg.run_path()} holds run {cfg.run} already: --resume to go on with it, or another --run "
              f"(a new name, or none for a fresh one)", EXIT_BAD_INPUT)
-    if cfg.resume and not _given(argv, cfg, "run"):
+    if cfg.resume and not named:
         fail("--resume goes on with a run: name it (--run NAME, or --config <run-dir>/NAME/config.json)",
              EXIT_BAD_INPUT)
-    if not _given(argv, cfg, "run") or taken():
+    if not named or taken():
         # No name given, or a --config file's (a run's config.json repeated): a fresh folder.
         old = cfg.run
-        stem = f"{cfg.default_run_name()}__{time.strftime('%Y%m%d-%H%M%S')}" if not _given(argv, cfg, "run") \
-            else cfg.run
+        stem = cfg.run if named else f"{cfg.default_run_name()}__{time.strftime('%Y%m%d-%H%M%S')}"
         cfg.run, n = stem, 1
         while taken():
             n += 1
             cfg.run = f"{stem}-{n}"
-        if _given(argv, cfg, "run") and cfg.run != old:
+        if named and cfg.run != old:
             _say(f"{Path(cfg.run_dir) / old} holds run {old} already: this run is {cfg.run} "
                  f"(--resume goes on with {old})")
-    ours = not any(a == "--endpoint" or a.startswith("--endpoint=") for a in argv) and cfg.listen is None
+    ours = not _on_command_line(argv, "--endpoint") and cfg.listen is None
     if ours:
         cfg.endpoint = free_endpoint(cfg.endpoint)
     cfg.run_path().mkdir(parents=True, exist_ok=True)

@@ -358,10 +358,10 @@ def test_the_chief_waits_for_every_live_learner_that_is_not_done():
 
 
 def test_the_chief_goes_on_barrier_timeout_after_the_first_report():
-    h = Harness(n=2, barrier_timeout=0.05)
+    h = Harness(n=2, barrier_timeout=60.0)
     h.reports(1, {0: 0.1})
     assert not h.periods.ready(1)
-    time.sleep(0.1)
+    h.periods.first_seen[1] -= 61.0  # the first report arrived more than --barrier-timeout ago
     assert h.periods.ready(1)
 
 

@@ -14,10 +14,11 @@ import dataclasses
 import difflib
 import json
 import sys
-import types
 import typing
 from pathlib import Path
 from typing import Any, Literal
+
+from proto.messages import union_member
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -84,13 +85,11 @@ def load(path: str | Path, cls: type) -> dict[str, Any]:
 
 def convert(value: Any, tp: Any) -> Any:
     """`value` as type `tp` (a field's type hint), or TypeError/ValueError saying what it must be."""
+    union = union_member(tp)
+    if union is not None:
+        member, optional = union
+        return None if value is None and optional else convert(value, member)
     origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return convert(value, inner[0])
     if origin is Literal:
         choices = typing.get_args(tp)
         if value not in choices or isinstance(value, bool):

@@ -76,14 +76,22 @@ def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
 
 # --- the generic codec ---------------------------------------------------------------------------
 
+def union_member(tp: Any) -> tuple[Any, bool] | None:
+    """For a Union type hint (`X | None`): its first member other than None, and whether None is one of
+    its members; None for any other hint. Decoding here and the --config file (proto/configfile.py)
+    take optional fields alike."""
+    if typing.get_origin(tp) not in (typing.Union, types.UnionType):
+        return None
+    args = typing.get_args(tp)
+    return next(a for a in args if a is not type(None)), type(None) in args
+
+
 def _check_scalar(kind: str, name: str, tp: Any, value: Any, finite: bool) -> Any:
+    union = union_member(tp)
+    if union is not None:
+        member, optional = union
+        return None if value is None and optional else _check_scalar(kind, name, member, value, finite)
     origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        return _check_scalar(kind, name, inner[0], value, finite)
     if tp is np.ndarray:
         return _dec_array(kind, name, value, finite)
     if tp is bool:

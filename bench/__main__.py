@@ -46,6 +46,8 @@ class BenchConfig:
     """Measuring window of each run of rows 1, 2 and 4, after its warm-up."""
     scaling: tuple[int, ...] = (1, 2, 4, 8)
     """Learner counts N of row 4."""
+    warmup_updates: int = 200
+    """Updates every learner of a system run has done before its measuring window opens."""
     peer: bool = True
     """Row 2 (needs stable-baselines3: pip install -c constraints.txt -e '.[bench]')."""
     replay: bool = True
@@ -61,7 +63,9 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         if self.quick:
-            self.reps, self.seconds, self.scaling, self.retries = 1, 3.0, (1, 2), 0
+            # N = 1 of row 4 is row 1's "1 update per time step" run again: the quick check runs N = 2 only.
+            self.reps, self.seconds, self.scaling, self.retries = 1, 3.0, (2,), 0
+            self.warmup_updates = 20
 
 
 def machine() -> str:
@@ -126,7 +130,7 @@ def learner_rows(cfg: BenchConfig, log) -> dict:
             before = tight()
             pairs = {}
             for name, extra in configs.items():
-                s = system_run(1, cfg.seconds, cfg.env, extra, log=log)
+                s = system_run(1, cfg.seconds, cfg.env, extra, warmup_updates=cfg.warmup_updates, log=log)
                 rows.append({"what": "system", "config": name, "rep": rep, **s})
                 after = tight()
                 pairs[name] = (s["updates_per_s"], (before["updates_per_s"] + after["updates_per_s"]) / 2,
@@ -168,7 +172,8 @@ def scaling_rows(cfg: BenchConfig, log) -> list[dict]:
     rows = []
     cores = os.cpu_count() or 1
     for n in cfg.scaling:
-        s = system_run(n, cfg.seconds, cfg.env, log=log, start_timeout=300.0 + 30 * n)
+        s = system_run(n, cfg.seconds, cfg.env, warmup_updates=cfg.warmup_updates, log=log,
+                       start_timeout=300.0 + 30 * n)
         per = [p["updates_per_s"] for p in s["per_learner"].values()]
         rows.append({"learners": n, "env_steps_per_s": s["env_steps_per_s"], "updates_per_s": s["updates_per_s"],
                      "per_learner_updates_per_s": med(per), "updates_per_s_per_core": s["updates_per_s"] / cores,

@@ -47,10 +47,10 @@ def test_quick_benchmark_writes_every_row(tmp_path):
     assert all(positive(r["batches_per_s"]) and positive(r["p99_ms"]) and r["p50_ms"] <= r["p99_ms"]
                for r in rp["sampling"])
     assert "## 3. Replay server" in md
-    # 4. scaling, one row per N of the quick configuration.
-    assert [r["learners"] for r in res["scaling"]] == [1, 2]
+    # 4. scaling, one row per N of the quick configuration (N = 2: N = 1 is row 1's run).
+    assert [r["learners"] for r in res["scaling"]] == [2]
     assert all(positive(r["env_steps_per_s"]) and positive(r["updates_per_s"]) for r in res["scaling"])
-    assert "| 1 |" in md and "| 2 |" in md
+    assert "| 2 |" in md
     # 5. memory against the data's bytes.
     m = rp["memory"]
     assert m["env"] == "Ant-v5" and m["transitions"] > 0 and m["rss_bytes"] > m["rss_empty_bytes"] > 0

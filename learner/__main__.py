@@ -49,10 +49,12 @@ def main(args: list[str] | None = None) -> int:
         try:
             learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)
             learner.run(stop)
-        except PeerLost as exc:
-            fail(str(exc), EXIT_PEER_MISSING)
-        except EnvProcessError as exc:
-            fail(str(exc), 1)
+        except (PeerLost, EnvProcessError) as exc:
+            # After a signal these follow from it (its peers, or a child caught starting up, got it too):
+            # the learner still keeps the checkpoint the signal promises.
+            if not stop.is_set():
+                fail(str(exc), EXIT_PEER_MISSING if isinstance(exc, PeerLost) else 1)
+            log.info("after the signal: %s", exc)
         if stop.is_set():
             log.info("stopped by signal at t = %d", learner.t)
             learner.save()  # a run stopped by a signal resumes from here (--resume)

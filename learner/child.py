@@ -4,11 +4,18 @@ from __future__ import annotations
 
 
 def child_setup(name: str) -> None:
-    """Linux, in a learner's child process: the kernel kills it when the learner dies (even by
-    SIGKILL), and `name` is its name in ps/top (/proc/PID/comm)."""
+    """In a learner's child process: SIGINT is ignored, the kernel kills it when the learner dies (even
+    by SIGKILL; Linux), and `name` is its name in ps/top (/proc/PID/comm).
+
+    A Ctrl-C in a terminal (or the grid runner's SIGINT to a run's process group) reaches every process
+    of the group at once. Were the child to die of it, the learner's next time step would fail on the
+    dead pipe and the learner would exit without the checkpoint a signal promises; the learner ends its
+    children itself (stop_child) once it has stopped."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         import ctypes
-        import signal
 
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
@@ -27,5 +34,5 @@ def stop_child(proc, conn, timeout: float = 0.2) -> None:
     proc.join(timeout=timeout)
     if proc.is_alive():
         proc.kill()
-        proc.join(timeout=timeout)
+        proc.join(timeout=10.0)  # SIGKILL is certain; on a loaded machine the reaping can take a while
     conn.close()

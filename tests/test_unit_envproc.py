@@ -92,3 +92,22 @@ def test_a_dead_env_process_is_one_clear_error():
             proc.collect()
     finally:
         proc.close()
+
+
+def test_the_env_process_outlives_a_sigint_to_its_group():
+    """A Ctrl-C reaches the learner's whole process group: the child acts on, the learner stops it."""
+    import os
+    import signal
+
+    spec = ActingSpec(ENV, 0, 1, 2, TD3Acting(11, 3, (32,), 0.1))
+    proc = EnvProcess(spec, Actor(11, 3, spec.acting.hidden))
+    try:
+        os.kill(proc.proc.pid, signal.SIGINT)
+        for t in range(3):
+            proc.act(True, None, t)
+            a, nxt, *_ = proc.collect()
+            assert a.shape == (3,) and nxt.shape == (11,)
+        assert proc.proc.is_alive()
+    finally:
+        proc.close()
+    assert not proc.proc.is_alive()

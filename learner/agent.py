@@ -262,6 +262,9 @@ class Learner:
         log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
                  self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, self.t_stop, self.n_updates)
         try:
+            # A resumed learner's first updates sample D: what its checkpoint kept goes back in first
+            # (D may have come back without it, or empty: learner/experience.py).
+            self.experience.ensure_server(self.t, cfg.peer_timeout, stop)
             while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
                 obs = self._time_step(obs)
         except Stopped:

@@ -76,7 +76,8 @@ def save(learner: Learner) -> Path:
         "guide": g.encode() if g is not None else None,
         "acting_rng": me.rng.bit_generator.state,
         "action_space_rng": me.env.action_space.np_random.bit_generator.state,
-        "experience": {"episodes": me.experience.episodes, "last_reward": me.experience.last_reward},
+        "experience": {"episodes": me.experience.episodes, "last_reward": me.experience.last_reward,
+                       "unsnapshotted": me.experience.unsnapshotted()},
         "evaluations": {"index": me.evals.index, "last": me.evals.last} if me.evals is not None else None,
         "update_s": me.update_s,
     }
@@ -121,6 +122,7 @@ def restore(learner: Learner, state: dict) -> None:
     me.env.action_space.np_random.bit_generator.state = state["action_space_rng"]
     me.experience.episodes = state["experience"]["episodes"]
     me.experience.last_reward = state["experience"]["last_reward"]
+    me.experience.inherit(state["experience"].get("unsnapshotted", []))  # an older checkpoint has none
     if me.evals is not None and state["evaluations"] is not None:
         me.evals.index, me.evals.last = state["evaluations"]["index"], state["evaluations"]["last"]
     me.update_s = state["update_s"]

@@ -5,7 +5,11 @@ Nothing sent is lost to a lapse or to a restart of the replay server: the learne
 transition it sent after the last one the server's snapshot holds (the server's status says which:
 ReplayStatus.durable), and after the server was gone it sends again those the server has not taken
 (ReplayStatus.received) before anything new. The server drops what it already holds (the same
-incarnation and a t not above the last it took)."""
+incarnation and a t not above the last it took).
+
+What is kept goes into the learner's checkpoint too (`unsnapshotted`), so a whole run stopped hard
+(power, a killed session) and resumed loses nothing: the resumed learner sends again, before its
+first transition, what its predecessor had sent and the server's snapshot lacks (`inherit`)."""
 
 from __future__ import annotations
 
@@ -45,6 +49,8 @@ class Experience:
         self._return, self._length = 0.0, 0
         self.kept: collections.deque[tuple[int, bytes]] = collections.deque()  # (t, payload) not yet durable
         self.forgotten = 0  # kept ones dropped at KEEP_MAX: what a crash of the server could lose
+        # From the checkpoint this process went on from: (incarnation, [(t, payload)]) to send again.
+        self.inherited: list[tuple[str, list[tuple[int, bytes]]]] = []
         self._acks = threading.Condition()
         self._status: ReplayStatus | None = None
         self._statuses = 0
@@ -70,36 +76,74 @@ class Experience:
         while self.kept and self.kept[0][0] <= durable:
             self.kept.popleft()
 
+    def unsnapshotted(self) -> list[tuple[str, list[tuple[int, bytes]]]]:
+        """For the checkpoint: per incarnation, the transitions sent that no snapshot of D is known to
+        hold (this process's kept ones, and any inherited ones not sent again yet)."""
+        self._trim()
+        return [*self.inherited, (self.incarnation, list(self.kept))]
+
+    def inherit(self, groups: list[tuple[str, list[tuple[int, bytes]]]]) -> None:
+        """A resumed learner: what its predecessors kept, sent again before its first transition."""
+        self.inherited = [(inc, [(int(t), bytes(p)) for t, p in kept]) for inc, kept in groups if kept]
+
     def ensure_server(self, t: int, timeout: float, stop: threading.Event) -> None:
         """Before transition t: while the replay server is away (restarting, or this link lapsed) wait for
         it, at most `timeout` s (a transition published with no server would be lost); once it is back,
-        send again what it lost."""
-        if self.server.present and self.server.departures == self._departures_seen:
-            return
-        if not self.server.present:
-            log.warning("t = %d: the replay server of run %s is gone; waiting for it (at most %.0f s)", t,
-                        self.run, timeout)
-        if not self.server.wait(timeout, stop):
-            if stop.is_set():
-                raise Stopped
-            raise PeerLost(f"the replay server of run {self.run} has been gone for {timeout:.0f} s")
-        self._departures_seen = self.server.departures
-        log.info("t = %d: the replay server is back", t)
-        self.resend(timeout, stop)
+        send again what it lost. Before the first one of a resumed learner: what it inherited."""
+        if not (self.server.present and self.server.departures == self._departures_seen):
+            if not self.server.present:
+                log.warning("t = %d: the replay server of run %s is gone; waiting for it (at most %.0f s)", t,
+                            self.run, timeout)
+            if not self.server.wait(timeout, stop):
+                if stop.is_set():
+                    raise Stopped
+                raise PeerLost(f"the replay server of run {self.run} has been gone for {timeout:.0f} s")
+            self._departures_seen = self.server.departures
+            log.info("t = %d: the replay server is back", t)
+            self.resend(timeout, stop)
+        if self.inherited:
+            self.resend_inherited(timeout, stop)
 
-    def resend(self, timeout: float, stop: threading.Event) -> None:
-        """After the server was gone: wait for a status from it as it is now, then send again, in order,
-        what it has not taken. Nothing new is sent before, so the server sees each learner's t rising."""
+    def _fresh_status(self, timeout: float, stop: threading.Event, kept: int) -> ReplayStatus | None:
+        """A status the server sends after this call (so it reports what it holds now), or None after
+        `timeout` s."""
         with self._acks:
             n0 = self._statuses
             deadline = time.monotonic() + timeout
             while self._statuses == n0:
                 if stop.is_set() or time.monotonic() > deadline:
-                    log.warning("no status from the replay server: sending again all %d kept transitions",
-                                len(self.kept))
-                    break
+                    log.warning("no status from the replay server: sending again all %d kept transitions", kept)
+                    return None
                 self._acks.wait(0.2)
-            received = self._acknowledged(self._status if self._statuses > n0 else None, "received")
+            return self._status
+
+    def resend_inherited(self, timeout: float, stop: threading.Event) -> None:
+        """Send again what the checkpoint's incarnations kept and the restored server lacks: those after
+        the last t it took from that incarnation; all if it holds none of this learner's; none if it
+        holds a later incarnation's (that one sent them again before its own, so D has them)."""
+        st = self._fresh_status(timeout, stop, sum(len(k) for _, k in self.inherited))
+        for inc, kept in self.inherited:
+            holds = st.incarnations.get(str(self.i)) if st is not None else None
+            if holds is None:
+                received = -1
+            elif holds == inc:
+                received = st.received.get(str(self.i), -1) if st is not None else -1
+            else:
+                log.info("not sending %d transitions of incarnation %s again: the server holds a later one's",
+                         len(kept), inc)
+                continue
+            again = [payload for t, payload in kept if t > received]
+            for payload in again:
+                self._transition.put(payload)
+            self.resent += len(again)
+            log.info("sent again %d transitions of the checkpoint's incarnation %s the server's snapshot lacks "
+                     "(after t = %d)", len(again), inc, received)
+        self.inherited = []
+
+    def resend(self, timeout: float, stop: threading.Event) -> None:
+        """After the server was gone: wait for a status from it as it is now, then send again, in order,
+        what it has not taken. Nothing new is sent before, so the server sees each learner's t rising."""
+        received = self._acknowledged(self._fresh_status(timeout, stop, len(self.kept)), "received")
         again = [payload for t, payload in self.kept if t > received]
         for payload in again:
             self._transition.put(payload)

@@ -11,7 +11,7 @@ import signal
 import time
 
 import pytest
-from conftest import SMALL_RUN, finish, learner_pid, local_sh, module, pids_of, wait_gone
+from conftest import SMALL_RUN, finish, learner_pid, local_sh, module, pids_of, poll_until, wait_gone
 
 from proto.transport import token_present
 
@@ -142,3 +142,41 @@ def test_a_learner_at_the_barrier_ends_within_a_second_of_sigterm(tmp_path, endp
         assert _exits_within(victim, 1.5) < 1.5  # 1 s and the checkpoint it writes on its way out
     finally:
         os.kill(chief, signal.SIGCONT)
+
+
+def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path, endpoint, procs):
+    """Every process SIGKILLed (a power cut) before the buffer's first snapshot (due after 10^5 s), so D
+    comes back empty; the learner sends again every transition up to its checkpoint, which it kept
+    there, and D ends with one transition for each time step of the learner's final history."""
+    run, budget = "it-hard", 6000
+    folder = tmp_path / run
+    args = ["--learners", "1", "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+            "--run-dir", str(tmp_path), *SMALL_RUN, "--checkpoint-steps", "500", "--snapshot-every", "100000"]
+    p = local_sh(args)
+    procs.append(p)
+
+    def checkpointed() -> int:
+        marker = folder / "checkpoints" / "learner0" / "complete.json"
+        try:
+            return int(json.loads(marker.read_text())["t"])
+        except (OSError, ValueError, KeyError):
+            return -1
+
+    poll_until(lambda: checkpointed() >= 1000, 300, "learner 0's checkpoint at t = 1000")
+    os.killpg(p.pid, signal.SIGKILL)
+    p.wait()
+    assert not (folder / "checkpoints" / "replay" / "complete.json").exists()  # D has no snapshot
+    at = checkpointed()
+
+    again = local_sh([*args, "--resume"])
+    procs.append(again)
+    code, out = finish(again, timeout=600)
+    assert code == 0, out[-3000:]
+    log = (folder / "learner0.log").read_text()
+    assert f"resumed from its checkpoint at t = {at}" in log
+    sent = re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation \w+ the server's snapshot lacks "
+                      r"\(after t = -1\)", log)
+    assert sent == [str(at)], sent  # transitions 0 .. at-1, each once
+    final_t = int(re.findall(r"done at t = (\d+)", log)[-1])
+    size = int(re.findall(r"final: size (\d+)", (folder / "replay.log").read_text())[-1])
+    assert size == final_t, (size, final_t)

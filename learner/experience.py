@@ -65,9 +65,10 @@ class Experience:
                 self._statuses += 1
                 self._acks.notify_all()
 
-    def _acknowledged(self, st: ReplayStatus | None, field: str) -> int:
-        """The last t of this incarnation that the server reports in `field` ('received' or 'durable')."""
-        if st is None or st.incarnations.get(str(self.i)) != self.incarnation:
+    def _acknowledged(self, st: ReplayStatus | None, field: str, incarnation: str | None = None) -> int:
+        """The last t of this incarnation (or of `incarnation`) that the server reports in `field`
+        ('received' or 'durable')."""
+        if st is None or st.incarnations.get(str(self.i)) != (incarnation or self.incarnation):
             return -1
         return getattr(st, field).get(str(self.i), -1)
 
@@ -124,14 +125,11 @@ class Experience:
         st = self._fresh_status(timeout, stop, sum(len(k) for _, k in self.inherited))
         for inc, kept in self.inherited:
             holds = st.incarnations.get(str(self.i)) if st is not None else None
-            if holds is None:
-                received = -1
-            elif holds == inc:
-                received = st.received.get(str(self.i), -1) if st is not None else -1
-            else:
+            if holds is not None and holds != inc:
                 log.info("not sending %d transitions of incarnation %s again: the server holds a later one's",
                          len(kept), inc)
                 continue
+            received = self._acknowledged(st, "received", inc)  # -1 where it holds none of this learner's
             again = [payload for t, payload in kept if t > received]
             for payload in again:
                 self._transition.put(payload)

@@ -28,6 +28,11 @@ class LearnerView:
     # joiner's t, and later again if it took the run's clock from a guide: docs/design.md, "Liveliness and lapses").
     starts: dict[str, int] = field(default_factory=dict)
     credited: set[str] = field(default_factory=set)  # incarnations whose resume point was counted
+    # Per incarnation: how many of its transitions D owes, once a later incarnation went on from a
+    # checkpoint at `at`: all before `at` (they are in the buffer's snapshot or in that checkpoint, which
+    # sends them again), none from `at` on (they are taken again, and may have died with a buffer killed
+    # at the same time: docs/design.md, "Nothing lost at the buffer").
+    caps: dict[str, int] = field(default_factory=dict)
     t: int = 0
     ever_alive: bool = False
     evals: dict[int, float] = field(default_factory=dict)
@@ -53,6 +58,9 @@ class LearnerView:
             return
         self.credited.add(incarnation)
         before = [inc for inc in self.starts if inc != incarnation]
+        for inc in before:
+            cap = max(0, at - self.starts[inc])
+            self.caps[inc] = min(self.caps.get(inc, cap), cap)
         if not before:
             return
         last = max(before, key=lambda inc: self.starts[inc] + self.steps[inc])
@@ -69,6 +77,11 @@ class LearnerView:
             k = max(0, t - start)
             n += k if inc == running else min(k, self.steps[inc])
         return n
+
+    def promised(self) -> int:
+        """The transitions D must hold from this learner: what each incarnation sent, or, where a later
+        one went on from a checkpoint, its time steps before that checkpoint (see `caps`)."""
+        return sum(self.caps.get(inc, self.sent.get(inc, 0)) for inc in self.sent.keys() | self.caps.keys())
 
     def mean_reward(self) -> float | None:
         return sum(self.recent) / len(self.recent) if self.recent else None
@@ -113,8 +126,9 @@ class Learners:
     def env_steps(self) -> int:
         return sum(v.env_steps for v in self.view.values())
 
-    def transitions_sent(self) -> int:
-        return sum(sum(v.sent.values()) for v in self.view.values())
+    def transitions_promised(self) -> int:
+        """What the replay server must hold at the end (its exit message): LearnerView.promised, summed."""
+        return sum(v.promised() for v in self.view.values())
 
     def steps_at_period_end(self, period_reports: dict[int, DistanceReport], running: set[int]) -> int:
         at_report = {i: r.env_steps + sum(n for inc, n in self.view[i].steps.items() if inc != r.incarnation)

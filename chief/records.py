@@ -12,8 +12,12 @@ import collections
 import csv
 import json
 import os
+import threading
 from pathlib import Path
-from typing import IO
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from torch.utils.tensorboard import SummaryWriter
 
 HISTORY = 60  # curve rows and betas the chief's status carries for the watcher's charts
 
@@ -30,11 +34,15 @@ class RunRecords:
     def __init__(self, folder: Path, learners: int, resume_at: int | None = None):
         """`resume_at`: a chief restored from its checkpoint at that many environment steps appends to the
         files as they are (TensorBoard drops what an earlier chief wrote from that step on)."""
-        from torch.utils.tensorboard import SummaryWriter
-
         folder.mkdir(parents=True, exist_ok=True)
         self.learners = learners
-        self.tb = SummaryWriter(str(folder), flush_secs=5, purge_step=resume_at)
+        # The writer needs torch, seconds of imports at a chief's start, while its learners wait for it to
+        # appear: it is opened on a thread, and the first scalar (a period or an evaluation later) waits.
+        self._tb: SummaryWriter | None = None
+        self._tb_error: BaseException | None = None
+        self._tb_opening = threading.Thread(target=self._open_tb, args=(folder, resume_at), daemon=True,
+                                            name="tensorboard")
+        self._tb_opening.start()
         fresh = resume_at is None or not (folder / "curve.csv").is_file()
         self._curve = open(folder / "curve.csv", "w" if fresh else "a", newline="")
         self._csv = csv.writer(self._curve)
@@ -47,6 +55,22 @@ class RunRecords:
         self.recent_betas: collections.deque[float] = collections.deque(maxlen=HISTORY)
         if not fresh:
             self._recall(folder)
+
+    def _open_tb(self, folder: Path, resume_at: int | None) -> None:
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(folder), flush_secs=5, purge_step=resume_at)
+        except BaseException as exc:  # noqa: BLE001 (re-raised on the chief's thread, at the first use)
+            self._tb_error = exc
+
+    @property
+    def tb(self) -> SummaryWriter:
+        """The TensorBoard writer (torch.utils.tensorboard.SummaryWriter), once it is open."""
+        self._tb_opening.join()
+        if self._tb is None:
+            raise RuntimeError(f"the TensorBoard writer could not be opened: {self._tb_error!r}") from self._tb_error
+        return self._tb
 
     def _recall(self, folder: Path) -> None:
         """A resumed chief's history: the tails of the files it appends to (a torn last line is skipped)."""
@@ -97,6 +121,8 @@ class RunRecords:
         self.tb.add_scalar(f"learner{learner}/updates_per_s", updates_per_s, env_steps)
 
     def close(self) -> None:
-        self.tb.close()
+        self._tb_opening.join()
+        if self._tb is not None:
+            self._tb.close()
         self._curve.close()
         self._periods.close()

@@ -169,7 +169,7 @@ class Chief:
         reason = ("every learner gone for --peer-timeout" if gone
                   else "budget reached" if total >= self.cfg.env_steps else "no learner left")
         self.pub_control.put(Control(command="exit", reason=reason,
-                                     expected_transitions=self.learners.transitions_sent()).encode())
+                                     expected_transitions=self.learners.transitions_promised()).encode())
         self.write_results()
         self.exports.final(self.learners.steps_at)
         secs = self.run_seconds()

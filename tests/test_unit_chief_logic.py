@@ -238,3 +238,41 @@ def test_a_learner_resumed_from_its_checkpoint_adds_the_steps_its_predecessor_to
     w.resumed("new", 400)
     w.count("new", 200, 600)
     assert w.env_steps == 633
+
+
+def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_checkpoint():
+    import collections
+
+    from chief.learners import LearnerView
+
+    # The grid's TD3 seed 1, as its chief heard it: A took t = 0..53168 and checkpointed at a Ctrl-C;
+    # B went on from 53169 and sent up to t = 71511 before everything was killed hard; C went on from
+    # B's checkpoint at t = 70000 (it resent B's 67572..69999 the snapshot lacked) and ran to 100000.
+    v = LearnerView(recent=collections.deque(maxlen=10))
+    v.count("A", 53169, 53169)
+    v.sent["A"] = 53169
+    v.count("B", 71512 - 53169, 71512)
+    v.resumed("B", 53169)
+    v.sent["B"] = 71512 - 53169
+    assert v.promised() == 71512  # nothing rewound yet: every transition sent is owed
+    v.count("C", 0, 70000)
+    v.resumed("C", 70000)
+    v.count("C", 30000, 100000)
+    v.sent["C"] = 30000  # new transitions only: the resent ones are B's
+    # B's 1,512 transitions from t = 70000 on are taken again by C: D owes one per time step, 100000.
+    assert sum(v.sent.values()) == 101512 and v.promised() == 100000
+    # The chief's last word of a process can be older than its checkpoint: what is owed before the
+    # checkpoint is what the successor's resend completes, not what the chief heard was sent.
+    v.sent["B"] = 70000 - 53169 - 7
+    assert v.promised() == 100000
+    # A successor from an older checkpoint than its predecessor's start voids all of that one.
+    w = LearnerView(recent=collections.deque(maxlen=10))
+    w.count("A", 500, 500)
+    w.sent["A"] = 500
+    w.count("B", 300, 700)
+    w.resumed("B", 400)
+    w.sent["B"] = 300
+    w.count("C", 0, 350)
+    w.resumed("C", 350)  # A's to 349 stand; B (from 400) is redone entirely
+    w.sent["C"] = 0
+    assert w.caps == {"A": 350, "B": 0} and w.promised() == 350

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 from proto import Keys, LearnerConfig
 from proto.runtime import (
     EXIT_INTERRUPTED,
@@ -19,9 +21,18 @@ from proto.runtime import (
 from proto.transport import close_session, wait_alive
 
 
+def _load_modules() -> None:
+    import learner.agent  # noqa: F401
+    import learner.envproc  # noqa: F401
+
+
 def main(args: list[str] | None = None) -> int:
     cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
     log = setup_logging(f"learner{cfg.id}")
+    # The learner's own modules (torch, gymnasium, MuJoCo: seconds) load while it checks its input and
+    # waits for its chief.
+    loading = threading.Thread(target=_load_modules, daemon=True, name="imports")
+    loading.start()
     from learner.checks import refuse_bad_input
 
     refuse_bad_input(cfg)  # before anything is started
@@ -40,6 +51,7 @@ def main(args: list[str] | None = None) -> int:
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
         refuse_if_foreign(session, cfg, cfg.peer_timeout, stop)
+        loading.join()
         from learner.agent import Learner
         from learner.envproc import EnvProcessError
         from learner.guides import PeerLost

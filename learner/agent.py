@@ -83,6 +83,11 @@ class Learner:
         self.param_shapes = {k: tuple(v.shape) for k, v in self.algo.policy.state_dict().items()}
         self.rng = np.random.default_rng(self.seeds.acting_noise)  # the acting streams, here or in the
         self.env.action_space.seed(self.seeds.actions)  # env process (envproc.py): the same seeds
+        # The env process starts now, so its start-up (an interpreter, torch, MuJoCo) overlaps the rest of
+        # this set-up and the handshake with the chief; run() resets its env once the run's t is known.
+        self.envproc: EnvProcess | None = (
+            EnvProcess(ActingSpec(cfg.env, self.seeds.actions, self.seeds.acting_noise, self.acting), self.algo.policy)
+            if env_process_wanted(cfg) else None)
 
         # Run state.
         self.incarnation = uuid.uuid4().hex[:12]
@@ -106,7 +111,6 @@ class Learner:
                                stop=self.stop)
         self.batches = BatchStream(self.sampler, per_reply, self.device, self.scale, cfg.peer_timeout)
         self.status = StatusReporter(self)
-        self.envproc: EnvProcess | None = None  # started with the run (learner/envproc.py)
         self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
                                   self.seeds.evaluation, self.links.evaluation)
                       if cfg.eval_every and self.method.evaluates() else None)
@@ -252,10 +256,7 @@ class Learner:
     def run(self, stop: threading.Event) -> None:
         cfg = self.cfg
         env_seed = self.seeds.env + self.t  # a restored learner starts a new episode, not the first one again
-        if env_process_wanted(cfg):
-            self.envproc = EnvProcess(ActingSpec(cfg.env, env_seed, self.seeds.actions, self.seeds.acting_noise,
-                                                 self.acting), self.algo.policy)
-        obs = self.envproc.initial if self.envproc is not None else self.env.reset(seed=env_seed)[0]
+        obs = self.envproc.reset(env_seed) if self.envproc is not None else self.env.reset(seed=env_seed)[0]
         if self.evals is not None:
             self.evals.index = (cfg.learners * self.t) // cfg.eval_every  # a late joiner's next one
         self.phase = "run"

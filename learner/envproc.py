@@ -37,10 +37,10 @@ class EnvProcessError(RuntimeError):
 
 @dataclass(frozen=True)
 class ActingSpec:
-    """What the child needs to act exactly as the learner would (learner/agent.py, Learner.run)."""
+    """What the child needs to act exactly as the learner would (learner/agent.py, Learner.run). The seed
+    of the first reset comes later (EnvProcess.reset): it depends on the t the run gives the learner."""
 
     env_id: str
-    env_seed: int  # first reset
     action_seed: int  # env.action_space.seed: the uniform actions before T_initial
     noise_seed: int  # the exploration stream (TD3's noise, SAC's samples, DQN's epsilon draws)
     acting: Acting  # the algorithm's policy module and exploration action
@@ -69,7 +69,10 @@ def _child(conn, spec: ActingSpec, flat: torch.Tensor) -> None:
         scale = action_scale(env.action_space)
         env.action_space.seed(spec.action_seed)
         rng = np.random.default_rng(spec.noise_seed)
-        obs = env.reset(seed=spec.env_seed)[0]
+        first = conn.recv()  # the first reset's seed (EnvProcess.reset), or None: stop before any step
+        if first is None:
+            return
+        obs = env.reset(seed=first)[0]
         conn.send(obs)
         while True:
             msg = conn.recv()
@@ -124,7 +127,12 @@ def bind_params(module: torch.nn.Module, flat: torch.Tensor) -> None:
 
 
 class EnvProcess:
-    """`s_0 = EnvProcess(spec, actor).initial`; then per time step `act(explore)` ... `collect()`."""
+    """`proc = EnvProcess(spec, actor)`, `s_0 = proc.reset(seed)`; then per time step `act(explore)` ...
+    `collect()`.
+
+    The constructor only starts the child (a fresh interpreter: its imports and the env take seconds),
+    so a learner starts it early and that time overlaps its handshake with the chief; `reset` is the
+    first wait for it."""
 
     def __init__(self, spec: ActingSpec, actor: torch.nn.Module):
         self.actor = actor
@@ -136,7 +144,14 @@ class EnvProcess:
         self.proc = ctx.Process(target=_child, args=(child, spec, self.flat), daemon=True, name="env")
         self.proc.start()
         child.close()
-        self.initial: np.ndarray = self._recv()
+
+    def reset(self, seed: int) -> np.ndarray:
+        """The first state s_0: the child's env reset with `seed` (once; it resets itself at episode ends)."""
+        try:
+            self.conn.send(seed)
+        except (OSError, ValueError):
+            raise EnvProcessError(f"the env process ended (exit code {self.proc.exitcode})") from None
+        return self._recv()
 
     def _recv(self):
         try:

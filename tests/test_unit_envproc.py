@@ -15,13 +15,16 @@ from learner.td3 import Actor
 ENV = "Hopper-v5"
 
 
+ENV_SEED = 7  # the first reset's
+
+
 def inline_steps(spec: ActingSpec, actor: Actor, explore: list[bool], changes: dict[int, int]) -> list[tuple]:
     """What Learner.run does without the env process (same seeds and streams)."""
     env = make_env(spec.env_id)
     env.action_space.seed(spec.action_seed)
     rng = np.random.default_rng(spec.noise_seed)
     scale = ActionScale(env.action_space)
-    obs = env.reset(seed=spec.env_seed)[0]
+    obs = env.reset(seed=ENV_SEED)[0]
     out = []
     for t, ex in enumerate(explore):
         if t in changes:
@@ -43,7 +46,7 @@ def perturb(actor: Actor, seed: int) -> None:
 
 
 def test_the_env_process_gives_the_in_process_transitions():
-    spec = ActingSpec(ENV, env_seed=7, action_seed=derived_seed(0, 1, 3), noise_seed=derived_seed(0, 1, 2),
+    spec = ActingSpec(ENV, action_seed=derived_seed(0, 1, 3), noise_seed=derived_seed(0, 1, 2),
                       acting=TD3Acting(11, 3, (64, 64), expl_noise=0.1))
     explore = [True] * 30 + [False] * 170  # T_initial = 30, then the policy plus noise
     changes = {40: 1, 41: 2, 100: 3}  # phi^i changes between time steps, as updates change it
@@ -56,7 +59,7 @@ def test_the_env_process_gives_the_in_process_transitions():
     proc = EnvProcess(spec, actor)
     try:
         env = make_env(ENV)
-        assert np.array_equal(proc.initial, env.reset(seed=spec.env_seed)[0])
+        assert np.array_equal(proc.reset(ENV_SEED), env.reset(seed=ENV_SEED)[0])
         got, ends = [], 0
         version = 0
         for t, ex in enumerate(explore):
@@ -82,9 +85,10 @@ def test_the_env_process_gives_the_in_process_transitions():
 
 
 def test_a_dead_env_process_is_one_clear_error():
-    spec = ActingSpec(ENV, 0, 1, 2, TD3Acting(11, 3, (32,), 0.1))
+    spec = ActingSpec(ENV, 1, 2, TD3Acting(11, 3, (32,), 0.1))
     proc = EnvProcess(spec, Actor(11, 3, spec.acting.hidden))
     try:
+        proc.reset(0)
         proc.proc.kill()
         proc.proc.join(10)
         with pytest.raises(EnvProcessError, match="env process ended"):
@@ -99,9 +103,10 @@ def test_the_env_process_outlives_a_sigint_to_its_group():
     import os
     import signal
 
-    spec = ActingSpec(ENV, 0, 1, 2, TD3Acting(11, 3, (32,), 0.1))
+    spec = ActingSpec(ENV, 1, 2, TD3Acting(11, 3, (32,), 0.1))
     proc = EnvProcess(spec, Actor(11, 3, spec.acting.hidden))
     try:
+        proc.reset(0)
         os.kill(proc.proc.pid, signal.SIGINT)
         for t in range(3):
             proc.act(True, None, t)

@@ -64,7 +64,7 @@ class BenchConfig:
     def __post_init__(self) -> None:
         if self.quick:
             # N = 1 of row 4 is row 1's "1 update per time step" run again: the quick check runs N = 2 only.
-            self.reps, self.seconds, self.scaling, self.retries = 1, 3.0, (2,), 0
+            self.reps, self.seconds, self.scaling, self.retries = 1, 1.5, (2,), 0
             self.warmup_updates = 20
 
 

@@ -419,8 +419,8 @@ def run_replay_bench(quick: bool, rate: float = 150.0, log=print) -> dict:
     """Run the whole replay benchmark; `quick`: a tiny configuration with every row type (< ~1 min)."""
     floor_envs: tuple[str, ...]
     if quick:  # every row type, the floor on one env only, no window run twice
-        prefill, memory_n, floor_envs = 10_000, 10_000, ("Hopper-v5",)
-        plan = Plan(rate, (1, 4), warmup=0.2, duration=1.0, retries=0)
+        prefill, memory_n, floor_envs = 3_000, 3_000, ("Hopper-v5",)
+        plan = Plan(rate, (1, 4), warmup=0.1, duration=0.5, retries=0)
     else:
         prefill, memory_n, floor_envs = 100_000, 1_000_000, tuple(SHAPES)
         plan = Plan(rate, (1, 4, 16, 32), warmup=0.5, duration=4.0, retries=24)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 
@@ -49,8 +50,11 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     rows = (out / "runs" / names[2] / "curve.csv").read_text().splitlines()
     assert [r.split(",")[1] for r in rows[1:]] == ["300", "600", "900", "1200"]
 
-    # Run 1 loses its marker (as if cut off): the next pass runs it alone, the others stay as they are.
+    # Run 1 loses its marker and its checkpoints (as if cut off before its first one: its chief also
+    # checkpoints every 30 s, which a slow machine reaches in a run this short): the next pass runs it
+    # alone, afresh, and the others stay as they are.
     (out / "runs" / names[1] / "complete.json").unlink()
+    shutil.rmtree(out / "runs" / names[1] / "checkpoints", ignore_errors=True)
     kept = {n: (out / "runs" / n / "curve.csv").stat().st_mtime_ns for n in (names[0], names[2])}
     p = _runner(grid, out)
     # Stopped while it runs: no process of the run outlives the runner, and the run stays incomplete.

@@ -166,7 +166,10 @@ class Server:
         with open(self.log_path, "w") as err:
             self.p = subprocess.Popen(
                 [PY, "-m", "replay", "--run", self.run, "--endpoint", self.endpoint, "--learners", str(LEARNERS),
-                 "--env", env, "--capacity", str(capacity), "--status-period", str(STATUS_PERIOD_S)],
+                 "--env", env, "--capacity", str(capacity), "--status-period", str(STATUS_PERIOD_S),
+                 # No chief runs here: a server that waits --peer-timeout (60 s) for one stops, and filling
+                 # the 10^6 transitions of the memory row takes longer than that on a slow machine.
+                 "--peer-timeout", "86400"],
                 cwd=ROOT, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT)
         procs.append(self.p)
         self.pid = self.p.pid

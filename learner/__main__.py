@@ -22,8 +22,7 @@ from proto.transport import close_session, wait_alive
 
 
 def _load_modules() -> None:
-    import learner.agent  # noqa: F401
-    import learner.envproc  # noqa: F401
+    import learner.agent  # noqa: F401  (and through it torch, gymnasium, MuJoCo, learner.envproc)
 
 
 def main(args: list[str] | None = None) -> int:

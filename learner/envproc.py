@@ -147,11 +147,14 @@ class EnvProcess:
 
     def reset(self, seed: int) -> np.ndarray:
         """The first state s_0: the child's env reset with `seed` (once; it resets itself at episode ends)."""
+        self._send(seed)
+        return self._recv()
+
+    def _send(self, msg) -> None:
         try:
-            self.conn.send(seed)
+            self.conn.send(msg)
         except (OSError, ValueError):
             raise EnvProcessError(f"the env process ended (exit code {self.proc.exitcode})") from None
-        return self._recv()
 
     def _recv(self):
         try:
@@ -176,10 +179,7 @@ class EnvProcess:
                 else:  # a GPU learner: one device-to-host copy per tensor
                     for v, p in zip(self.views, params, strict=True):
                         v.copy_(p)
-        try:
-            self.conn.send((explore, t))
-        except (OSError, ValueError):
-            raise EnvProcessError(f"the env process ended (exit code {self.proc.exitcode})") from None
+        self._send((explore, t))
 
     def collect(self) -> tuple[np.ndarray, np.ndarray, float, bool, bool, np.ndarray | None]:
         """(a_t as D stores it, s_{t+1}, r_t, terminated, truncated, the next episode's first state or None)."""

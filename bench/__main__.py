@@ -141,7 +141,9 @@ def learner_rows(cfg: BenchConfig, log) -> dict:
             if use_peer:
                 for loop_name, fn in (("learn", peer.sb3_td3_rate), ("train", peer.sb3_train_rate)):
                     st0, w0 = steal_seconds(), time.monotonic()
-                    r = fn(env_id=cfg.env, measure_updates=n_peer)
+                    # --quick checks that the rows run: a short warm-up and a small buffer will do.
+                    short = {"warmup": 20, **({"fill": 500} if loop_name == "train" else {})} if cfg.quick else {}
+                    r = fn(env_id=cfg.env, measure_updates=n_peer, **short)
                     rows.append({"what": f"sb3-{loop_name}", "rep": rep, **r,
                                  "steal_cores": (steal_seconds() - st0) / (time.monotonic() - w0)})
                     log(f"[rep {rep + 1}/{cfg.reps}] SB3 TD3 {loop_name}: {r['updates_per_s']:.1f} updates/s")

@@ -221,7 +221,10 @@ def test_no_period_step_before_t_initial(tmp_path, observed_run):
     report, no best learner, beta not adapted); the first is period 3, on the first real distances."""
     run = "it-tinit"
     n, budget = 2, 1000
-    p, obs = observed_run(run, n, budget, "--t-initial", "150")
+    # Algorithm 1's N = 2 updates at t = 150, the second a policy step (d = 2): the first period step's
+    # reports are distances of policies that have moved (with SMALL_RUN's 1 update, phi^i is untouched
+    # until t = 151 and every distance is 0).
+    p, obs = observed_run(run, n, budget, "--t-initial", "150", "--updates-per-step", "2")
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]
     with obs.lock:

@@ -33,7 +33,8 @@ from bench.learner import ROOT, TightLoop, steal_seconds, system_run
 @dataclass
 class BenchConfig:
     quick: bool = False
-    """Tiny configuration (seconds, one repetition, N = 1, 2, quick replay bench): checks that every row runs."""
+    """Tiny configuration (seconds, one repetition, row 1 at 1 update per time step only, N = 2, quick
+    replay bench): checks that every row runs."""
     out: Path = ROOT / "bench" / "RESULTS.md"
     """Where the Markdown tables go (also printed)."""
     json_out: Path | None = ROOT / "bench" / "results.json"
@@ -107,6 +108,10 @@ def learner_rows(cfg: BenchConfig, log) -> dict:
     # (Algorithm 1: N updates per time step); "1 update per step": TD3's own ratio, also SB3's.
     configs = {"paper load (4 updates per time step)": ["--updates-per-step", "4"],
                "1 update per time step": ["--updates-per-step", "1"]}
+    if cfg.quick:
+        # The check that every row runs: one configuration is the same code as two (a flag apart), and
+        # row 2 compares SB3 with this one.
+        configs = {k: v for k, v in configs.items() if k == "1 update per time step"}
     runs: dict[str, dict[str, list[float]]] = {k: {"tight": [], "system": [], "share": [], "update_ms": []}
                                                for k in configs}
     sb3: dict[str, list[float]] = {"learn": [], "train": []}

@@ -27,12 +27,13 @@ def test_quick_benchmark_writes_every_row(tmp_path):
     def positive(x) -> bool:
         return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
-    # 1. in-system against tight loop, both configurations, with a ratio.
-    for name in ("paper load (4 updates per time step)", "1 update per time step"):
-        r = res["learner"]["runs"][name]
-        assert len(r["tight"]) == len(r["system"]) == 1 and all(map(positive, r["tight"] + r["system"]))
-        assert f"| {name} |" in md
-    assert md.count("| >= 0.95: ") == 2
+    # 1. in-system against tight loop, with a ratio (the quick configuration runs one of the two
+    # configurations: the one row 2 compares SB3 with).
+    assert set(res["learner"]["runs"]) == {"1 update per time step"}
+    r = res["learner"]["runs"]["1 update per time step"]
+    assert len(r["tight"]) == len(r["system"]) == 1 and all(map(positive, r["tight"] + r["system"]))
+    assert "| 1 update per time step |" in md
+    assert md.count("| >= 0.95: ") == 1
     # 2. the peer: SB3 is part of the set-up, so it is measured, full loop and train-only.
     assert res["learner"]["peer"] is True
     assert all(map(positive, res["learner"]["sb3"]["learn"] + res["learner"]["sb3"]["train"]))

@@ -22,9 +22,9 @@ from proto.transport import close_session, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
 # A cheap run configuration for the integration tests: small networks, short periods, and one update
-# per time step instead of Algorithm 1's N (what these tests check is the system: messages, counts,
-# processes; an update costs the same whatever the count, and half the updates is most of a run's
-# time saved). The learning checks (test_learning*.py) and the benchmark run N updates per step.
+# per time step instead of Algorithm 1's N. What these tests check is the system (messages, counts,
+# processes), and a run's updates are most of its time: with N = 2 learners, one per step halves them.
+# The learning checks (test_learning*.py) keep Algorithm 1's N updates per time step.
 SMALL_RUN = ["--env", "InvertedPendulum-v5", "--period", "50", "--t-initial", "50", "--eval-every", "1000",
              "--eval-episodes", "2", "--hidden", "64", "64", "--status-period", "0.2", "--updates-per-step", "1"]
 PY = sys.executable

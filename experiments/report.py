@@ -114,8 +114,8 @@ def plot_env(folder: Path, grid: Grid, env: str, runs: dict[tuple[str, str], dic
         colour = f"C{k % 10}"
         ys = np.stack([on_grid(x, c, "max_return") for c in curves])
         m, s = ys.mean(0), ys.std(0, ddof=1) if len(curves) > 1 else np.zeros_like(x, dtype=float)
-        seeds = f"{len(curves)} seed" + ("s" if len(curves) > 1 else "")
-        ax.plot(x, m, color=colour, label=f"{v.label} (max over learners, {seeds})")
+        n_seeds = f"{len(curves)} seed" + ("s" if len(curves) > 1 else "")
+        ax.plot(x, m, color=colour, label=f"{v.label} (max over learners, {n_seeds})")
         ax.fill_between(x, m - s, m + s, color=colour, alpha=0.15)
         if max(c.learners for c in curves) > 1:
             mean = np.stack([on_grid(x, c, "mean_return") for c in curves]).mean(0)

@@ -3,8 +3,8 @@ Zenoh): IPE-SAC (the paper's SAC, B = 256, with 64-64 networks instead of 256-25
 short: 12k steps to 1000 either way) on InvertedPendulum-v5 and DQN on CartPole-v1. Each run stops
 once an evaluation reaches its target (conftest.learn_until), so the budgets are margins: an
 asynchronous run is not the same run twice. Runs seen here reached their targets at 10k, 10k, 12k,
-18k and 38k environment steps (IPE-SAC; one more was still short at 20k) and at 16k, 20k, 27.5k and
-32k (DQN; one more was short at 30k)."""
+12k, 18k and 38k environment steps (IPE-SAC; one more was still short at 20k) and at 16k, 20k, 27.5k,
+30k and 32k (DQN; one more was short at 30k)."""
 
 from __future__ import annotations
 

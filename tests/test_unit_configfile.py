@@ -110,14 +110,17 @@ def _write(path, text):
 
 # --- deploy/local.sh: the run's folder and endpoint -------------------------------------------------
 
-def test_a_run_without_a_name_gets_a_fresh_folder_and_latest_points_at_it(tmp_path):
+def test_a_run_without_a_name_gets_a_fresh_folder_and_latest_points_at_it(tmp_path, monkeypatch):
+    # Both runs start within the same second (the clock is held: a real second boundary between the two
+    # would give the second run a name of its own without the suffix this checks).
+    monkeypatch.setattr(launch.time, "strftime", lambda fmt: "20261217-120000")
     args = ["--run-dir", str(tmp_path), "--env", "InvertedPendulum-v5", "--seed", "2"]
     first = cli(*args)
     argv, _ = launch.place(first, args)
-    assert first.run.startswith("InvertedPendulum-v5__td3-ipe__s2__") and argv[-4:-2] == ["--run", first.run]
+    assert first.run == "InvertedPendulum-v5__td3-ipe__s2__20261217-120000" and argv[-4:-2] == ["--run", first.run]
     second = cli(*args)
     launch.place(second, args)  # the same second: the name gets -2
-    assert second.run != first.run and second.run.startswith(first.run.split("-2")[0])
+    assert second.run == first.run + "-2"
     assert os.readlink(tmp_path / "latest") == second.run  # relative: the folder may move
     assert json.loads((tmp_path / second.run / "config.json").read_text())["run"] == second.run
 

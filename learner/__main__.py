@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import threading
-
 from proto import Keys, LearnerConfig
 from proto.runtime import (
     EXIT_INTERRUPTED,
@@ -21,23 +19,30 @@ from proto.runtime import (
 from proto.transport import close_session, wait_alive
 
 
-def _load_modules() -> None:
-    import learner.agent  # noqa: F401  (and through it torch, gymnasium, MuJoCo, learner.envproc)
-
-
 def main(args: list[str] | None = None) -> int:
     cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
     log = setup_logging(f"learner{cfg.id}")
-    # The learner's own modules (torch, gymnasium, MuJoCo: seconds) load while it checks its input and
-    # waits for its chief.
-    loading = threading.Thread(target=_load_modules, daemon=True, name="imports")
-    loading.start()
     from learner.checks import refuse_bad_input
 
     refuse_bad_input(cfg)  # before anything is started
     stop = stop_event()
+    # torch, gymnasium and MuJoCo (seconds), then the child processes, forked while this process has no
+    # other thread and no Zenoh session, so that they share these modules instead of loading them again
+    # (learner/child.py).
+    from learner.agent import Learner, fork_children
+    from learner.envproc import EnvProcessError
+    from learner.guides import PeerLost
+
+    children = fork_children(cfg)
+    if stop.is_set():
+        children.close()
+        return EXIT_INTERRUPTED
     keys = Keys(cfg.run)
-    session = join_run(cfg, f"learner{cfg.id}")
+    try:
+        session = join_run(cfg, f"learner{cfg.id}")
+    except BaseException:
+        children.close()
+        raise
     learner = None
     token = None
     try:
@@ -50,12 +55,7 @@ def main(args: list[str] | None = None) -> int:
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
         refuse_if_foreign(session, cfg, cfg.peer_timeout, stop)
-        loading.join()
-        from learner.agent import Learner
-        from learner.envproc import EnvProcessError
-        from learner.guides import PeerLost
-
-        learner = Learner(cfg, session, stop)
+        learner = Learner(cfg, session, stop, children)
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
         try:
             learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)
@@ -80,6 +80,8 @@ def main(args: list[str] | None = None) -> int:
             token.undeclare()
         if learner is not None:
             learner.close()
+        else:
+            children.close()
         close_session(session)
 
 

@@ -14,6 +14,7 @@ import logging
 import threading
 import time
 import uuid
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from learner.batches import MIN_REPLY_BATCHES, BatchStream, Sampler
 from learner.device import configure_torch, resolve_device
 from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_wanted
 from learner.envs import action_scale, env_dims, make_env
-from learner.evaluator import Evaluations
+from learner.evaluator import Evaluations, Evaluator
 from learner.experience import Experience
 from learner.guides import GuideInbox, Stopped
 from learner.methods import METHODS
@@ -67,8 +68,51 @@ class Links:
         self.policy.undeclare()
 
 
+@dataclass
+class Children:
+    """The learner's child processes, started before the learner itself is built (`fork_children`)."""
+
+    envproc: EnvProcess | None = None
+    evaluator: Evaluator | None = None
+
+    def close(self) -> None:
+        for child in (self.envproc, self.evaluator):
+            if child is not None:
+                child.close()
+
+
+def fork_children(cfg: LearnerConfig) -> Children:
+    """The env process (where --env-process wants one) and the evaluation process (unless --eval-inline
+    or no evaluations), forked from this process, which must have no other thread yet and no Zenoh
+    session (learner/child.py): a learner calls this first, before it joins its run. The env process
+    copies phi^i once the learner has built it (`EnvProcess.bind`)."""
+    if threading.active_count() != 1:
+        raise RuntimeError("fork_children: this process already runs other threads; a fork could copy their "
+                           "locks held")
+    env = make_env(cfg.env, cfg.algo)
+    try:
+        dims = env_dims(env)
+    finally:
+        env.close()
+    acting = build_acting(cfg, dims)
+    seeds = LearnerSeeds.of(cfg.seed, cfg.id)
+    children = Children()
+    try:
+        if env_process_wanted(cfg):
+            spec = ActingSpec(cfg.env, seeds.actions, seeds.acting_noise, acting)
+            children.envproc = EnvProcess(spec, acting.make_policy(), start_method="fork")
+        if cfg.eval_every and not cfg.eval_inline:
+            children.evaluator = Evaluator(cfg.env, acting, cfg.eval_episodes, start_method="fork")
+    except BaseException:
+        children.close()
+        raise
+    return children
+
+
 class Learner:
-    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event | None = None):
+    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event | None = None,
+                 children: Children | None = None):
+        """`children`: what `fork_children` started; without it they start here, each in a fresh interpreter."""
         self.cfg, self.i, self.session, self.keys = cfg, cfg.id, session, Keys(cfg.run)
         self.stop = stop if stop is not None else threading.Event()  # a signal: every wait ends
         self.rejects = RejectCounter(log)
@@ -83,11 +127,14 @@ class Learner:
         self.param_shapes = {k: tuple(v.shape) for k, v in self.algo.policy.state_dict().items()}
         self.rng = np.random.default_rng(self.seeds.acting_noise)  # the acting streams, here or in the
         self.env.action_space.seed(self.seeds.actions)  # env process (envproc.py): the same seeds
-        # The env process starts now, so its start-up (an interpreter, torch, MuJoCo) overlaps the rest of
-        # this set-up and the handshake with the chief; run() resets its env once the run's t is known.
-        self.envproc: EnvProcess | None = (
-            EnvProcess(ActingSpec(cfg.env, self.seeds.actions, self.seeds.acting_noise, self.acting), self.algo.policy)
-            if env_process_wanted(cfg) else None)
+        # run() resets the env process's env once the run's t is known.
+        children = children if children is not None else Children()
+        self.envproc: EnvProcess | None = children.envproc
+        if self.envproc is not None:
+            self.envproc.bind(self.algo.policy)
+        elif env_process_wanted(cfg):
+            spec = ActingSpec(cfg.env, self.seeds.actions, self.seeds.acting_noise, self.acting)
+            self.envproc = EnvProcess(spec, self.algo.policy)
 
         # Run state.
         self.incarnation = uuid.uuid4().hex[:12]
@@ -112,8 +159,10 @@ class Learner:
         self.batches = BatchStream(self.sampler, per_reply, self.device, self.scale, cfg.peer_timeout)
         self.status = StatusReporter(self)
         self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
-                                  self.seeds.evaluation, self.links.evaluation)
+                                  self.seeds.evaluation, self.links.evaluation, children.evaluator)
                       if cfg.eval_every and self.method.evaluates() else None)
+        if self.evals is None and children.evaluator is not None:
+            children.evaluator.close()  # a DRL actor: nothing of it is evaluated
         # --resume: go on from this learner's checkpoint, its guide applied once the chief is heard.
         self.restored: Guide | None = learner_checkpoint.resume(self) if cfg.resume else None
         self.resumed = self.resumed_at >= 0

@@ -13,6 +13,6 @@ def refuse_bad_input(cfg: RunConfig) -> None:
 
     try:
         make_env(cfg.env, cfg.algo).close()
-        check_device(cfg.device)  # without torch unless --device cuda: the learner loads it on a thread
+        check_device(cfg.device)  # without torch unless --device cuda: the launcher never needs it
     except (EnvError, ValueError) as exc:
         fail(str(exc), EXIT_BAD_INPUT)

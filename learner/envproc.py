@@ -19,7 +19,6 @@ Same env, seeds, noise stream and transitions as the in-process path (tests/test
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 from dataclasses import dataclass
 
@@ -28,7 +27,7 @@ import torch
 import torch.multiprocessing  # noqa: F401  (registers the reductions that share a CPU tensor's memory)
 
 from learner.acting import Acting
-from learner.child import child_setup, stop_child
+from learner.child import child_setup, start_child, stop_child
 
 
 class EnvProcessError(RuntimeError):
@@ -130,20 +129,26 @@ class EnvProcess:
     """`proc = EnvProcess(spec, actor)`, `s_0 = proc.reset(seed)`; then per time step `act(explore)` ...
     `collect()`.
 
-    The constructor only starts the child (a fresh interpreter: its imports and the env take seconds),
-    so a learner starts it early and that time overlaps its handshake with the chief; `reset` is the
-    first wait for it."""
+    The constructor only starts the child; `reset` is the first wait for it (a learner forks it before
+    it joins its run: learner/agent.py, fork_children)."""
 
-    def __init__(self, spec: ActingSpec, actor: torch.nn.Module):
+    def __init__(self, spec: ActingSpec, actor: torch.nn.Module, start_method: str = "spawn"):
+        """`actor`: phi^i, or a module of its shapes until `bind` names phi^i (a learner forks this child
+        before it builds its algorithm: learner/child.py)."""
         self.actor = actor
         self._copied: int | None = None  # version of phi^i in shared memory (act)
         self.flat = torch.zeros(param_count(actor), dtype=torch.float32).share_memory_()
         self.views = flat_views(actor, self.flat)
-        ctx = mp.get_context("spawn")
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child, args=(child, spec, self.flat), daemon=True, name="env")
-        self.proc.start()
-        child.close()
+        self.proc, self.conn = start_child(_child, (spec, self.flat), "env", start_method)
+
+    def bind(self, actor: torch.nn.Module) -> None:
+        """Copy phi^i from `actor` from now on (of the shapes the child was started with)."""
+        shapes = [tuple(p.shape) for p in actor.parameters()]
+        if shapes != [tuple(v.shape) for v in self.views]:
+            raise ValueError(f"the env process holds a policy of shapes {[tuple(v.shape) for v in self.views]}, "
+                             f"not {shapes}")
+        self.actor = actor
+        self._copied = None
 
     def reset(self, seed: int) -> np.ndarray:
         """The first state s_0: the child's env reset with `seed` (once; it resets itself at episode ends)."""

@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import collections
 import logging
-import multiprocessing as mp
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from learner.child import child_setup, stop_child
+from learner.child import child_setup, start_child, stop_child
 
 log = logging.getLogger("learner")
 RESEND_EVALS = 4
@@ -85,13 +84,9 @@ class Evaluator:
     the learner evaluates them inline and no promised evaluation is lost.
     """
 
-    def __init__(self, env_id: str, acting, episodes: int):
-        ctx = mp.get_context("spawn")  # a fresh interpreter: no copy of the learner's torch or Zenoh state
-        self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_child, args=(child, env_id, acting, episodes), daemon=True,
-                                name="evaluator")
-        self.proc.start()
-        child.close()
+    def __init__(self, env_id: str, acting, episodes: int, start_method: str = "spawn"):
+        # "fork" only from a learner with no thread yet (learner/child.py)
+        self.proc, self.conn = start_child(_child, (env_id, acting, episodes), "evaluator", start_method)
         self.owed: collections.deque[EvalJob] = collections.deque()
         self.dead = False
 
@@ -157,7 +152,10 @@ class Evaluations:
     order. They run in the evaluation process unless --eval-inline or that process is gone; an
     evaluation owed by a dead process runs inline, so none is lost."""
 
-    def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publisher):
+    def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publisher,
+                 process: Evaluator | None = None):
+        """`process`: an evaluation process already started (learner/agent.py, fork_children); else one
+        starts here unless --eval-inline."""
         self.cfg = cfg
         self.acting = acting
         self.policy_params = policy_params  # () -> phi^i now, a CPU copy of its state dict
@@ -172,7 +170,9 @@ class Evaluations:
         # The last results sent: published again when the chief comes back (what it missed while it was
         # gone would leave a gap in the curve; it ignores what it already has).
         self._recent: collections.deque[bytes] = collections.deque(maxlen=RESEND_EVALS)
-        self.process = None if cfg.eval_inline else Evaluator(cfg.env, acting, cfg.eval_episodes)
+        if process is None and not cfg.eval_inline:
+            process = Evaluator(cfg.env, acting, cfg.eval_episodes)
+        self.process = process
 
     def publish(self, done: EvalDone) -> None:
         from proto import EvalResult

@@ -131,9 +131,9 @@ def children(pid: int, needle: str = "") -> list[int]:
 
 
 def evaluator_pid(learner: int, timeout: float = 60.0) -> int:
-    """The evaluation process of a learner (its other children: the env process, multiprocessing's
-    resource tracker). It takes its name once its interpreter is up, which on a loaded machine can be
-    seconds after the learner started it: look again until it has one, at most `timeout` s."""
+    """The evaluation process of a learner (its other child: the env process, where it has one). It
+    takes its name once it is up, which on a loaded machine can be a while after the learner started
+    it: look again until it has one, at most `timeout` s."""
     import time
 
     deadline = time.monotonic() + timeout

@@ -96,9 +96,9 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
     p, obs = observed_run(run, n, budget, "--restarts", "0")  # a learner that stays dead
     obs.wait(lambda: max(obs.guides, default=-1) >= 3, 120, "guide 3")
     victim = learner_pid(run, endpoint, 2)
-    evaluator_pid(victim)
-    helpers = children(victim)  # its evaluation process and multiprocessing's resource tracker
-    assert len(helpers) >= 2, helpers
+    evaluator = evaluator_pid(victim)
+    helpers = children(victim)  # its evaluation process (and its env process where it has one)
+    assert evaluator in helpers, helpers
     killed_at = max(obs.guides)
     os.kill(victim, signal.SIGKILL)
     for pid in helpers:

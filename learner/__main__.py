@@ -55,7 +55,7 @@ def main(args: list[str] | None = None) -> int:
                  f"(--peer-timeout); is it running and connected to {cfg.connect or cfg.endpoint}?",
                  EXIT_PEER_MISSING)
         refuse_if_foreign(session, cfg, cfg.peer_timeout, stop)
-        learner = Learner(cfg, session, stop, children)
+        learner = Learner(cfg, session, children, stop)
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
         try:
             learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)

@@ -110,9 +110,9 @@ def fork_children(cfg: LearnerConfig) -> Children:
 
 
 class Learner:
-    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event | None = None,
-                 children: Children | None = None):
-        """`children`: what `fork_children` started; without it they start here, each in a fresh interpreter."""
+    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, children: Children,
+                 stop: threading.Event | None = None):
+        """`children`: what `fork_children` started (the learner owns them from here on)."""
         self.cfg, self.i, self.session, self.keys = cfg, cfg.id, session, Keys(cfg.run)
         self.stop = stop if stop is not None else threading.Event()  # a signal: every wait ends
         self.rejects = RejectCounter(log)
@@ -128,13 +128,9 @@ class Learner:
         self.rng = np.random.default_rng(self.seeds.acting_noise)  # the acting streams, here or in the
         self.env.action_space.seed(self.seeds.actions)  # env process (envproc.py): the same seeds
         # run() resets the env process's env once the run's t is known.
-        children = children if children is not None else Children()
         self.envproc: EnvProcess | None = children.envproc
         if self.envproc is not None:
             self.envproc.bind(self.algo.policy)
-        elif env_process_wanted(cfg):
-            spec = ActingSpec(cfg.env, self.seeds.actions, self.seeds.acting_noise, self.acting)
-            self.envproc = EnvProcess(spec, self.algo.policy)
 
         # Run state.
         self.incarnation = uuid.uuid4().hex[:12]

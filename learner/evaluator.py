@@ -153,9 +153,9 @@ class Evaluations:
     evaluation owed by a dead process runs inline, so none is lost."""
 
     def __init__(self, cfg, acting, policy_params, eval_env, scale, seed: int, publisher,
-                 process: Evaluator | None = None):
-        """`process`: an evaluation process already started (learner/agent.py, fork_children); else one
-        starts here unless --eval-inline."""
+                 process: Evaluator | None):
+        """`process`: the learner's evaluation process (learner/agent.py, fork_children), or None for
+        --eval-inline."""
         self.cfg = cfg
         self.acting = acting
         self.policy_params = policy_params  # () -> phi^i now, a CPU copy of its state dict
@@ -170,8 +170,6 @@ class Evaluations:
         # The last results sent: published again when the chief comes back (what it missed while it was
         # gone would leave a gap in the curve; it ignores what it already has).
         self._recent: collections.deque[bytes] = collections.deque(maxlen=RESEND_EVALS)
-        if process is None and not cfg.eval_inline:
-            process = Evaluator(cfg.env, acting, cfg.eval_episodes)
         self.process = process
 
     def publish(self, done: EvalDone) -> None:

@@ -76,6 +76,12 @@ finally:
     for c in spawned:
         c.close()
 out["evaluations"] = forked[1]
+
+# --eval-inline and no env process: nothing to fork, the learner evaluates in its own loop.
+import multiprocessing
+cfg = parse(LearnerConfig, "test", ["--env", "InvertedPendulum-v5", "--env-process", "off", "--eval-inline"])
+kids = fork_children(cfg)
+out["inline"] = [kids.envproc is None, kids.evaluator is None, multiprocessing.active_children() == []]
 print(json.dumps(out))
 """
 
@@ -95,6 +101,10 @@ def test_forked_children_act_and_evaluate_as_spawned_ones(forked):
     assert forked["command_lines"] == [f"ipe-env of pid {forked['pid']}", f"ipe-evaluator of pid {forked['pid']}"]
     assert forked["same"], "the forked children's transitions or returns differ from the spawned ones'"
     assert len(forked["evaluations"]) == 1 and len(forked["evaluations"][0]) == 2
+
+
+def test_eval_inline_forks_no_evaluation_process(forked):
+    assert forked["inline"] == [True, True, True]
 
 
 def test_a_forked_child_keeps_no_copy_of_the_learners_pipe_ends(forked):

@@ -103,3 +103,57 @@ def test_an_evaluation_is_the_policy_frozen_at_its_instant_acting_deterministica
         by_hand.append(total)
     assert done.returns == by_hand
     assert done.returns != _inline(actor, job.seed)  # the updated policy would have scored otherwise
+
+
+class _Sent:
+    """Stands in for the learner/<i>/eval publisher: keeps what is put."""
+
+    def __init__(self) -> None:
+        self.payloads: list[bytes] = []
+
+    def put(self, payload: bytes) -> None:
+        self.payloads.append(payload)
+
+
+def _evaluations(process: Evaluator | None, actor: Actor):
+    from learner.evaluator import Evaluations
+    from proto.config import LearnerConfig
+
+    cfg = LearnerConfig(id=1, env=ENV, learners=2, eval_every=400, eval_episodes=EPISODES, eval_inline=process is None)
+    env = make_env(ENV)
+    sent = _Sent()
+    params = lambda: {k: v.detach().clone() for k, v in actor.state_dict().items()}  # noqa: E731
+    return Evaluations(cfg, ACTING, params, env, ActionScale(env.action_space), 50, sent, process), sent
+
+
+def test_eval_inline_publishes_what_the_evaluation_process_publishes():
+    """--eval-inline (Evaluations without a process) runs each evaluation in the learner's loop, at the
+    instant it is due: the same results, in the same order, as the evaluation process."""
+    from proto import EvalResult
+
+    results = {}
+    for inline in (True, False):
+        actor = _policy(11)
+        ev = Evaluator(ENV, ACTING, EPISODES) if not inline else None
+        evals, sent = _evaluations(ev, actor)
+        try:
+            for t in range(1, 601):  # 2 learners, R_eval = 400 environment steps: due at t = 200, 400, 600
+                if evals.due(t):
+                    evals.evaluate(t, evals.index + 1)
+                    if inline:  # published before the loop goes on
+                        assert len(sent.payloads) == evals.index
+                if t == 300:  # phi moves between evaluations
+                    with torch.no_grad():
+                        for p in actor.parameters():
+                            p.mul_(1.5)
+            evals.collect(wait=120.0)
+        finally:
+            evals.close()
+        results[inline] = [EvalResult.decode(p) for p in sent.payloads]
+    inline, process = results[True], results[False]
+    assert [(r.index, r.t, r.env_steps) for r in inline] == [(1, 200, 400), (2, 400, 800), (3, 600, 1200)]
+    assert [(r.index, r.t, r.env_steps) for r in process] == [(r.index, r.t, r.env_steps) for r in inline]
+    assert [r.returns for r in process] == [r.returns for r in inline]
+    assert [r.seed for r in inline] == [50 + 1000 * k for k in (1, 2, 3)]
+    assert {r.learner for r in inline + process} == {1}
+    assert inline[0].returns != inline[1].returns  # the policy changed between the first two

@@ -12,12 +12,9 @@ import collections
 import csv
 import json
 import os
-import threading
+import time
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
-
-if TYPE_CHECKING:
-    from torch.utils.tensorboard import SummaryWriter
+from typing import IO
 
 HISTORY = 60  # curve rows and betas the chief's status carries for the watcher's charts
 
@@ -25,6 +22,37 @@ HISTORY = 60  # curve rows and betas the chief's status carries for the watcher'
 def _sync(f: IO[str]) -> None:
     f.flush()
     os.fsync(f.fileno())
+
+
+class Scalars:
+    """TensorBoard scalars, written with tensorboard's own event-file writer: the one
+    torch.utils.tensorboard.SummaryWriter wraps, the same files, without importing torch. The chief
+    trains nothing; torch would cost it 4 s of CPU at every start, while its learners import theirs
+    on the same cores, and 190 MB of memory."""
+
+    def __init__(self, folder: Path, flush_secs: float = 5.0, purge_step: int | None = None):
+        """`purge_step`: a resumed run's first step. TensorBoard's readers drop the events an earlier
+        writer of this folder wrote from that step on (the steps a restarted chief goes through again),
+        as SummaryWriter(purge_step=...) has them do."""
+        from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+        from tensorboard.compat.proto.summary_pb2 import Summary
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+        self._event, self._summary = Event, Summary
+        self._writer = EventFileWriter(str(folder), max_queue_size=10, flush_secs=flush_secs)
+        if purge_step is not None:
+            self._writer.add_event(Event(step=purge_step, file_version="brain.Event:2"))
+            self._writer.add_event(Event(step=purge_step, session_log=SessionLog(status=SessionLog.START)))
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        summary = self._summary(value=[self._summary.Value(tag=tag, simple_value=float(value))])
+        self._writer.add_event(self._event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def close(self) -> None:
+        self._writer.close()
 
 
 class RunRecords:
@@ -36,13 +64,7 @@ class RunRecords:
         files as they are (TensorBoard drops what an earlier chief wrote from that step on)."""
         folder.mkdir(parents=True, exist_ok=True)
         self.learners = learners
-        # The writer needs torch, seconds of imports at a chief's start, while its learners wait for it to
-        # appear: it is opened on a thread, and the first scalar (a period or an evaluation later) waits.
-        self._tb: SummaryWriter | None = None
-        self._tb_error: BaseException | None = None
-        self._tb_opening = threading.Thread(target=self._open_tb, args=(folder, resume_at), daemon=True,
-                                            name="tensorboard")
-        self._tb_opening.start()
+        self.tb = Scalars(folder, purge_step=resume_at)
         fresh = resume_at is None or not (folder / "curve.csv").is_file()
         self._curve = open(folder / "curve.csv", "w" if fresh else "a", newline="")
         self._csv = csv.writer(self._curve)
@@ -55,22 +77,6 @@ class RunRecords:
         self.recent_betas: collections.deque[float] = collections.deque(maxlen=HISTORY)
         if not fresh:
             self._recall(folder)
-
-    def _open_tb(self, folder: Path, resume_at: int | None) -> None:
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self._tb = SummaryWriter(str(folder), flush_secs=5, purge_step=resume_at)
-        except BaseException as exc:  # noqa: BLE001 (re-raised on the chief's thread, at the first use)
-            self._tb_error = exc
-
-    @property
-    def tb(self) -> SummaryWriter:
-        """The TensorBoard writer (torch.utils.tensorboard.SummaryWriter), once it is open."""
-        self._tb_opening.join()
-        if self._tb is None:
-            raise RuntimeError(f"the TensorBoard writer could not be opened: {self._tb_error!r}") from self._tb_error
-        return self._tb
 
     def _recall(self, folder: Path) -> None:
         """A resumed chief's history: the tails of the files it appends to (a torn last line is skipped)."""
@@ -121,8 +127,6 @@ class RunRecords:
         self.tb.add_scalar(f"learner{learner}/updates_per_s", updates_per_s, env_steps)
 
     def close(self) -> None:
-        self._tb_opening.join()
-        if self._tb is not None:
-            self._tb.close()
+        self.tb.close()
         self._curve.close()
         self._periods.close()

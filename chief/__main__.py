@@ -42,7 +42,7 @@ def main(args: list[str] | None = None) -> int:
         if stop.is_set():
             chief.write_results()
             if chief.phase == "run":
-                chief.save()  # a run stopped by a signal resumes from here (--resume)
+                chief.save(stopping=True)  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED
         return code if code in (0, 1) else EXIT_FAILED
     finally:

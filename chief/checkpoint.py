@@ -37,7 +37,7 @@ def save(chief: Chief) -> Path:
     p = chief.periods
     state = {
         "period": p.period, "beta": p.beta, "best": p.best, "d_best": p.d_best, "d_change": p.d_change,
-        "phase": chief.phase, "run_s": chief.run_seconds(),
+        "phase": chief.phase, "run_s": chief.run_seconds(), "running": sorted(chief.running_at_save),
         "learners": {str(i): _view_state(v) for i, v in chief.learners.view.items()},
     }
     guide = p.guide.encode() if p.guide is not None else b""
@@ -79,6 +79,16 @@ def restore(chief: Chief) -> bool:
         v.credited = set(s.get("credited", []))
         v.evals = {int(k): r for k, r in s["evals"].items()}
         v.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
+    # The learners that were running: a resumed run waits for them (Periods.expected_back). A checkpoint
+    # written before this was kept: every learner that ran and had not finished.
+    running = state.get("running")
+    if running is None:
+        running = [int(k) for k, s in state["learners"].items()
+                   if s["ever_alive"] and not (s["status"] and LearnerStatus.decode(bytes.fromhex(s["status"])).phase
+                                               == "done")]
+    chief.running_at_save = set(running)
+    if chief.phase == "run":
+        p.expect_back(chief.running_at_save)
     chief.curve.resume(curve_rows(chief.cfg.run_path() / "curve.csv"))
     return True
 

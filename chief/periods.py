@@ -40,6 +40,19 @@ class Periods:
         self.d_change: float | None = None
         self.guide: Guide | None = None
         self._running: set[int] | None = None  # the running learners the last t_stop was spread over
+        # A restored chief: the learners that were running at its checkpoint and have not come back yet
+        # (docs/design.md, "Checkpoints"). Until they are back, no period step is taken without them (up
+        # to a barrier timeout) and no t_stop is spread without them (eso, drl: up to --start-timeout).
+        self.expected_back: set[int] = set()
+        self._restored_at = 0.0
+
+    def expect_back(self, learners: set[int]) -> None:
+        self.expected_back = set(learners)
+        self._restored_at = time.monotonic()
+
+    def _still_expected(self) -> set[int]:
+        self.expected_back -= self.learners.live()
+        return self.expected_back
 
     def publish(self, g: Guide, announce: bool = False) -> None:
         self.guide = g
@@ -50,6 +63,12 @@ class Periods:
         died, finished, or came back), guide 0 goes out again with the t_stop at which those running
         spend what is left of the budget, so a dead learner's share is spent by the others (learners
         take a guide of the same period with another t_stop)."""
+        if self._still_expected():
+            if time.monotonic() - self._restored_at < self.cfg.start_timeout:
+                return  # a resumed run's learners come back one by one: spread over all of them
+            log.warning("learners %s did not come back within %.0f s; going on without them",
+                        sorted(self.expected_back), self.cfg.start_timeout)
+            self.expected_back = set()
         running = self.learners.running()
         if running == self._running or self.guide is None:
             return
@@ -79,7 +98,9 @@ class Periods:
 
     def ready(self, k: int) -> bool:
         got = self.reports.get(k, {})
-        waiting_for = self.learners.running() - set(got)
+        # A resumed run: a learner that is not back yet is waited for as one that is running, else the
+        # first to come back would take period steps alone and the others would join behind the run.
+        waiting_for = (self.learners.running() | self._still_expected()) - set(got)
         if not got:
             # Learners already report a later period: period k's reports are lost for good (they went
             # past its barrier's timeout while this chief's link was down); close k with none.
@@ -92,6 +113,7 @@ class Periods:
         if time.monotonic() - self.first_seen[k] > self.cfg.barrier_timeout:
             log.warning("period %d: no report from %s within %.0f s; going on", k, sorted(waiting_for),
                         self.cfg.barrier_timeout)
+            self.expected_back -= waiting_for  # if they come later, they join as late joiners do
             return True
         return False
 

@@ -64,6 +64,7 @@ class Chief:
         self.restored_run_s = 0.0  # seconds the run had run before a restart from a checkpoint
         self._guide_bytes: bytes | None = None
         self._final_best: int | None = None
+        self.running_at_save: set[int] = set()  # the learners running at the last checkpoint (save)
         if marker is not None:
             chief_checkpoint.restore(self)
             log.info("resumed run %s from its checkpoint at period %d (%s)", cfg.run, marker["period"],
@@ -181,7 +182,11 @@ class Chief:
             return 1
         return 1 if gone else 0
 
-    def save(self) -> None:
+    def save(self, stopping: bool = False) -> None:
+        """`stopping`: the save of a chief stopped by a signal. Its learners are stopping at the same
+        time, so who runs now is not who the resumed run must wait for: the last save's set stands."""
+        if not stopping:
+            self.running_at_save = self.learners.running()
         chief_checkpoint.save(self)
         self._saved_at = time.monotonic()
 

@@ -72,7 +72,8 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
 
 
 def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_twice(tmp_path, endpoint,
-                                                                                     observed_run):
+                                                                                     observed_run, procs,
+                                                                                     observer_factory):
     run, n, budget = "it-resume", 2, 4000
     p, obs = observed_run(run, n, budget, *CHECKPOINTS)
     obs.wait(lambda: max(obs.guides, default=-1) >= 15, 240, "guide 15")
@@ -83,14 +84,32 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     for name in ("chief", "learner0", "learner1", "replay"):
         assert (folder / "checkpoints" / name / "complete.json").is_file(), name
     rows_before = list(csv.DictReader(open(folder / "curve.csv")))
-    again = local_sh(["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-                      "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--resume"])
+    # The learners come back one by one. Learner 1 here only once learner 0 waits at its first barrier
+    # after the checkpoint: the restored chief must wait for it there, not take the period with learner 0
+    # alone (learner 1 would then join behind the run, skip time steps, and the run end past its budget).
+    base = ["--learners", str(n), "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+            "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--resume"]
+    again = local_sh([*base, "--local-learners", "1"])
+    procs.append(again)
+    stopped_at = int(re.findall(r"checkpoint at t = (\d+)", (folder / "learner0.log").read_text())[-1])
+    period = int(SMALL_RUN[SMALL_RUN.index("--period") + 1])
+    barrier = (stopped_at // period + 1) * period
+    obs = observer_factory(run, endpoint)
+    obs.wait(lambda: any(s.t >= barrier for s in obs.learners.get(0, [])), 240, f"learner 0 at t = {barrier}")
+    late = module("learner", [*base, "--id", "1"])
+    procs.append(late)
     code, out = finish(again, timeout=600)
     assert code == 0, out[-3000:]
+    late_code, late_out = finish(late, timeout=60)
+    assert late_code == 0, late_out[-3000:]
+    assert "behind the run" not in late_out, late_out[-3000:]
     assert f"done: {budget} of {budget} env steps" in out
     _curve_is_continuous(folder, budget)
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert rows[:len(rows_before)] == rows_before  # the rows written before the stop stay as they were
+    # Both learners' reports in the first period after the checkpoint, and no step taken without one.
+    first = next(json.loads(x) for x in open(folder / "periods.jsonl") if json.loads(x)["t"] == barrier)
+    assert sorted(first["reports"]) == ["0", "1"], first
 
 
 def _exits_within(pid: int, seconds: float) -> float:

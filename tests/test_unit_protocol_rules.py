@@ -365,6 +365,35 @@ def test_the_chief_goes_on_barrier_timeout_after_the_first_report():
     assert h.periods.ready(1)
 
 
+def test_a_resumed_chief_waits_for_the_learners_that_were_running_at_its_checkpoint():
+    # A resumed run: learner 0 is back and reports the first period after the checkpoint; learner 1,
+    # running at the checkpoint, is still starting (no token yet). Period 16 waits for it as for a
+    # running learner, and ends once its report is in too.
+    h = Harness(n=2, alive=[0])
+    h.periods.period = 15
+    h.periods.expect_back({0, 1})
+    h.reports(16, {0: 0.1})
+    assert not h.periods.ready(16)
+    h.learners.alive._set(1, True)  # back
+    assert not h.periods.ready(16) and h.periods.expected_back == set()
+    h.reports(16, {1: 0.2})
+    assert h.periods.ready(16)
+
+
+def test_a_learner_that_does_not_come_back_is_given_up_after_a_barrier_timeout():
+    h = Harness(n=3, alive=[0, 1], barrier_timeout=60.0)
+    h.periods.period = 15
+    h.periods.expect_back({0, 1, 2})
+    h.reports(16, {0: 0.1, 1: 0.1})
+    assert not h.periods.ready(16)
+    h.periods.first_seen[16] -= 61.0
+    assert h.periods.ready(16)
+    assert h.periods.expected_back == set()  # from here on it is a late joiner, if it comes at all
+    h.periods.end(16)
+    h.reports(17, {0: 0.1, 1: 0.1})
+    assert h.periods.ready(17)
+
+
 def test_a_period_without_any_report_closes_once_a_later_period_is_reported():
     h = Harness(n=2)
     assert not h.periods.ready(1)
@@ -471,3 +500,31 @@ def test_without_periods_a_dead_learners_share_goes_to_the_others():
     learners.alive._set(1, True)  # it is back (restarted from a checkpoint at t = 400)
     periods.respread()
     assert loud[-1].t_stop == 1500  # shared by two again
+
+
+def test_a_resumed_chief_without_periods_spreads_t_stop_only_once_its_learners_are_back():
+    # eso, drl: the first learner back must not get the whole rest of the budget for itself while the
+    # others are still starting (its t_stop would go out, and back again a second later).
+    from chief.methods.eso import ESO
+
+    cfg = cfg_of(2, start_timeout=120.0)
+    learners = learners_of(FakeSession(), 2, alive=[0])
+    loud: list[Guide] = []
+    periods = Periods(cfg, learners, ESO(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+                      loud.append)
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1500))
+    loud.clear()
+    periods.expect_back({0, 1})
+    for i in range(2):
+        learners.status(i, status(i, "run", t=400, env_steps=400))
+    periods.respread()
+    assert loud == []  # learner 1 not back yet: no t_stop for learner 0 alone
+    learners.alive._set(1, True)
+    periods.respread()
+    assert loud == []  # both back: t_stop 1500 stands
+    # One that never comes back: after --start-timeout the others spend its share.
+    periods.expect_back({0, 1})
+    learners.alive._set(1, False)
+    periods._restored_at -= 121.0
+    periods.respread()
+    assert [g.t_stop for g in loud] == [400 + (3000 - 800)]

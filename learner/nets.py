@@ -3,7 +3,8 @@ distance of eq. (4) that the IPE term of TD3 and SAC measures."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import inspect
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -114,6 +115,36 @@ def policy_distance(a: torch.Tensor, b: torch.Tensor, mode: str = "sum") -> torc
     return d / a.shape[-1] if mode == "mean" else d
 
 
+# torch.optim keeps its methods out of torch.compile with wrappers that import torch._dynamo (and with
+# it sympy) at their first call: 3 s of CPU and 70 MB at every learner's start, for a compiler this
+# project never calls. Adam below calls the methods those wrappers wrap (inspect.unwrap), the same code.
+_ADAM_STEP = inspect.unwrap(torch.optim.Adam.step)
+_OPTIMIZER = {name: inspect.unwrap(getattr(torch.optim.Optimizer, name))
+              for name in ("add_param_group", "zero_grad", "state_dict", "load_state_dict")}
+
+
+class Adam(torch.optim.Adam):
+    """torch.optim.Adam, the same arithmetic and the same state (tests/test_unit_adam.py: equal
+    parameters and state_dict), without the import of torch._dynamo. Its step runs under no_grad, as
+    torch's own wrapper runs it for a non-differentiable optimizer; hooks still apply."""
+
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        _OPTIMIZER["add_param_group"](self, param_group)
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        _OPTIMIZER["zero_grad"](self, set_to_none)
+
+    def state_dict(self) -> dict[str, Any]:
+        return _OPTIMIZER["state_dict"](self)
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        _OPTIMIZER["load_state_dict"](self, state_dict)
+
+    @torch.no_grad()
+    def step(self, closure=None):  # type: ignore[override]
+        return _ADAM_STEP(self, closure)
+
+
 def adam(params, lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel (one kernel for every tensor: ~10% of an update here, bench/NOTES.md)."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
+    return Adam(params, lr=lr, fused=True)

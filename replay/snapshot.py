@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import setproctitle  # imported here, not in the forked child: an import there could wait on a lock forever
 
 from proto import RunConfig, checkpoint
 from replay.buffer import RingBuffer
@@ -111,6 +112,9 @@ class Snapshots:
         if pid == 0:  # the child: write the image it inherited, then leave without any of the parent's cleanup
             code = 1
             try:
+                # Its own name in ps, not the server's command line, which `pkill -f "replay --run X"`
+                # (or a supervisor looking up the server) would otherwise find twice while it writes.
+                setproctitle.setproctitle(f"ipe-snapshot of pid {os.getppid()}")
                 write(self.cfg, self.buffer, self.taken)
                 code = 0
             finally:

@@ -165,3 +165,29 @@ def test_a_snapshot_restores_the_rows_the_counters_and_each_learners_last_transi
     on, off = Snapshots(cfg, buf, 300.0, dict(taken)), Snapshots(cfg, buf, 0.0, taken)
     on.taken[0] = ("inc-a", 50)
     assert on.durable()[0] == ("inc-a", 40) and off.durable() is taken
+
+
+def test_the_snapshot_child_names_itself(tmp_path, monkeypatch):
+    # While it writes, the forked child must not carry the server's command line: a lookup of the
+    # server by it ("-m replay --run X") would find two processes.
+    import os
+    import time
+
+    import replay.snapshot as snap
+    from proto import RunConfig
+
+    r, w = os.pipe()
+    monkeypatch.setattr(snap, "write", lambda cfg, buffer, taken: os.read(r, 1))  # holds the child
+    s = snap.Snapshots(RunConfig(run="snap", run_dir=str(tmp_path), capacity=8), filled(8, 3), 300.0, {})
+    s._fork()
+    assert s.child is not None
+    pid = s.child[0]
+    try:
+        want, deadline = f"ipe-snapshot of pid {os.getpid()}", time.monotonic() + 30
+        while open(f"/proc/{pid}/cmdline").read().replace("\0", " ").strip() != want:
+            assert time.monotonic() < deadline, open(f"/proc/{pid}/cmdline").read()
+            time.sleep(0.01)  # /proc is all there is to watch
+    finally:
+        os.write(w, b"x")
+        _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0

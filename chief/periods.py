@@ -54,6 +54,18 @@ class Periods:
         self.expected_back -= self.learners.live()
         return self.expected_back
 
+    def awaiting_return(self) -> bool:
+        """A restored chief still waits for learners that were running at its checkpoint (at most
+        --start-timeout from the restore; then it goes on without them)."""
+        if not self._still_expected():
+            return False
+        if time.monotonic() - self._restored_at < self.cfg.start_timeout:
+            return True
+        log.warning("learners %s did not come back within %.0f s; going on without them",
+                    sorted(self.expected_back), self.cfg.start_timeout)
+        self.expected_back = set()
+        return False
+
     def publish(self, g: Guide, announce: bool = False) -> None:
         self.guide = g
         (self.announce if announce else self.send)(g)
@@ -63,12 +75,8 @@ class Periods:
         died, finished, or came back), guide 0 goes out again with the t_stop at which those running
         spend what is left of the budget, so a dead learner's share is spent by the others (learners
         take a guide of the same period with another t_stop)."""
-        if self._still_expected():
-            if time.monotonic() - self._restored_at < self.cfg.start_timeout:
-                return  # a resumed run's learners come back one by one: spread over all of them
-            log.warning("learners %s did not come back within %.0f s; going on without them",
-                        sorted(self.expected_back), self.cfg.start_timeout)
-            self.expected_back = set()
+        if self.awaiting_return():
+            return  # a resumed run's learners come back one by one: spread over all of them
         running = self.learners.running()
         if running == self._running or self.guide is None:
             return

@@ -149,6 +149,8 @@ class Chief:
         them ("no learner alive")."""
         if self.phase != "run" or self.learners.running() or not self.learners.ever_ran():
             return False
+        if self.periods.awaiting_return():  # resumed: a learner that finished is not the end of the others
+            return False
         self.learners.alive.refresh()
         return not self.learners.running() and self.learners.any_done()
 

@@ -264,7 +264,8 @@ def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control]) -> Sim
         status=lambda: SimpleNamespace(encode=lambda: b""), write_results=lambda: None,
         exports=SimpleNamespace(final=lambda steps_at: None), run_seconds=lambda: 1.0, out=lambda line: None,
         pub_status=SimpleNamespace(put=lambda b: None),
-        pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))))
+        pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))),
+        periods=Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None))
 
 
 def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
@@ -280,6 +281,21 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
     assert not Chief.finished(ns)  # "wait" is running too
     learners.alive._set(1, False)
     assert Chief.finished(ns)  # learner 1 gone, learner 0 done
+
+
+def test_a_resumed_run_does_not_end_while_its_other_learners_are_coming_back():
+    # Resumed from a checkpoint where learner 0 had finished and learner 1 had not: learner 0 is back
+    # (done) before learner 1. That is not the end of the run, until --start-timeout gives learner 1 up.
+    cfg = cfg_of(2, start_timeout=120.0)
+    learners = learners_of(FakeSession(), 2, alive=[0])
+    for i in range(2):
+        learners.view[i].ever_alive = True
+    learners.status(0, status(0, "done", t=1500, env_steps=1500))
+    ns = chief_ns(learners, cfg, [])
+    ns.periods.expect_back({1})
+    assert not Chief.finished(ns)
+    ns.periods._restored_at -= 121.0
+    assert Chief.finished(ns)
 
 
 @pytest.mark.parametrize("steps,reason,code", [((1500, 1500), "budget reached", 0),

@@ -76,7 +76,9 @@ def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
 def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_run):
     # No period step moves t_stop in eso: the chief sends guide 0 again with the t_stop at which the
     # learners still running spend the rest of the budget (docs/design.md, "eso, drl, single").
-    run, n, budget = "it-eso-kill", 2, 2400
+    # Learners of eso never wait for each other, and the observer may connect seconds after they
+    # started: the budget leaves learner 0 thousands of steps to go when learner 1 dies.
+    run, n, budget = "it-eso-kill", 2, 6000
     p, obs = observed_run(run, n, budget, "--method", "eso", "--restarts", "0")
     obs.wait(lambda: any(r["learner"] == 1 and r["t"] >= 300 for st in obs.chief[-1:] for r in st.learners),
              120, "learner 1 at t = 300")
@@ -87,6 +89,7 @@ def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_
     final = obs.chief[-1]
     rows = {r["learner"]: r for r in final.learners}
     assert final.env_steps >= budget and rows[1]["alive"] is False
+    assert rows[1]["t"] < budget // n  # killed before its own share was spent
     assert rows[0]["t"] > budget // n  # learner 0 ran past its own share
     with obs.lock:
         assert set(obs.guides) == {0} and obs.guides[0].t_stop > budget // n  # guide 0 again, t_stop moved

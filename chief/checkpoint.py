@@ -83,9 +83,7 @@ def restore(chief: Chief) -> bool:
     # written before this was kept: every learner that ran and had not finished.
     running = state.get("running")
     if running is None:
-        running = [int(k) for k, s in state["learners"].items()
-                   if s["ever_alive"] and not (s["status"] and LearnerStatus.decode(bytes.fromhex(s["status"])).phase
-                                               == "done")]
+        running = [i for i, v in chief.learners.view.items() if v.ever_alive and not v.done]
     chief.running_at_save = set(running)
     if chief.phase == "run":
         p.expect_back(chief.running_at_save)

@@ -2,10 +2,13 @@
 
     python -m experiments run experiments/hopper-100k.toml [--jobs J] [--out DIR]
     python -m experiments report [results/hopper-100k ...]
+    python -m experiments pull RUN_FOLDER          (experiments/pull.py)
 
 `run` runs every run of the grid not yet complete (see experiments/runner.py) under
 results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
 grid folder's plots and table from its CSVs alone (every results/*/ with a grid.toml by default).
+`pull` measures, at an IPE-TD3 run's learner checkpoints, how hard eq. (6)'s IPE term pulls against its
+Q term.
 """
 
 from __future__ import annotations
@@ -20,6 +23,11 @@ RESULTS = Path(__file__).resolve().parent.parent / "results"
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["pull"]:  # its own flags (experiments/pull.py)
+        from experiments.pull import main as pull
+
+        return pull(argv[1:])
     ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -29,6 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--jobs", type=int, help="at most this many runs at once (default: the machine's cores; "
                      "runs start only while their learners' cores fit)")
     run.add_argument("--retries", type=int, default=1, help="start a failed run again this many times (default 1)")
+    sub.add_parser("pull", add_help=False, help="how hard eq. (6)'s IPE term pulls against its Q term, at an "
+                   "IPE-TD3 run's checkpoints (python -m experiments pull --help)")
     rep = sub.add_parser("report", help="plots and a Table-1 table from a grid folder's CSVs")
     rep.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
     args = ap.parse_args(argv)

@@ -13,6 +13,7 @@ import time
 import pytest
 from conftest import SMALL_RUN, finish, learner_pid, local_sh, module, pids_of, poll_until, wait_gone
 
+from experiments import pull
 from proto.transport import token_present
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
@@ -73,7 +74,7 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
 
 def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_twice(tmp_path, endpoint,
                                                                                      observed_run, procs,
-                                                                                     observer_factory):
+                                                                                     observer_factory, capsys):
     run, n, budget = "it-resume", 2, 4000
     p, obs = observed_run(run, n, budget, *CHECKPOINTS)
     obs.wait(lambda: max(obs.guides, default=-1) >= 15, 240, "guide 15")
@@ -110,6 +111,21 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     # Both learners' reports in the first period after the checkpoint, and no step taken without one.
     first = next(json.loads(x) for x in open(folder / "periods.jsonl") if json.loads(x)["t"] == barrier)
     assert sorted(first["reports"]) == ["0", "1"], first
+
+    # `python -m experiments pull` reads what the run left: each learner's terms of eq. (6) at its last
+    # checkpoint, on states of the buffer's snapshot; the best learner has no IPE term.
+    rows = pull.learner_rows(folder, 200)
+    assert [r[0] for r in rows] == [0, 1] and all(r[1] > 0 for r in rows)
+    if len({r[1] for r in rows}) == 1:  # one guide for both: exactly one of them is its best
+        assert sum(r[3] for r in rows) == 1
+    for _, _, beta, best, terms in rows:
+        assert terms.grad_q > 0 and terms.dq_da > 0
+        if not best:
+            assert terms.distance > 0 and terms.ratio > 0 and terms.dpull_da > 0 and beta > 0
+    capsys.readouterr()
+    assert pull.main([str(folder), "--states", "200"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| learner | t | beta |") and len(table) == 4
 
 
 def _exits_within(pid: int, seconds: float) -> float:

@@ -21,6 +21,7 @@ are read; a run that is still going on is left alone.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass
@@ -76,46 +77,46 @@ def replay_states(run: Path, n: int, seed: int = 0) -> tuple[torch.Tensor, int]:
     """`n` observations drawn uniformly (with a fixed seed) from the replay server's latest snapshot, and
     the run's action dimension."""
     from proto import checkpoint
+    from replay import snapshot
 
     folder = checkpoint.find(run / "checkpoints" / "replay")
     if folder is None:
         raise GridError(f"{run} has no complete replay snapshot (checkpoints/replay)")
-    state = json.loads((folder / "state.json").read_text())
+    state, flat = snapshot.read(folder)
     if not state["size"]:
         raise GridError(f"the replay snapshot in {folder} is empty")
-    rows = np.fromfile(folder / "rows.f32", dtype=np.float32).reshape(state["size"], state["width"])
+    rows = flat.reshape(state["size"], state["width"])
     idx = np.random.default_rng(seed).integers(0, state["size"], n)
     return torch.from_numpy(np.ascontiguousarray(rows[idx, :state["obs_dim"]])), int(state["act_dim"])
 
 
 def learner_rows(run: Path, n_states: int) -> list[tuple[int, int, float, bool, Pull]]:
     """(learner, t, beta, is best, Pull) for every learner with a complete checkpoint in `run`."""
-    from learner.td3 import TD3, TD3Params
-    from proto import Guide, checkpoint
+    from learner.td3 import TD3, params_of
+    from proto import Guide, RunConfig, checkpoint
 
     cfg_path = run / "config.json"
     if not cfg_path.is_file():
         raise GridError(f"{run} is not a run folder (no config.json)")
-    cfg = json.loads(cfg_path.read_text())
-    if cfg.get("algo") != "td3" or cfg.get("method") != "ipe":
-        raise GridError(f"{run} is a {cfg.get('algo')}/{cfg.get('method')} run; this reads IPE-TD3 runs")
+    values = json.loads(cfg_path.read_text())
+    if values.get("algo") != "td3" or values.get("method") != "ipe":
+        raise GridError(f"{run} is a {values.get('algo')}/{values.get('method')} run; this reads IPE-TD3 runs")
+    cfg = RunConfig.from_dict(values)
     obs, act_dim = replay_states(run, n_states)
     out = []
-    for i in range(int(cfg["learners"])):
+    for i in range(cfg.learners):
         folder = checkpoint.find(run / "checkpoints" / f"learner{i}")
         if folder is None:
             continue
         state = torch.load(folder / "state.pt", weights_only=False, map_location="cpu")
         algo_state = state["algorithm"]
         batched = not any(k.startswith("q1.") for k in algo_state["critic"])  # runs before the batched critic
-        p = TD3Params(hidden=tuple(cfg["hidden"]), lr=cfg["lr"], gamma=cfg["gamma"], tau=cfg["tau"],
-                      policy_delay=cfg["policy_delay"], target_noise=cfg["target_noise"],
-                      noise_clip=cfg["noise_clip"], distance=cfg["distance"], batched_critic=batched)
+        p = dataclasses.replace(params_of(cfg), batched_critic=batched)
         algo = TD3(obs.shape[1], act_dim, p, init_seed=0, noise_seed=0)
         for name in ("actor", "critic", "ref"):
             getattr(algo, name).load_state_dict(algo_state[name])
         guide = Guide.decode(state["guide"]) if state["guide"] is not None else None
-        beta = guide.beta if guide is not None else float(cfg["beta_init"])
+        beta = guide.beta if guide is not None else cfg.beta_init
         best = guide is not None and guide.best == i
         out.append((i, int(state["t"]), beta, best,
                     measure(algo.actor, algo.critic.first, algo.ref, obs, beta, p.distance)))

@@ -11,7 +11,6 @@ or Mesa's EGL) or MUJOCO_GL=osmesa (software); this command sets egl when MUJOCO
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 from dataclasses import dataclass
@@ -49,8 +48,7 @@ def play(cfg: PlayConfig) -> list[float]:
     from proto.envspec import EnvDims
 
     params, meta = policyfile.read(cfg.target, cfg.run_dir)
-    fields = {f.name for f in dataclasses.fields(RunConfig)}
-    run = RunConfig(**{k: v for k, v in meta["config"].items() if k in fields})
+    run = RunConfig.from_dict(meta["config"])
     dims = EnvDims(meta["obs_dim"], meta["act_dim"], meta["n_actions"])
     acting = build_acting(run, dims)
     policy = acting.make_policy()

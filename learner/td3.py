@@ -178,9 +178,13 @@ class TD3:
         self.ref.load_state_dict(params)
 
 
+def params_of(cfg: RunConfig) -> TD3Params:
+    """TD3's settings from the run's flags."""
+    return TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
+                     policy_delay=cfg.policy_delay, target_noise=cfg.target_noise, noise_clip=cfg.noise_clip,
+                     distance=cfg.distance)
+
+
 def from_config(cfg: RunConfig, dims: EnvDims, device: torch.device, noise_seed: int) -> TD3:
     """Learner i's TD3 as the run's flags define it (also the benchmark's tight loop)."""
-    params = TD3Params(hidden=tuple(cfg.hidden), lr=cfg.lr, gamma=cfg.gamma, tau=cfg.tau,
-                       policy_delay=cfg.policy_delay, target_noise=cfg.target_noise, noise_clip=cfg.noise_clip,
-                       distance=cfg.distance)
-    return TD3(dims.obs_dim, dims.act_dim, params, init_seed=cfg.seed, noise_seed=noise_seed, device=device)
+    return TD3(dims.obs_dim, dims.act_dim, params_of(cfg), init_seed=cfg.seed, noise_seed=noise_seed, device=device)

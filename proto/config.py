@@ -287,6 +287,13 @@ class RunConfig:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_dict(), indent=2, sort_keys=True) + "\n")
 
+    @classmethod
+    def from_dict(cls, values: dict) -> RunConfig:
+        """The config a to_dict (a run's config.json, a policy file's metadata) holds; keys that are no
+        field (a file of another version) are left out, missing ones take their defaults."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in fields})
+
 
 def _show(v) -> str:
     return " ".join(map(str, v)) if isinstance(v, list) else str(v)

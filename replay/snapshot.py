@@ -45,6 +45,11 @@ def write(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) 
     }, {"role": "replay", "inserts": buffer.inserts, "size": buffer.size}, cfg.digest())
 
 
+def read(folder: Path) -> tuple[dict, np.ndarray]:
+    """The state and the rows (flat, as written) of the complete snapshot in `folder`."""
+    return json.loads((folder / "state.json").read_text()), np.fromfile(folder / "rows.f32", dtype=np.float32)
+
+
 def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> bool:
     """Load the latest complete snapshot into an empty `buffer` of the run's dimensions and the learners'
     last transitions into `last`; False if there is none."""
@@ -52,12 +57,11 @@ def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]
     if folder is None:
         return False
     checkpoint.load_marker(folder, cfg.digest())
-    state = json.loads((folder / "state.json").read_text())
+    state, rows = read(folder)
     if (state["capacity"], state["obs_dim"], state["act_dim"]) != (buffer.capacity, buffer.obs_dim, buffer.act_dim):
         raise checkpoint.CheckpointError(f"the snapshot in {folder} holds another buffer: capacity "
                                          f"{state['capacity']}, dims {state['obs_dim']}/{state['act_dim']}")
     n = state["size"]
-    rows = np.fromfile(folder / "rows.f32", dtype=np.float32)
     buffer.rows[:n] = rows.reshape(n, buffer.width) if n else rows.reshape(0, buffer.width)
     buffer.size, buffer.pos, buffer.inserts = n, state["pos"], state["inserts"]
     buffer.rng.bit_generator.state = state["rng"]

@@ -68,6 +68,18 @@ class LearnerView:
         if gap > 0:
             self.steps[last] += gap
 
+    def held(self, incarnation: str, t: int) -> None:
+        """D held incarnation's transitions up to time step t when a successor resumed (the server told
+        the successor, before it sent any): its steps up to t were taken, also those after its last word
+        to the chief, and D owes them."""
+        if incarnation not in self.starts:
+            return
+        n = t - self.starts[incarnation]
+        if n > self.steps[incarnation]:
+            self.steps[incarnation] = n
+        if incarnation in self.caps and n > self.caps[incarnation]:
+            self.caps[incarnation] = n
+
     def steps_at(self, t: int, running: str | None) -> int:
         """Environment steps this learner had taken by time step t, over all its incarnations: one a
         time step from its start; an incarnation that is over (dead, done) stops at its last count.
@@ -120,6 +132,8 @@ class Learners:
         v.count(msg.incarnation, msg.env_steps, msg.t)
         if msg.resumed_at >= 0:
             v.resumed(msg.incarnation, msg.resumed_at)
+        if msg.held_t >= 0:
+            v.held(msg.held_incarnation, msg.held_t)
         v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
 
     # --- environment steps -------------------------------------------------------------------------

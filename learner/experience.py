@@ -51,6 +51,11 @@ class Experience:
         self.forgotten = 0  # kept ones dropped at KEEP_MAX: what a crash of the server could lose
         # From the checkpoint this process went on from: (incarnation, [(t, payload)]) to send again.
         self.inherited: list[tuple[str, list[tuple[int, bytes]]]] = []
+        self._resumed = False  # went on from a checkpoint, and has not asked the server what it holds yet
+        # A resumed process: the incarnation of this learner whose transitions D held last, and the last t
+        # of it there, as the server said before this process sent anything. The chief counts that one's
+        # steps up to there: also those taken after its last status, which it never heard of.
+        self.predecessor: tuple[str, int] | None = None
         self._acks = threading.Condition()
         self._status: ReplayStatus | None = None
         self._statuses = 0
@@ -86,6 +91,7 @@ class Experience:
     def inherit(self, groups: list[tuple[str, list[tuple[int, bytes]]]]) -> None:
         """A resumed learner: what its predecessors kept, sent again before its first transition."""
         self.inherited = [(inc, [(int(t), bytes(p)) for t, p in kept]) for inc, kept in groups if kept]
+        self._resumed = True
 
     def ensure_server(self, t: int, timeout: float, stop: threading.Event) -> None:
         """Before transition t: while the replay server is away (restarting, or this link lapsed) wait for
@@ -102,7 +108,7 @@ class Experience:
             self._departures_seen = self.server.departures
             log.info("t = %d: the replay server is back", t)
             self.resend(timeout, stop)
-        if self.inherited:
+        if self._resumed:
             self.resend_inherited(timeout, stop)
 
     def _fresh_status(self, timeout: float, stop: threading.Event, kept: int) -> ReplayStatus | None:
@@ -121,10 +127,15 @@ class Experience:
     def resend_inherited(self, timeout: float, stop: threading.Event) -> None:
         """Send again what the checkpoint's incarnations kept and the restored server lacks: those after
         the last t it took from that incarnation; all if it holds none of this learner's; none if it
-        holds a later incarnation's (that one sent them again before its own, so D has them)."""
+        holds a later incarnation's (that one sent them again before its own, so D has them). Asked once,
+        before this process's first transition, also with nothing to send: `predecessor` comes from it."""
+        self._resumed = False
         st = self._fresh_status(timeout, stop, sum(len(k) for _, k in self.inherited))
+        holds = st.incarnations.get(str(self.i)) if st is not None else None
+        if st is not None and holds is not None and holds != self.incarnation:
+            self.predecessor = (holds, st.received.get(str(self.i), -1))
+            log.info("D holds this learner's transitions up to t = %d of incarnation %s", self.predecessor[1], holds)
         for inc, kept in self.inherited:
-            holds = st.incarnations.get(str(self.i)) if st is not None else None
             if holds is not None and holds != inc:
                 log.info("not sending %d transitions of incarnation %s again: the server holds a later one's",
                          len(kept), inc)

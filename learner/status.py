@@ -84,6 +84,7 @@ class StatusReporter:
             self._rate = (now, me.algo.updates, me.experience.env_steps)
         rejected = {**me.guides.rejects.counts, **me.rejects.counts, **me.experience.rejects.counts,
                     **{f"sample/{k}": n for k, n in me.sampler.rejects.counts.items()}}
+        held = me.experience.predecessor or ("", -1)
         me.links.status.put(LearnerStatus(
             learner=me.i, t=me.t, env_steps=me.experience.env_steps, episodes=me.experience.episodes,
             updates=me.algo.updates, updates_per_s=self.updates_per_s, steps_per_s=self.steps_per_s,
@@ -91,5 +92,5 @@ class StatusReporter:
             guide_period=me.guides.applied.period if me.guides.applied else -1, rejected=rejected,
             last_reward=me.experience.last_reward, last_eval=me.evals.last if me.evals else None, phase=me.phase,
             incarnation=me.incarnation, evals=me.evals.published if me.evals else 0, update_s=me.update_s,
-            resumed_at=me.resumed_at).encode())
+            resumed_at=me.resumed_at, held_incarnation=held[0], held_t=held[1]).encode())
         self._next = now + me.cfg.status_period

@@ -356,6 +356,10 @@ class LearnerStatus(Message):
     resumed_at: int = -1
     """The t of the checkpoint this process went on from (-1: none): its predecessors took every step up to
     it, also those the chief had not heard of when they ended."""
+    held_incarnation: str = ""
+    held_t: int = -1
+    """A resumed process: the incarnation of this learner whose transitions D held last when it resumed
+    (before it sent any), and the last t of it there (-1: none). That one took every step up to it."""
 
 
 @dataclass

@@ -63,7 +63,11 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     _curve_is_continuous(tmp_path / run, done)
     # The restarted chief took up the run where its checkpoint left it, and the learner its own.
     assert "resumed run it-faults from its checkpoint" in (tmp_path / run / "chief.log").read_text()
-    assert "resumed from its checkpoint at t = " in (tmp_path / run / "learner1.log").read_text()
+    learner1_log = (tmp_path / run / "learner1.log").read_text()
+    assert "resumed from its checkpoint at t = " in learner1_log
+    # Before its first transition it asked the server how far D holds its predecessor's: the chief counts
+    # that one's steps up to there, those after its last status included (LearnerStatus.held_t).
+    assert re.search(r"D holds this learner's transitions up to t = \d+ of incarnation \w+", learner1_log)
     replay_log = (tmp_path / run / "replay.log").read_text()
     assert "resumed D from its snapshot" in replay_log
     # The loss bound: none. What the killed server had taken after its last snapshot, the learners still

@@ -129,7 +129,9 @@ def _accepted(kind: type[Message], payload: bytes, key_id: int | None, params: d
 
 def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
     run = "fuzz"
-    p, obs = observed_run(run, N, 6000, "--restarts", "0", "--seed", "5")
+    # A budget the run cannot spend while the payloads go out, even on a machine a few times slower than
+    # this one: every process must be there to count what it rejected (6000 steps once ran out on a slow one).
+    p, obs = observed_run(run, N, 12000, "--restarts", "0", "--seed", "5")
     keys = Keys(run)
     obs.wait(lambda: max(obs.guides, default=-1) >= 1 and len(obs.learners) == N and len(obs.replay) > 0, 120,
              "guide 1 and every learner's status")
@@ -150,7 +152,17 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
         (ReplayStatus, keys.replay_status, None, [f"learner{i}" for i in range(N)]),
     ]
     sent = 0
-    while sent < 10_000:
+    # Sample requests first, while the run is surely going (a run past its budget has no server to
+    # answer): garbage, and requests over the reply cap (64 x 65536 would be a 185 MB reply).
+    for j in range(300):
+        payload = [rng.bytes(20), SampleRequest(learner=0, batches=64, batch_size=65536).encode(),
+                   SampleRequest(learner=0, batches=2048, batch_size=1).encode(),
+                   SampleRequest(learner=0, batches=0, batch_size=100).encode()][j % 4]
+        replies = list(s.get(keys.replay_sample, payload=payload, timeout=10))
+        assert len(replies) == 1 and replies[0].err is not None, replies
+        expect[("replay", "sample_request")] += 1
+        sent += 1
+    while sent < 10_300:
         kind, key, key_id, receivers = targets[rng.integers(len(targets))]
         valid = _valid(kind, key_id if key_id is not None and 0 <= key_id < N else 0, rng, params)
         payload = _mutate(msgpack.unpackb(valid.encode(), raw=False), rng, kind)
@@ -164,15 +176,6 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
     for kind, key, r in ((Transition, keys.transitions(0), "replay"), (DistanceReport, keys.report(0), "chief")):
         s.put(key, b"\x00" * (MAX_PAYLOAD + 1), congestion_control=BLOCK)
         expect[(r, kind.KIND)] += 1
-        sent += 1
-    # Sample requests: garbage, and requests over the reply cap (64 x 65536 would be a 185 MB reply).
-    for j in range(300):
-        payload = [rng.bytes(20), SampleRequest(learner=0, batches=64, batch_size=65536).encode(),
-                   SampleRequest(learner=0, batches=2048, batch_size=1).encode(),
-                   SampleRequest(learner=0, batches=0, batch_size=100).encode()][j % 4]
-        replies = list(s.get(keys.replay_sample, payload=payload, timeout=10))
-        assert len(replies) == 1 and replies[0].err is not None, replies
-        expect[("replay", "sample_request")] += 1
         sent += 1
     assert sent >= 10_000
     print(f"sent {sent} hostile payloads; rejections expected: {dict(expect)}")
@@ -192,7 +195,7 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
     # Nothing hostile entered D: its inserts are the learners' own transitions.
     replay_log = (tmp_path / run / "replay.log").read_text()
     inserts = int(re.search(r"final: size \d+, inserts (\d+)", replay_log).group(1))
-    assert inserts == sum(obs.learners[i][-1].transitions_sent for i in range(N)) >= 6000
+    assert inserts == sum(obs.learners[i][-1].transitions_sent for i in range(N)) >= 12000
     # beta and b: every period step follows eq. (2) and (3) from the recorded reports of learners 0..N-1.
     rows = [json.loads(line) for line in (tmp_path / run / "periods.jsonl").read_text().splitlines()]
     assert len(rows) >= 3

@@ -240,6 +240,40 @@ def test_a_learner_resumed_from_its_checkpoint_adds_the_steps_its_predecessor_to
     assert w.env_steps == 633
 
 
+def test_the_steps_d_holds_of_a_killed_learner_past_the_chief_last_word_count_once():
+    import collections
+
+    from chief.learners import LearnerView
+
+    # A's last status was at t = 433; it took 12 steps more (to t = 445, all in D) and was killed. Its
+    # successor B went on from A's checkpoint at t = 400 and, before its first transition, heard from
+    # the server that D holds A's up to t = 445 (LearnerStatus.held_t).
+    v = LearnerView(recent=collections.deque(maxlen=10))
+    v.count("A", 433, 433)
+    v.sent["A"] = 433
+    v.count("B", 0, 400)
+    v.resumed("B", 400)
+    assert v.env_steps == 433 and v.promised() == 400
+    v.held("A", 445)
+    assert v.env_steps == 445 and v.promised() == 445
+    v.count("B", 100, 500)
+    v.sent["B"] = 100
+    v.held("A", 445)  # every status of B says it again
+    assert v.env_steps == 545 and v.promised() == 545 and v.steps_at(500, "B") == 545
+    # A server back from a snapshot older than the checkpoint holds less: the checkpoint's resend fills
+    # D up to t = 400, and nothing changes.
+    w = LearnerView(recent=collections.deque(maxlen=10))
+    w.count("A", 433, 433)
+    w.sent["A"] = 433
+    w.count("B", 0, 400)
+    w.resumed("B", 400)
+    w.held("A", 390)
+    assert w.env_steps == 433 and w.promised() == 400
+    # An incarnation the chief never heard of has no start to count from.
+    w.held("Z", 10_000)
+    assert w.env_steps == 433 and "Z" not in w.steps
+
+
 def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_checkpoint():
     import collections
 

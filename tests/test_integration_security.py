@@ -30,16 +30,20 @@ def kit(tmp_path):
     return out
 
 
-def _client(endpoint: str, zenoh_config, role: str):
+def _client(endpoint: str, zenoh_config, role: str, wait_s: float = 60.0):
+    """A session as `role`. Each try has the 1 s connect timeout of the project's sessions, and a TLS
+    handshake with a router on a busy machine can take longer: one that must get in tries for a minute."""
     return open_session(SimpleNamespace(zenoh_config=zenoh_config, listen=None, connect=None, endpoint=endpoint),
-                        wait_s=3, role=role)
+                        wait_s=wait_s, role=role)
 
 
 def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
     run = "secure"
     endpoint = f"tls/127.0.0.1:{free_port()}"
     keys = Keys(run)
-    p = local_sh(["--learners", "2", "--env-steps", "3000", "--run", run, "--endpoint", endpoint,
+    # A budget the run cannot spend while the test connects (three clients, each up to seconds on a busy
+    # machine) and puts: the chief must still be there to count what got through.
+    p = local_sh(["--learners", "2", "--env-steps", "20000", "--run", run, "--endpoint", endpoint,
                   "--run-dir", str(tmp_path), "--zenoh-config", str(kit), "--restarts", "0", *SMALL_RUN])
     procs.append(p)
     obs = Observer(run, endpoint, zenoh_config=str(kit))  # the watcher's credentials: it may listen
@@ -50,7 +54,7 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
             if conf is not None:
                 conf.write_text('{transport: {link: {tls: {root_ca_certificate: "%s"}}}}' % (kit / "ca.pem"))
             with pytest.raises(TransportError):
-                _client(endpoint.replace("tls/", "tcp/") if conf is None else endpoint, conf, "watch")
+                _client(endpoint.replace("tls/", "tcp/") if conf is None else endpoint, conf, "watch", wait_s=3)
         # Learner 0's credentials: a guide that would end the run at t = 1, an exit, and garbage on learner
         # 1's keys are dropped by the router; garbage on its own key reaches the chief (counted there).
         me = _client(endpoint, str(kit), "learner0")
@@ -68,7 +72,7 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
             close_session(me)
         code, out = finish(p, timeout=400)
         assert code == 0, out[-3000:]
-        assert obs.chief[-1].env_steps >= 3000 and obs.chief[-1].rejected == {"episode": 1}, obs.chief[-1]
+        assert obs.chief[-1].env_steps >= 20000 and obs.chief[-1].rejected == {"episode": 1}, obs.chief[-1]
         assert all(t_stop > 1 for _, t_stop in obs.guide_order), "a forged guide got through"
         assert obs.replay[-1].rejected == {}, obs.replay[-1].rejected
         assert all(st[-1].rejected == {} for st in obs.learners.values())

@@ -63,10 +63,11 @@ class LearnerView:
             self.caps[inc] = min(self.caps.get(inc, cap), cap)
         if not before:
             return
-        last = max(before, key=lambda inc: self.starts[inc] + self.steps[inc])
-        gap = at - (self.starts[last] + self.steps[last])
-        if gap > 0:
-            self.steps[last] += gap
+        self._took_up_to(max(before, key=lambda inc: self.starts[inc] + self.steps[inc]), at)
+
+    def _took_up_to(self, incarnation: str, t: int) -> None:
+        """Incarnation took every time step up to t: its count reaches t where it was short of it."""
+        self.steps[incarnation] = max(self.steps[incarnation], t - self.starts[incarnation])
 
     def held(self, incarnation: str, t: int) -> None:
         """D held incarnation's transitions up to time step t when a successor resumed (the server told
@@ -74,11 +75,9 @@ class LearnerView:
         to the chief, and D owes them."""
         if incarnation not in self.starts:
             return
-        n = t - self.starts[incarnation]
-        if n > self.steps[incarnation]:
-            self.steps[incarnation] = n
-        if incarnation in self.caps and n > self.caps[incarnation]:
-            self.caps[incarnation] = n
+        self._took_up_to(incarnation, t)
+        if incarnation in self.caps:
+            self.caps[incarnation] = max(self.caps[incarnation], t - self.starts[incarnation])
 
     def steps_at(self, t: int, running: str | None) -> int:
         """Environment steps this learner had taken by time step t, over all its incarnations: one a

@@ -119,7 +119,8 @@ class Experience:
             deadline = time.monotonic() + timeout
             while self._statuses == n0:
                 if stop.is_set() or time.monotonic() > deadline:
-                    log.warning("no status from the replay server: sending again all %d kept transitions", kept)
+                    log.warning("no status from the replay server%s", f": sending again all {kept} kept transitions"
+                                if kept else "")
                     return None
                 self._acks.wait(0.2)
             return self._status

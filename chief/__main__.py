@@ -40,7 +40,9 @@ def main(args: list[str] | None = None) -> int:
             log.error("%s", exc)
             return EXIT_PEER_MISSING
         if stop.is_set():
-            chief.write_results()
+            # Complete rows only: the learners' checkpoints carry the rest, which a resumed run's
+            # learners publish again (a row written now with some learners' results would stay so).
+            chief.curve.write()
             if chief.phase == "run":
                 chief.save(stopping=True)  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED

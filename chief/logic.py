@@ -72,12 +72,18 @@ def stop_time_step(period_t: int, env_steps_done: int, budget: int, alive: int) 
 
 
 def spread_time_step(t_running: Mapping[int, int], env_steps_done: int, budget: int) -> int:
-    """The time step at which the running learners, now at the time steps `t_running`, have together
-    spent the rest of the budget: the t_stop with sum_i (t_stop - t_i) = budget - env_steps_done,
-    rounded up. For methods without a period step (eso, drl), whose learners are never at one t."""
+    """The time step at which the learners now at the time steps `t_running` have together spent the
+    rest of the budget: the smallest t_stop with sum_i max(0, t_stop - t_i) >= budget - env_steps_done.
+    A learner already past it takes no step. For a t_stop set while the learners are not at one t: the
+    methods without a period step (eso, drl), and learners waiting at their t_stop after one died."""
     remaining = budget - env_steps_done
     if not t_running:
         return 0
+    ts = sorted(t_running.values())
     if remaining <= 0:
-        return max(t_running.values())
-    return -(-(remaining + sum(t_running.values())) // len(t_running))
+        return ts[0]  # spent already: every one stops where it is
+    for k in range(1, len(ts) + 1):  # the k learners furthest behind move, the others are past t_stop
+        t_stop = -(-(remaining + sum(ts[:k])) // k)
+        if k == len(ts) or t_stop <= ts[k]:
+            return t_stop
+    raise AssertionError("unreachable")

@@ -72,21 +72,38 @@ class Periods:
 
     def respread(self) -> None:
         """eso and drl have no period step to move t_stop: whenever the running learners change (one
-        died, finished, or came back), guide 0 goes out again with the t_stop at which those running
-        spend what is left of the budget, so a dead learner's share is spent by the others (learners
-        take a guide of the same period with another t_stop)."""
+        died, finished, or came back), guide 0 goes out again with the t_stop at which the learners
+        still here spend what is left of the budget, so a dead learner's share is spent by the others
+        (learners take a guide of the same period with another t_stop)."""
         if self.awaiting_return():
             return  # a resumed run's learners come back one by one: spread over all of them
         running = self.learners.running()
         if running == self._running or self.guide is None:
             return
         self._running = running
-        if not running:
+        if running:
+            self._spread()
+
+    def top_up(self) -> None:
+        """Every method: no learner runs, some wait at their t_stop, and the budget is not spent (a
+        learner died after the last t_stop was set): the guide again, with the t_stop at which those
+        waiting spend the rest (a learner at its t_stop waits for the chief's word: docs/design.md)."""
+        if (self.guide is None or self.learners.running() or self.learners.env_steps() >= self.cfg.env_steps
+                or self.awaiting_return()):
             return
-        t_stop = spread_time_step({i: self.learners.view[i].t for i in running}, self.learners.env_steps(),
+        self._spread()
+
+    def _spread(self) -> None:
+        """Guide again with the t_stop at which every live learner, running or waiting at its t_stop,
+        spends its part of what is left from where it is (the guide goes to all of them)."""
+        assert self.guide is not None
+        live = self.learners.live()
+        if not live:
+            return
+        t_stop = spread_time_step({i: self.learners.view[i].t for i in live}, self.learners.env_steps(),
                                   self.cfg.env_steps)
         if t_stop != self.guide.t_stop:
-            log.info("learners %s run on: t_stop %d -> %d", sorted(running), self.guide.t_stop, t_stop)
+            log.info("learners %s run on: t_stop %d -> %d", sorted(live), self.guide.t_stop, t_stop)
             self.publish(dataclasses.replace(self.guide, t_stop=t_stop), announce=True)
 
     def add(self, i: int, msg: DistanceReport) -> bool:

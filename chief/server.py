@@ -142,7 +142,8 @@ class Chief:
         return chief_status(self)
 
     def finished(self) -> bool:
-        """No learner is running (also when the network is asked again), and one reached its t_stop.
+        """No learner is running (also when the network is asked again), one reached its t_stop, and
+        the budget is spent or no learner is left to spend it.
 
         Every learner gone before its end is not an end: a lapse of this chief's own link reports every
         learner gone at once, and they come back when it is restored; serve() waits --peer-timeout for
@@ -152,7 +153,11 @@ class Chief:
         if self.periods.awaiting_return():  # resumed: a learner that finished is not the end of the others
             return False
         self.learners.alive.refresh()
-        return not self.learners.running() and self.learners.any_done()
+        if self.learners.running() or not self.learners.any_done():
+            return False
+        # Learners wait at their t_stop for this word: while the budget is not spent, those still
+        # here take what is left (Periods.top_up) instead of ending the run short.
+        return self.learners.env_steps() >= self.cfg.env_steps or not self.learners.live()
 
     def finish(self, gone: bool = False) -> int:
         """The end of the run: the last curve rows, the exit message, the final policies. 0 when the
@@ -218,6 +223,7 @@ class Chief:
                     self.periods.respread()
                     if time.monotonic() - self._saved_at > CHECKPOINT_S:
                         self.save()
+                self.periods.top_up()
                 if self.finished():
                     return self.finish()
                 if self.learners.live():

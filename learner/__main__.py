@@ -73,7 +73,6 @@ def main(args: list[str] | None = None) -> int:
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,
                  learner.status.mean_update_rate(), learner.barrier_s)
-        learner.status.wait_exit(timeout=60.0)
         return EXIT_OK
     finally:
         if token is not None:

@@ -10,7 +10,9 @@ and the status (status.py).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import threading
 import time
 import uuid
@@ -28,7 +30,7 @@ from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_w
 from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations, Evaluator
 from learner.experience import Experience
-from learner.guides import GuideInbox, Stopped
+from learner.guides import NUDGE_S, GuideInbox, PeerLost, Stopped
 from learner.methods import METHODS
 from learner.seeds import LearnerSeeds
 from learner.status import StatusReporter
@@ -192,8 +194,14 @@ class Learner:
         self._apply_newest()
 
     def _apply_newest(self) -> None:
+        applied = self.guides.applied
         g: Guide | None = self.guides.take()
         if g is None:
+            return
+        if applied is not None and dataclasses.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
+            # The same guide with another t_stop (the chief spreading the rest of the budget): only the
+            # time step to stop at changes; a method acts on a guide once (Re-TD3 copies phi^b once).
+            self.t_stop = g.t_stop
             return
         if g.t > self.t:
             # The run went on without this learner (its link lapsed past the lease, or it missed the
@@ -304,6 +312,7 @@ class Learner:
         obs = self.envproc.reset(env_seed) if self.envproc is not None else self.env.reset(seed=env_seed)[0]
         if self.evals is not None:
             self.evals.index = (cfg.learners * self.t) // cfg.eval_every  # a late joiner's next one
+            self.evals.resume()  # a restored learner: what its checkpoint had in flight
         self.phase = "run"
         log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
                  self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, self.t_stop, self.n_updates)
@@ -311,18 +320,51 @@ class Learner:
             # A resumed learner's first updates sample D: what its checkpoint kept goes back in first
             # (D may have come back without it, or empty: learner/experience.py).
             self.experience.ensure_server(self.t, cfg.peer_timeout, stop)
-            while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
-                obs = self._time_step(obs)
+            while True:
+                while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
+                    obs = self._time_step(obs)
+                if stop.is_set():
+                    return
+                self._end_of_share()
+                if not self._more_to_do():
+                    return
+                log.info("t_stop moved to %d: going on from t = %d", self.t_stop, self.t)
+                self.phase = "run"
         except Stopped:
             return
-        if stop.is_set():
-            return
+
+    def _end_of_share(self) -> None:
+        """At t_stop (or the chief's exit): the curve's last point, every evaluation owed published, "done"."""
+        cfg = self.cfg
         if self.evals is not None and self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:
             self.evals.evaluate(self.t, self.evals.index + 1)  # the curve's last point: the end of the budget
         if self.evals is not None:
             self.evals.collect(wait=cfg.peer_timeout)  # every evaluation owed is published before "done"
         self.phase = "done"
         self.status.maybe(force=True)
+
+    def _more_to_do(self) -> bool:
+        """At t_stop, stay reachable (policy queries) and say "done" until the chief says exit (False) or
+        moves t_stop past t (True): a learner that died meanwhile left budget for those still here
+        (docs/design.md, "Budget"). A chief gone for --peer-timeout ends the wait (False)."""
+        g = self.guides
+        nudged = [time.monotonic()]
+
+        def tick() -> None:
+            self.status.maybe()
+            if time.monotonic() - nudged[0] >= NUDGE_S:  # a guide lost in a lapse of the link
+                nudged[0] = time.monotonic()
+                g.ask_current()
+
+        try:
+            g.wait(lambda: g.newest is not None and g.newest.t_stop > self.t, math.inf, tick)
+        except PeerLost as exc:
+            log.warning("%s; leaving at t_stop", exc)
+            return False
+        if g.exit_requested.is_set() or self.stop.is_set():
+            return False
+        self._apply_newest()
+        return self.t < self.t_stop
 
     def close(self) -> None:
         self.experience.close()

@@ -78,7 +78,7 @@ def save(learner: Learner) -> Path:
         "action_space_rng": me.env.action_space.np_random.bit_generator.state,
         "experience": {"episodes": me.experience.episodes, "last_reward": me.experience.last_reward,
                        "unsnapshotted": me.experience.unsnapshotted()},
-        "evaluations": {"index": me.evals.index, "last": me.evals.last} if me.evals is not None else None,
+        "evaluations": me.evals.state_dict() if me.evals is not None else None,
         "update_s": me.update_s,
     }
     buf = io.BytesIO()
@@ -124,5 +124,5 @@ def restore(learner: Learner, state: dict) -> None:
     me.experience.last_reward = state["experience"]["last_reward"]
     me.experience.inherit(state["experience"].get("unsnapshotted", []))  # an older checkpoint has none
     if me.evals is not None and state["evaluations"] is not None:
-        me.evals.index, me.evals.last = state["evaluations"]["index"], state["evaluations"]["last"]
+        me.evals.load_state_dict(state["evaluations"])
     me.update_s = state["update_s"]

@@ -10,6 +10,7 @@ than saving it, and it never changes the result: the same policy, seeds and epis
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -171,6 +172,7 @@ class Evaluations:
         # gone would leave a gap in the curve; it ignores what it already has).
         self._recent: collections.deque[bytes] = collections.deque(maxlen=RESEND_EVALS)
         self.process = process
+        self._restored: tuple[list[EvalJob], list[bytes]] = ([], [])  # load_state_dict's, until resume()
 
     def publish(self, done: EvalDone) -> None:
         from proto import EvalResult
@@ -194,6 +196,30 @@ class Evaluations:
         if self._recent:
             log.info("the chief is back: sent the last %d evaluation results again", len(self._recent))
 
+    def state_dict(self) -> dict:
+        """What a checkpoint keeps: the counters, the evaluations in flight (their phi and seeds: a
+        stop between an evaluation and its result must not lose it) and the last results published
+        (the chief may have stopped before it wrote their row)."""
+        return {"index": self.index, "last": self.last, "in_flight": [dataclasses.asdict(j) for j in
+                                                                        self._jobs.values()],
+                "recent": list(self._recent)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.index, self.last = state["index"], state["last"]
+        self._restored = ([EvalJob(**j) for j in state.get("in_flight", [])], list(state.get("recent", [])))
+
+    def resume(self) -> None:
+        """A restored learner, once its chief is there: the last results again and the evaluations that
+        were in flight at the checkpoint, of the same phi and seeds (the chief ignores indices it has)."""
+        jobs, recent = self._restored
+        self._restored = ([], [])
+        for payload in recent:
+            self.publisher.put(payload)
+            self._recent.append(payload)
+        for job in jobs:
+            log.info("evaluation %d of t = %d was in flight at the checkpoint: evaluating it again", job.index, job.t)
+            self._submit(job)
+
     def due(self, t: int) -> bool:
         """Time step t crosses the next multiple of R_eval environment steps (environment steps = N t)."""
         return (self.cfg.learners * t) // self.cfg.eval_every > self.index
@@ -203,7 +229,10 @@ class Evaluations:
         self.index = index
         job = EvalJob(index=index, t=t, env_steps=self.cfg.learners * t, seed=self.seed + 1000 * index,
                       params={k: v.numpy() for k, v in self.policy_params().items()})
-        self._jobs[index] = job
+        self._submit(job)
+
+    def _submit(self, job: EvalJob) -> None:
+        self._jobs[job.index] = job
         if self.process is not None and self.process.alive:
             self.process.submit(job)
         else:

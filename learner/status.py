@@ -41,15 +41,6 @@ class StatusReporter:
             return 0.0
         return self.learner.algo.updates / max(self._last_update_at - self._first_update_at, 1e-9)
 
-    def wait_exit(self, timeout: float) -> None:
-        """After the budget: stay reachable (policy queries) and say "done" until the chief says exit."""
-        me = self.learner
-        deadline = time.monotonic() + timeout
-        while not me.guides.exit_requested.wait(0.2):
-            self.maybe(force=True)
-            if time.monotonic() > deadline or me.guides.chief_gone or me.stop.is_set():
-                break
-
     def add(self, out: dict[str, torch.Tensor]) -> None:
         for k, v in out.items():
             if k in self._sum:

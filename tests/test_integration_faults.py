@@ -11,7 +11,17 @@ import signal
 import time
 
 import pytest
-from conftest import SMALL_RUN, finish, learner_pid, local_sh, module, pids_of, poll_until, wait_gone
+from conftest import (
+    SMALL_RUN,
+    evaluator_pid,
+    finish,
+    learner_pid,
+    local_sh,
+    module,
+    pids_of,
+    poll_until,
+    wait_gone,
+)
 
 from experiments import pull
 from proto.transport import token_present
@@ -130,6 +140,36 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     assert pull.main([str(folder), "--states", "200"]) == 0
     table = capsys.readouterr().out.splitlines()
     assert table[0].startswith("| learner | t | beta |") and len(table) == 4
+
+
+def test_a_stop_while_evaluations_are_in_flight_loses_no_curve_row(tmp_path, endpoint, observed_run, procs):
+    # The race a resumed run once lost a row to: the learner's evaluation of t = 600 was still in its
+    # evaluation process when Ctrl-C came, and the checkpoint counted it as done. Forced here: the
+    # evaluation process is frozen before the first evaluation, so every evaluation is in flight at the
+    # stop; the resumed learner evaluates them again (the same phi and seeds) and the curve is whole.
+    run, budget = "it-eval-race", 1500
+    flags = ["--method", "single", "--eval-every", "300", "--checkpoint-steps", "200"]
+    p, obs = observed_run(run, 1, budget, *flags)
+    obs.wait(lambda: any(s.t >= 1 for s in obs.learners.get(0, [])), 240, "learner 0 running")
+    evaluator = evaluator_pid(learner_pid(run, endpoint, 0))
+    os.kill(evaluator, signal.SIGSTOP)
+    obs.wait(lambda: any(s.t >= 700 for s in obs.learners.get(0, [])), 240, "learner 0 past t = 600")
+    assert obs.learners[0][-1].evals == 0  # evaluations 1 and 2 are in flight
+    os.kill(p.pid, signal.SIGINT)
+    code, out = finish(p, timeout=60)
+    assert code == 130, out[-3000:]
+    folder = tmp_path / run
+    assert not list(csv.DictReader(open(folder / "curve.csv")))
+    again = local_sh(["--learners", "1", "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                      "--run-dir", str(tmp_path), *SMALL_RUN, *flags, "--resume"])
+    procs.append(again)
+    code, out = finish(again, timeout=300)
+    assert code == 0, out[-3000:]
+    _curve_is_continuous(folder, budget)
+    assert [int(r["env_steps"]) for r in csv.DictReader(open(folder / "curve.csv"))] == [300, 600, 900, 1200, 1500]
+    log = (folder / "learner0.log").read_text()
+    in_flight = [(int(k), int(t)) for k, t in re.findall(r"evaluation (\d+) of t = (\d+) was in flight", log)]
+    assert len(in_flight) >= 2 and in_flight == [(k, 300 * k) for k in range(1, len(in_flight) + 1)], in_flight
 
 
 def _exits_within(pid: int, seconds: float) -> float:

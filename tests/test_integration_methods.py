@@ -160,3 +160,64 @@ def test_single_refuses_more_than_one_learner(tmp_path, endpoint):
     code, out = finish(p, timeout=120)
     assert code == 2
     assert "--method single is one learner alone: --learners must be 1, got 2" in out
+
+
+# The survivor race (docs/design.md, "Budget"): a learner reaches its t_stop just as another dies short
+# of its own. The one at its t_stop waits for the chief's word, and the chief gives the dead learner's
+# share to those still there: the run spends its budget every time. Per method: its N, budget, and
+# extra flags (ipe: a period of 500, so that 400 steps of the last partial period run after the last
+# guide; single: its learner is the victim, started again from its checkpoint).
+RACE = {
+    "eso": (2, 6000, ["--restarts", "0"]),
+    "drl": (2, 6000, ["--restarts", "0"]),
+    "ipe": (2, 5800, ["--restarts", "0", "--period", "500"]),
+    "single": (1, 3000, ["--restarts", "1", "--checkpoint-steps", "500"]),
+}
+
+
+@pytest.mark.parametrize("method", sorted(RACE))
+def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path, endpoint, observed_run, method):
+    n, budget, extra = RACE[method]
+    run, t_stop = f"it-race-{method}", budget // n
+    p, obs = observed_run(run, n, budget, "--method", method, *extra)
+
+    def last(i: int):
+        return obs.learners[i][-1] if obs.learners.get(i) else None
+
+    def at_least(i: int, t: int) -> bool:
+        st = last(i)
+        return st is not None and st.t >= t
+
+    if method == "single":  # killed 100 steps before its t_stop, past its checkpoint at 2500
+        obs.wait(lambda: at_least(0, t_stop - 100), 240, f"learner 0 at t = {t_stop - 100}")
+        os.kill(learner_pid(run, endpoint, 0), signal.SIGKILL)
+    else:
+        obs.wait(lambda: at_least(1, 300), 240, "learner 1 at t = 300")
+        victim = learner_pid(run, endpoint, 1)
+        if method == "eso":
+            # eso's learners never wait for each other: learner 1 is held back for a few seconds (less
+            # than the lease, so nothing notices), to be surely behind learner 0 near the end.
+            held_at = last(0).t
+            os.kill(victim, signal.SIGSTOP)
+            try:
+                obs.wait(lambda: at_least(0, held_at + 300), 6, "learner 0 300 steps ahead")
+            except AssertionError:
+                pass  # a slow machine: a smaller lead
+            os.kill(victim, signal.SIGCONT)
+        # ipe: past the last guide before t_stop (guide 5, t = 2500); eso, drl: 150 steps before t_stop.
+        near = 2500 + 1 if method == "ipe" else t_stop - 150
+        obs.wait(lambda: at_least(0, near), 300, f"learner 0 at t = {near}")
+        os.kill(victim, signal.SIGSTOP)  # frozen short of its t_stop, its token still there
+        obs.wait(lambda: last(0).phase == "done", 60, "learner 0 at its t_stop")
+        assert last(0).t == t_stop and last(1).t < t_stop and last(1).phase != "done"
+        os.kill(victim, signal.SIGKILL)
+    code, out = finish(p, timeout=300)
+    assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "the run ended with ... env steps"
+    obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
+    assert obs.chief[-1].env_steps >= budget
+    chief_log = (tmp_path / run / "chief.log").read_text()
+    if method != "single":
+        # learner 0, waiting at its t_stop, was given learner 1's share and took it
+        assert re.search(rf"learners \[0\] run on: t_stop {t_stop} -> \d+", chief_log), chief_log[-2000:]
+        assert re.search(rf"t_stop moved to \d+: going on from t = {t_stop}", log_of(tmp_path / run, 0))
+        assert last(0).t > t_stop

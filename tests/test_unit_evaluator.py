@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import numpy as np
@@ -157,3 +159,41 @@ def test_eval_inline_publishes_what_the_evaluation_process_publishes():
     assert [r.seed for r in inline] == [50 + 1000 * k for k in (1, 2, 3)]
     assert {r.learner for r in inline + process} == {1}
     assert inline[0].returns != inline[1].returns  # the policy changed between the first two
+
+
+def test_a_checkpoint_keeps_the_evaluation_in_flight_and_the_last_results():
+    """A stop between an evaluation's instant and its result (a learner checkpointed at a signal, its
+    evaluation process still running the episodes): the restored learner evaluates the same phi with the
+    same seeds and publishes it, and publishes the last results again for a chief that missed them."""
+    import io
+
+    from proto import EvalResult
+
+    actor = _policy(12)
+    ev = Evaluator(ENV, ACTING, EPISODES)
+    evals, sent = _evaluations(ev, actor)
+    try:
+        evals.evaluate(200, 1)
+        evals.collect(wait=120.0)
+        os.kill(ev.proc.pid, signal.SIGSTOP)  # the episodes of evaluation 2 never finish before the stop
+        evals.evaluate(400, 2)
+        buf = io.BytesIO()
+        torch.save(evals.state_dict(), buf)  # as learner/checkpoint.py writes it
+    finally:
+        os.kill(ev.proc.pid, signal.SIGCONT)
+        evals.close()
+    assert [EvalResult.decode(p).index for p in sent.payloads] == [1]
+    with torch.no_grad():  # the restored learner's phi is not the one of the instant
+        for p in actor.parameters():
+            p.add_(1.0)
+    restored, resent = _evaluations(None, actor)
+    restored.load_state_dict(torch.load(io.BytesIO(buf.getvalue()), weights_only=False))
+    assert resent.payloads == []  # nothing before resume() (the learner's chief is not heard yet)
+    restored.resume()
+    got = [EvalResult.decode(p) for p in resent.payloads]
+    assert [(r.index, r.t) for r in got] == [(1, 200), (2, 400)]
+    assert resent.payloads[0] == sent.payloads[0]  # evaluation 1 again, as it was sent
+    frozen = _policy(12)
+    assert got[1].returns == _inline(frozen, 50 + 1000 * 2)  # phi of t = 400, not the one restored
+    assert (restored.index, restored.last) == (2, got[1].mean_return)
+

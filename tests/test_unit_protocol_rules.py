@@ -5,6 +5,7 @@ learner (section 3), the budget and t_stop. No process, no network, no torch."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -280,7 +281,38 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
     learners.status(1, status(1, "wait", t=1450, env_steps=1450))
     assert not Chief.finished(ns)  # "wait" is running too
     learners.alive._set(1, False)
-    assert Chief.finished(ns)  # learner 1 gone, learner 0 done
+    # Learner 1 gone with 50 steps of its share left: learner 0 waits at its t_stop for them, so the
+    # run is not over (Periods.top_up gives it the 50), until the budget is spent or no one is left.
+    assert not Chief.finished(ns)
+    learners.status(0, status(0, "done", t=1550, env_steps=1550))
+    assert Chief.finished(ns)  # learner 0 done again, the budget spent
+    learners.status(0, status(0, "done", t=1520, env_steps=1520))
+    learners.alive._set(0, False)
+    assert Chief.finished(ns)  # short, but no learner is left to spend it
+
+
+def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
+    # Every method: learner 0 reached its t_stop and waits for the chief's word when learner 1 dies
+    # short of its own. The guide goes out again with the t_stop at which learner 0 spends the rest.
+    cfg = cfg_of(2)  # 3000 env steps
+    learners = learners_of(FakeSession(), 2)
+    loud: list[Guide] = []
+    periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+                      loud.append)
+    g5 = Guide(period=5, t=5 * M, best=1, beta=2.0, params=params(), t_stop=1500)
+    periods.publish(g5)
+    learners.status(0, status(0, "done", t=1500, env_steps=1500))
+    learners.status(1, status(1, "run", t=1450, env_steps=1450))
+    periods.top_up()
+    assert loud == [g5]  # learner 1 still runs: nothing to top up
+    learners.alive._set(1, False)
+    periods.top_up()
+    assert loud[-1] == dataclasses.replace(g5, t_stop=1550)  # the same guide, 50 steps more
+    periods.top_up()
+    assert len(loud) == 2  # not sent again while learner 0 has not taken it
+    learners.status(0, status(0, "done", t=1550, env_steps=1550))
+    periods.top_up()
+    assert len(loud) == 2  # the budget is spent
 
 
 def test_a_resumed_run_does_not_end_while_its_other_learners_are_coming_back():
@@ -295,6 +327,8 @@ def test_a_resumed_run_does_not_end_while_its_other_learners_are_coming_back():
     ns.periods.expect_back({1})
     assert not Chief.finished(ns)
     ns.periods._restored_at -= 121.0
+    assert not Chief.finished(ns)  # learner 1 given up: learner 0, waiting at its t_stop, takes its share
+    learners.status(0, status(0, "done", t=3000, env_steps=3000))
     assert Chief.finished(ns)
 
 
@@ -487,7 +521,12 @@ def test_spread_time_step_shares_what_is_left_among_learners_at_different_t():
     # 500 steps left, learners at 100 and 120: both stop at 360, (360 - 100) + (360 - 120) = 500.
     assert spread_time_step({0: 100, 1: 120}, 1000, 1500) == 360
     assert spread_time_step({0: 100, 1: 121}, 1000, 1500) == 361  # rounded up: never short of the budget
-    assert spread_time_step({0: 700, 1: 650}, 1600, 1500) == 700  # spent already: stop now
+    # Spent already: every one stops where it is (a t_stop of 700 would give learner 1 50 steps more).
+    assert spread_time_step({0: 700, 1: 650}, 1600, 1500) == 650
+    # A learner past the level the others reach takes no step: learner 0 alone spends the 500 left
+    # (learner 1 waits at its t_stop of 2000; a t_stop of (500 + 3000) / 2 = 1750 would spend 750).
+    assert spread_time_step({0: 1000, 1: 2000}, 3000, 3500) == 1500
+    assert spread_time_step({0: 1000, 1: 1400, 2: 3000}, 0, 1000) == 1700  # 700 + 300
     assert spread_time_step({}, 0, 1500) == 0
 
 

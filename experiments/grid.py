@@ -12,6 +12,7 @@
     method = "single"
     updates-per-step = 4
     label = "TD3, 4 updates per env step"   # optional: the name in plots and tables
+    seeds = [0, 1]                # optional: this variant on these of the grid's seeds only
 
 A flag's value becomes `--key value`; a list `--key v1 v2`; true `--key`, false `--no-key`.
 """
@@ -43,6 +44,7 @@ class Variant:
     name: str
     flags: dict[str, Any]
     label: str
+    seeds: tuple[int, ...] | None = None  # the grid's seeds this variant runs on (None: all)
 
     @property
     def method(self) -> str:
@@ -111,7 +113,8 @@ class Grid:
     def runs(self) -> list[RunSpec]:
         """Seed by seed, so that a grid cut short still has every variant on its first seeds."""
         return [RunSpec(v, env, seed, self.env_steps, self.common)
-                for seed in self.seeds for env in self.envs for v in self.variants]
+                for seed in self.seeds for env in self.envs for v in self.variants
+                if v.seeds is None or seed in v.seeds]
 
 
 def _check_flags(where: str, flags: Any) -> dict[str, Any]:
@@ -161,7 +164,12 @@ def parse_grid(text: str, origin: str = "<grid>") -> Grid:
         label = body.pop("label", vname)
         if not isinstance(label, str):
             raise GridError(f"variants.{vname}.label must be a string")
-        variants.append(Variant(vname, _check_flags(f"variants.{vname}", body), label))
+        own = body.pop("seeds", None)
+        if own is not None and (not isinstance(own, list) or not own or not set(own) <= set(seeds)
+                                or len(set(own)) != len(own)):
+            raise GridError(f"variants.{vname}.seeds must be a non-empty list of distinct seeds of the grid's")
+        variants.append(Variant(vname, _check_flags(f"variants.{vname}", body), label,
+                                tuple(own) if own is not None else None))
     return Grid(name, list(envs), list(seeds), steps, variants, common, text)
 
 

@@ -44,6 +44,10 @@ def test_a_grid_is_seeds_by_envs_by_variants_with_their_flags():
     drl = parse_grid(GRID.replace('method = "ipe"', 'method = "drl"')).variants[0]
     single = parse_grid(GRID.replace('method = "ipe"', 'method = "single"')).variants[0]
     assert (drl.updates_per_env_step, drl.updating_learners, single.updates_per_env_step) == (1, 1, 1)
+    # A variant on some of the grid's seeds only: its runs are left out on the others, in grid order.
+    some = parse_grid(GRID.replace("hidden = [64, 64]", "hidden = [64, 64]\nseeds = [2, 0]")).runs()
+    assert [r.name for r in some] == ["ipe__Hopper-v5__s0", "single-x4__Hopper-v5__s0", "ipe__Hopper-v5__s1",
+                                      "ipe__Hopper-v5__s2", "single-x4__Hopper-v5__s2"]
     serial = parse_grid(GRID.replace('method = "ipe"', 'method = "ipe"\nserial = true')).variants[0]
     assert (serial.updating_learners, serial.updates_per_env_step) == (1, 4)  # one process, IPE's updates
 
@@ -66,11 +70,12 @@ def test_the_time_left_is_the_cost_of_what_is_left_over_the_cores(tmp_path):
     ("[variants.ipe]", "unknown key"),
     ('method = "ipe"', "variants.ipe.seed: set by the grid itself"),
     ("env_steps = 12000", "env_steps must be"),
+    ("no-barrier = true", "variants.single-x4.seeds must be"),
 ])
 def test_a_bad_grid_gets_one_error_naming_the_key(change, message):
     bad = {'name = "hand"': 'name = "a/b"', "seeds = [0, 1, 2]": "seeds = [0, 0]",
            "[variants.ipe]": "colour = 1\n[variants.ipe]", 'method = "ipe"': 'method = "ipe"\nseed = 3',
-           "env_steps = 12000": "env_steps = -5"}[change]
+           "env_steps = 12000": "env_steps = -5", "no-barrier = true": "seeds = [1, 3]"}[change]
     with pytest.raises(GridError, match=re.escape(message)):
         parse_grid(GRID.replace(change, bad, 1))
 

@@ -1,10 +1,15 @@
-"""A grid folder's report, from its files alone: learning curves per env (PNG) and a table in the form
-of the paper's Table 1 (Markdown), plus the guidance diagnostics of the guided runs.
+"""A grid folder's report, from its files alone: learning curves per env (PNG), a table in the form
+of the paper's Table 1 (Markdown), the guidance diagnostics of the guided runs and, where the folder
+declares them (`analysis.toml`), paired comparisons over seeds with rliable's figures beside.
 
 Only complete runs (those with complete.json) count; the table says how many seeds each row has.
-Final performance of a run = the mean of its last FINAL_POINTS evaluation points (each point the max
-over learners of their 10-episode means, section 4.2); a row is the mean and the sample standard
-deviation of that over seeds, with a 95% bootstrap interval of the mean (resampling seeds).
+Two metrics per run, each over its evaluation points (each point the max over learners of their
+10-episode means, section 4.2): AUC, the mean over all of them, and the final, the mean of the last
+FINAL_POINTS. A row gives each as mean ± sample standard deviation over seeds and as the
+interquartile mean with its 95% stratified bootstrap interval (experiments/stats.py).
+
+    # analysis.toml: the comparisons of variant a - variant b, paired by seed, declared before the runs
+    compare = [["ipe", "eso"], ["ipe", "single-x4"]]
 """
 
 from __future__ import annotations
@@ -17,11 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.grid import Grid, GridError, Variant, load_grid
+from experiments.grid import Grid, GridError, Variant, load_grid, tomllib
 from experiments.runner import MARKER
 
 FINAL_POINTS = 3
-BOOTSTRAP = 10_000
 # The paper's Table 1 (steady state after 10^6 environment steps, gym's MuJoCo v1 envs, 5 seeds).
 PAPER_TABLE1 = {
     "Hopper": {"ipe": 3729.92, "reload": 3619.04, "eso": 3745.77, "drl": 3456.30, "single": 2555.85},
@@ -43,6 +47,10 @@ class Curve:
     def final(self, column: str = "max_return") -> float:
         return float(np.mean(getattr(self, column)[-FINAL_POINTS:]))
 
+    def auc(self, column: str = "max_return") -> float:
+        """The mean over every evaluation point: the area under the curve per evaluation."""
+        return float(np.mean(getattr(self, column)))
+
 
 def read_curve(path: Path) -> Curve:
     with open(path, newline="") as f:
@@ -58,17 +66,6 @@ def read_curve(path: Path) -> Curve:
         mx.append(float(r["max_return"]))
         mean.append(sum(vals) / len(vals))
     return Curve(np.array(steps), np.array(mx), np.array(mean), len(seen))
-
-
-def bootstrap_ci(values: list[float], n: int = BOOTSTRAP, seed: int = 0) -> tuple[float, float] | None:
-    """95% percentile interval of the mean, resampling the values with replacement (None for < 2)."""
-    if len(values) < 2:
-        return None
-    rng = np.random.default_rng(seed)
-    a = np.asarray(values, dtype=float)
-    means = a[rng.integers(0, len(a), size=(n, len(a)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return float(lo), float(hi)
 
 
 def mean_std(values: list[float]) -> tuple[float, float]:
@@ -164,38 +161,84 @@ def _fmt(x: float | None, digits: int = 0) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
+def scores_of(runs: dict[tuple[str, str], dict[int, Path]], grid: Grid, env: str) -> dict[str, dict[str, dict]]:
+    """{variant: {metric: {seed: value}}} of an env's complete runs."""
+    out: dict[str, dict[str, dict]] = {}
+    for v in grid.variants:
+        seeds = runs.get((v.name, env), {})
+        if seeds:
+            curves = {s: read_curve(p / "curve.csv") for s, p in sorted(seeds.items())}
+            out[v.name] = {m: {s: metric(c, m) for s, c in curves.items()} for m in ("auc", "final", "auc_mean")}
+    return out
+
+
+def declared(folder: Path, grid: Grid) -> list[tuple[Variant, Variant]]:
+    """The paired comparisons `analysis.toml` declares ([a, b]: a - b), checked against the grid."""
+    path = folder / "analysis.toml"
+    if not path.is_file():
+        return []
+    raw = tomllib.loads(path.read_text())
+    by_name = {v.name: v for v in grid.variants}
+    pairs = []
+    for pair in raw.get("compare", []):
+        if not (isinstance(pair, list) and len(pair) == 2 and all(p in by_name for p in pair)):
+            raise GridError(f"{path}: compare holds pairs of the grid's variants, not {pair!r}")
+        pairs.append((by_name[pair[0]], by_name[pair[1]]))
+    return pairs
+
+
+METRICS = {"auc": "AUC", "final": "final", "auc_mean": "AUC of the mean over learners"}
+
+
+def metric(c: Curve, name: str) -> float:
+    return {"auc": c.auc, "final": c.final, "auc_mean": lambda: c.auc("mean_return")}[name]()
+
+
+def _iqm_cell(point: float, low: float, high: float) -> str:
+    return f"{point:.0f} [{low:.0f}, {high:.0f}]"
+
+
 def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]) -> str:
-    lines = [f"# {grid.name}: final performance", "",
-             f"Each run's final performance is the mean of its last {FINAL_POINTS} evaluation points (each the max "
-             "over learners of their 10-episode deterministic means, section 4.2); a cell is the mean ± the "
-             "sample standard deviation of that over seeds. \"Mean over learners\" takes each point's mean over "
-             "learners instead of the max. The interval is a 95% bootstrap interval of the mean over seeds "
-             f"({BOOTSTRAP} resamples; with 3 seeds it is crude). Rebuild with `python -m experiments report`.", "",
+    from experiments import stats
+
+    lines = [f"# {grid.name}: performance", "",
+             "Two metrics per run, over its evaluation points (each the max over learners of their 10-episode "
+             "deterministic means, section 4.2): **AUC**, the mean over all its points, and the **final**, the "
+             f"mean of its last {FINAL_POINTS}. Each is given as the mean ± the sample standard deviation over "
+             "seeds, and as the interquartile mean (IQM) over runs with its 95% stratified bootstrap interval "
+             f"(rliable, {stats.REPS} resamples; over 3 runs the IQM is their mean and the interval hardly more "
+             "than their range). \"Mean over learners\" is the final of each point's mean over learners instead "
+             "of the max. Rebuild with `python -m experiments report`.", "",
              "The paper's column is its Table 1: gym's MuJoCo **v1** envs, **10^6** environment steps, 5 seeds; "
              f"these runs use gymnasium's **v5** envs and **{grid.env_steps:,}** environment steps, so compare the "
              "ordering of the methods, not the numbers.", "",
-             "| env | variant | env steps | final (max over learners) | mean over learners | per seed | seeds "
-             "| 95% interval | paper, Table 1 |",
-             "|---|---|---:|---:|---:|---|---:|---|---:|"]
+             "| env | variant | env steps | seeds | AUC | AUC IQM [95%] | final | final IQM [95%] "
+             "| mean over learners | per seed: AUC / final | paper, Table 1 |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for env in grid.envs:
+        scores = scores_of(runs, grid, env)
+        auc_iqm = stats.iqm({k: list(v["auc"].values()) for k, v in scores.items()})
+        final_iqm = stats.iqm({k: list(v["final"].values()) for k, v in scores.items()})
         for v in grid.variants:
             seeds = runs.get((v.name, env), {})
             if not seeds:
-                lines.append(f"| {env} | {v.label} | - | no complete run yet | | | 0 | | "
+                lines.append(f"| {env} | {v.label} | - | 0 | no complete run yet | | | | | | "
                              f"{_fmt(paper_value(v, env), 2)} |")
                 continue
             curves = {s: read_curve(p / "curve.csv") for s, p in sorted(seeds.items())}
-            finals = [c.final() for c in curves.values()]
-            means = [c.final("mean_return") for c in curves.values()]
-            m, sd = mean_std(finals)
-            mm, msd = mean_std(means)
-            ci = bootstrap_ci(finals)
+            aucs, finals = scores[v.name]["auc"], scores[v.name]["final"]
+            m, sd = mean_std(list(finals.values()))
+            a, asd = mean_std(list(aucs.values()))
+            mm, msd = mean_std([c.final("mean_return") for c in curves.values()])
             steps = sorted({int(c.steps[-1]) for c in curves.values()})
             reached = "/".join(f"{s:,}" for s in steps)
+            per_seed = ", ".join(f"s{s} {aucs[s]:.0f} / {finals[s]:.0f}" for s in curves)
             lines.append(
-                f"| {env} | {v.label} | {reached} | {m:.0f} ± {sd:.0f} | {mm:.0f} ± {msd:.0f} "
-                f"| {' / '.join(f'{f:.0f}' for f in finals)} | {len(finals)} "
-                f"| {'-' if ci is None else f'{ci[0]:.0f} to {ci[1]:.0f}'} | {_fmt(paper_value(v, env), 2)} |")
+                f"| {env} | {v.label} | {reached} | {len(curves)} | {a:.0f} ± {asd:.0f} "
+                f"| {_iqm_cell(*auc_iqm[v.name])} "
+                f"| {m:.0f} ± {sd:.0f} | {_iqm_cell(*final_iqm[v.name])} | {mm:.0f} ± {msd:.0f} | {per_seed} "
+                f"| {_fmt(paper_value(v, env), 2)} |")
+    lines += comparisons(folder, grid, runs)
     guided = [(v, env) for env in grid.envs for v in grid.variants if v.method == "ipe" and runs.get((v.name, env))]
     if guided:
         lines += ["", "## Guidance (IPE runs, from periods.jsonl)", "",
@@ -224,6 +267,104 @@ def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]
     return "\n".join(lines) + "\n"
 
 
+def comparisons(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]) -> list[str]:
+    """The declared paired comparisons (analysis.toml), per env: every metric's paired test, Holm's
+    correction over the comparisons on the primary metric (AUC), and rliable's P(a > b)."""
+    from experiments import stats
+
+    pairs = declared(folder, grid)
+    if not pairs:
+        return []
+    lines = ["", "## Paired comparisons (declared in analysis.toml)", "",
+             "Per comparison a − b, over the seeds both have: the mean of the paired differences; its 95% "
+             "interval, the shifts that the exact sign-flip permutation test does not reject; that test's "
+             "two-sided p (all 2^n flips), Holm-corrected over the comparisons for the primary metric, AUC; an "
+             "exact sign test; how many seeds a is above b; and the smallest mean difference these n pairs "
+             f"detect with {stats.POWER:.0%} power at α = {stats.ALPHA} (paired t, from the differences' "
+             "standard deviation).", "",
+             "| env | a − b | metric | seeds | mean difference | 95% interval | p | p, Holm | sign test p "
+             "| a above b | detectable (80%) | sd of differences |",
+             "|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+    better = ["", "## Probability of improvement (rliable, AUC)", "",
+              "P(a > b): over every pair of a run of a and a run of b (not paired by seed), 1 where a's AUC is "
+              "higher and ½ where equal; with its 95% stratified bootstrap interval.", "",
+              "| env | a | b | runs of a, b | P(a > b) | 95% interval |", "|---|---|---|---:|---:|---|"]
+    for env in grid.envs:
+        scores = scores_of(runs, grid, env)
+        done = [(a, b) for a, b in pairs if a.name in scores and b.name in scores]
+        tests = {(a.name, b.name, m): stats.paired(scores[a.name][m], scores[b.name][m])
+                 for a, b in done for m in METRICS}
+        primary = {(a.name, b.name): t.p for a, b in done if (t := tests[(a.name, b.name, "auc")]) is not None}
+        adjusted = dict(zip(primary, stats.holm(list(primary.values())), strict=True))
+        for a, b in done:
+            for m, label in METRICS.items():
+                t = tests[(a.name, b.name, m)]
+                if t is None:
+                    continue
+                holm = _fmt(adjusted.get((a.name, b.name)), 3) if m == "auc" else "-"
+                lines.append(f"| {env} | {a.label} − {b.label} | {label} | {len(t.seeds)} | {t.mean:+.0f} "
+                             f"| {t.low:+.0f} to {t.high:+.0f} | {t.p:.3f} | {holm} | {t.sign_p:.3f} "
+                             f"| {int((t.diffs > 0).sum())} of {len(t.seeds)} | {t.detectable:.0f} | {t.sd:.0f} |")
+            x, y = tuple(scores[a.name]["auc"].values()), tuple(scores[b.name]["auc"].values())
+            p, low, high = stats.improvement(x, y)
+            better.append(f"| {env} | {a.label} | {b.label} | {len(x)}, {len(y)} | {p:.2f} | {low:.2f} to {high:.2f} |")
+    return lines + better
+
+
+def plot_stats(folder: Path, grid: Grid, env: str, runs: dict[tuple[str, str], dict[int, Path]]) -> list[Path]:
+    """<env>-profiles.png (rliable's performance profiles of AUC: the share of runs above each score)
+    and <env>-improvement.png (P(a > b) with its interval), for the declared comparisons' variants."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from experiments import stats
+
+    pairs = declared(folder, grid)
+    scores = scores_of(runs, grid, env)
+    pairs = [(a, b) for a, b in pairs if a.name in scores and b.name in scores]
+    if not pairs:
+        return []
+    names = list(dict.fromkeys(v.name for pair in pairs for v in pair))
+    label = {v.name: v.label for v in grid.variants}
+    colour = {v.name: f"C{k % 10}" for k, v in enumerate(grid.variants)}
+    aucs = {n: list(scores[n]["auc"].values()) for n in names}
+    everything = np.concatenate([np.asarray(v) for v in aucs.values()])
+    taus = np.linspace(everything.min() - 50, everything.max() + 50, 101)
+    prof = stats.profiles(aucs, taus)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for n in names:
+        frac, low, high = prof[n]
+        ax.plot(taus, frac, color=colour[n], label=f"{label[n]} ({len(aucs[n])} runs)")
+        ax.fill_between(taus, low, high, color=colour[n], alpha=0.15)
+    ax.set_xlabel("AUC τ (mean evaluation return over the run)")
+    ax.set_ylabel("fraction of runs with AUC > τ")
+    ax.set_title(f"{env}: performance profiles, 95% stratified bootstrap bands (rliable)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    out = [folder / f"{env}-profiles.png"]
+    fig.tight_layout()
+    fig.savefig(out[0], dpi=110, metadata={"Software": None})
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 1.4 + 0.5 * len(pairs)))
+    for k, (a, b) in enumerate(pairs):
+        p, low, high = stats.improvement(tuple(aucs[a.name]), tuple(aucs[b.name]))
+        ax.plot([low, high], [k, k], color=colour[a.name], linewidth=6, alpha=0.5, solid_capstyle="butt")
+        ax.plot([p], [k], "|", color="black", markersize=14)
+    ax.axvline(0.5, color="grey", linestyle="--", linewidth=1)
+    ax.set_yticks(range(len(pairs)), [f"P({a.label} > {b.label})" for a, b in pairs], fontsize=8)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(-0.6, len(pairs) - 0.4)
+    ax.set_xlabel("P(a > b) on AUC")
+    ax.set_title(f"{env}: probability of improvement, 95% intervals (rliable)", fontsize=9)
+    out.append(folder / f"{env}-improvement.png")
+    fig.tight_layout()
+    fig.savefig(out[1], dpi=110, metadata={"Software": None})
+    plt.close(fig)
+    return out
+
+
 def report(folder: Path) -> list[Path]:
     """Write <folder>/table.md and <folder>/<env>.png; returns the paths written."""
     grid = load_grid(folder / "grid.toml")
@@ -233,6 +374,7 @@ def report(folder: Path) -> list[Path]:
         p = plot_env(folder, grid, env, runs)
         if p is not None:
             written.append(p)
+        written += plot_stats(folder, grid, env, runs)
     path = folder / "table.md"
     path.write_text(table(folder, grid, runs))
     written.append(path)

@@ -7,10 +7,12 @@ import re
 import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from experiments import stats
 from experiments.grid import GridError, parse_grid
-from experiments.report import bootstrap_ci, guidance, read_curve, report
+from experiments.report import guidance, read_curve, report
 
 GRID = """
 name = "hand"
@@ -98,17 +100,7 @@ def _run(folder: Path, name: str, rows, periods: list[dict] | None = None) -> No
     (run / "periods.jsonl").write_text("".join(json.dumps(p) + "\n" for p in periods or []))
 
 
-def test_bootstrap_interval_of_the_mean():
-    assert bootstrap_ci([5.0]) is None
-    assert bootstrap_ci([3.0, 3.0, 3.0]) == (3.0, 3.0)
-    # Two values: a resample is all-0 (mean 0) or all-10 with probability 1/4 each: the 2.5% and 97.5%
-    # percentiles are the extremes.
-    assert bootstrap_ci([0.0, 10.0]) == (0.0, 10.0)
-    lo, hi = bootstrap_ci([1.0, 2.0, 9.0])
-    assert 1.0 <= lo < 4.0 < hi <= 9.0
-
-
-def test_the_report_table_from_hand_made_csvs(tmp_path):
+def test_the_report_table_from_hand_made_csvs(tmp_path, few_resamples):
     (tmp_path / "grid.toml").write_text(GRID)
     # ipe, 3 seeds, 4 learners; learner 3 missing at the last point (a dead learner: empty cell).
     _run(tmp_path, "ipe__Hopper-v5__s0", [(4000, [10, 20, 30, 40]), (8000, [100, 200, 300, 400]),
@@ -133,18 +125,20 @@ def test_the_report_table_from_hand_made_csvs(tmp_path):
     text = (tmp_path / "table.md").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | IPE-TD3 |"))
     cells = [x.strip() for x in row.strip("|").split("|")]
+    # Seed 0's AUC is the mean of its three maxima, its final the mean of its last three: the same here.
     finals = [(40 + 400 + 3000) / 3, 2.0, 5.0]
+    assert read_curve(tmp_path / "runs" / "ipe__Hopper-v5__s1" / "curve.csv").auc() == 2.0
     mean = sum(finals) / 3
     sd = (sum((f - mean) ** 2 for f in finals) / 2) ** 0.5
-    assert cells[2] == "12,000"
-    assert cells[3] == f"{mean:.0f} ± {sd:.0f}"
-    assert cells[5] == "1147 / 2 / 5"
-    assert cells[6] == "3"
-    lo, hi = bootstrap_ci(finals)
-    assert cells[7] == f"{lo:.0f} to {hi:.0f}"
-    assert cells[8] == "3729.92"  # the paper's Table 1, Hopper, IPE-TD3
+    assert cells[2] == "12,000" and cells[3] == "3"
+    assert cells[4] == f"{mean:.0f} ± {sd:.0f}" == cells[6]
+    iqm, low, high = stats.iqm({"ipe": finals})["ipe"]
+    assert cells[5] == f"{iqm:.0f} [{low:.0f}, {high:.0f}]" == cells[7] and iqm == pytest.approx(mean)
+    assert cells[9] == "s0 1147 / 1147, s1 2 / 2, s2 5 / 5"
+    assert cells[10] == "3729.92"  # the paper's Table 1, Hopper, IPE-TD3
     single = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | single-x4 |"))
     assert "9 ± 8" not in single and "8 ± 0" in single and single.split("|")[-2].strip() == "-"
+    assert "Paired comparisons" not in text  # none declared
     assert "Complete runs: 4 of 6. Not yet complete: single-x4__Hopper-v5__s1, single-x4__Hopper-v5__s2." in text
     # The guidance table of seed 0: beta median 1 (0.5-2); D_best 0.01, 0.2, 0.3, 0.01 -> median 0.105;
     # rho D_change 0, 0.1, 0.04, 0.06 -> median 0.05; doubled where D_best >= 1.5 max(rho D_change, 0.04):
@@ -158,10 +152,68 @@ def test_the_report_table_from_hand_made_csvs(tmp_path):
     assert "| Hopper-v5 | IPE-TD3 | 0 | 4 | 1 (0.5-2) | 0.105 | 0.05 | 50% | 50% | 50% | 2 of 3 |" in text
 
 
-def test_the_report_rebuilds_the_same_files(tmp_path):
+@pytest.fixture
+def few_resamples(monkeypatch):
+    """rliable's bootstraps with few resamples: the same code, a unit test's time."""
+    monkeypatch.setattr(stats, "REPS", 300)
+    monkeypatch.setattr(stats, "PROFILE_REPS", 100)
+    stats.improvement.cache_clear()
+
+
+def _paired_grid(tmp_path: Path) -> tuple[list[float], list[float]]:
+    """Three seeds of ipe and single-x4 with one point each (AUC = final = that point), and the
+    comparison ipe - single-x4 declared; the AUCs of each."""
     (tmp_path / "grid.toml").write_text(textwrap.dedent(GRID))
-    _run(tmp_path, "ipe__Hopper-v5__s0", [(4000, [1, 2, 3, 4]), (8000, [2, 3, 4, 5]), (12000, [3, 4, 5, 6])])
+    (tmp_path / "analysis.toml").write_text('compare = [["ipe", "single-x4"]]\n')
+    ipe, x4 = [100.0, 250.0, 90.0], [80.0, 200.0, 120.0]
+    for seed in range(3):
+        _run(tmp_path, f"ipe__Hopper-v5__s{seed}", [(12000, [ipe[seed], 1.0, 1.0, 1.0])])
+        _run(tmp_path, f"single-x4__Hopper-v5__s{seed}", [(12000, [x4[seed]])])
+    return ipe, x4
+
+
+def test_the_report_pairs_the_declared_comparisons_by_seed(tmp_path, few_resamples):
+    ipe, x4 = _paired_grid(tmp_path)
+    written = report(tmp_path)
+    assert {p.name for p in written} == {"Hopper-v5.png", "Hopper-v5-profiles.png", "Hopper-v5-improvement.png",
+                                         "table.md"}
+    text = (tmp_path / "table.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| Hopper-v5 | IPE-TD3 − single-x4 |")]
+    assert [r.split("|")[3].strip() for r in rows] == ["AUC", "final", "AUC of the mean over learners"]
+    cells = [x.strip() for x in rows[0].strip("|").split("|")]
+    # Differences +20, +50, -30 (sum 40). The sums of the 8 sign flips: +-40, +-100, +-60 and 0 twice;
+    # six are as far from 0 as the observed one: p = 6/8.
+    d = np.array([a - b for a, b in zip(ipe, x4, strict=True)])
+    assert list(d) == [20.0, 50.0, -30.0] and stats.sign_flip_p(d) == 0.75
+    low, high = stats.sign_flip_interval(d)
+    assert cells[3:8] == ["3", "+13", f"{low:+.0f} to {high:+.0f}", "0.750", "0.750"]  # Holm: one comparison
+    assert cells[9] == "2 of 3"
+    # P(IPE > TD3 x4) over the 9 pairs of runs: 100 > 80; 250 > 80, 200, 120; 90 > 80: 5 / 9.
+    p = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | IPE-TD3 | single-x4 |"))
+    assert p.split("|")[5].strip() == f"{5 / 9:.2f}"
+
+
+def test_the_report_rebuilds_the_same_files(tmp_path, few_resamples):
+    _paired_grid(tmp_path)
     report(tmp_path)
-    first = {p: p.read_bytes() for p in (tmp_path / "table.md", tmp_path / "Hopper-v5.png")}
+    names = ("table.md", "Hopper-v5.png", "Hopper-v5-profiles.png", "Hopper-v5-improvement.png")
+    first = {n: (tmp_path / n).read_bytes() for n in names}
     report(tmp_path)
-    assert all(p.read_bytes() == b for p, b in first.items())
+    assert all((tmp_path / n).read_bytes() == b for n, b in first.items())
+
+
+@pytest.mark.slow  # the committed grid's report at its full resamples: about a minute
+def test_the_committed_report_is_what_its_files_rebuild(tmp_path):
+    """results/hopper-100k's table and plots are exactly what `python -m experiments report` makes of the
+    committed runs: a new run committed without its report, or a report that depends on anything but
+    the files, fails here."""
+    import shutil
+
+    src = Path(__file__).resolve().parent.parent / "results" / "hopper-100k"
+    dst = tmp_path / "hopper-100k"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("checkpoints", "*.log", "local.out", "attempts"))
+    written = report(dst)
+    assert {p.name for p in written} == {"table.md", "Hopper-v5.png", "Hopper-v5-profiles.png",
+                                         "Hopper-v5-improvement.png"}
+    for p in written:
+        assert p.read_bytes() == (src / p.name).read_bytes(), f"{p.name} differs from the committed one"

@@ -34,8 +34,11 @@ class Interrupted(Exception):
     """SIGINT or SIGTERM: stop every process of the run."""
 
 
+NAME = "local.sh"  # who speaks on the terminal (deploy/slurm.py: ipe-slurm)
+
+
 def _say(msg: str) -> None:
-    print(f"local.sh: {msg}", file=sys.stderr, flush=True)
+    print(f"{NAME}: {msg}", file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -71,6 +74,7 @@ class Run:
         args = [sys.executable, "-m", role.module, *self.argv, *role.extra]
         if resume and "--resume" not in self.argv:
             args.append("--resume")
+        args = self.command(role, args)
         again = resume or self.cfg.resume
         p: subprocess.Popen
         if role.module == "chief":
@@ -87,6 +91,10 @@ class Run:
         if role not in self.roles:
             self.roles.append(role)
         return p
+
+    def command(self, role: Role, args: list[str]) -> list[str]:
+        """How `role`'s process is started: here, as it is (deploy/slurm.py: as an srun step)."""
+        return args
 
     def _tee(self, p: subprocess.Popen, append: bool) -> None:
         """The chief's one line per period into chief.out and onto this terminal."""

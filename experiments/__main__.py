@@ -1,14 +1,18 @@
 """python -m experiments: run a grid of runs, resumably, and report on it.
 
     python -m experiments run experiments/hopper-100k.toml [--jobs J] [--out DIR]
+    python -m experiments run GRID.toml --slurm [--jobs J] [--partition P --time T --nodes N ...]
+    python -m experiments status GRID.toml [--out DIR]
     python -m experiments report [results/hopper-100k ...]
     python -m experiments pull RUN_FOLDER          (experiments/pull.py)
 
 `run` runs every run of the grid not yet complete (see experiments/runner.py) under
 results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
 grid folder's plots and table from its CSVs alone (every results/*/ with a grid.toml by default).
-`pull` measures, at an IPE-TD3 run's learner checkpoints, how hard eq. (6)'s IPE term pulls against its
-Q term.
+`run --slurm` submits each run not yet complete, queued or running as a Slurm job of its own
+(experiments/slurmgrid.py; every flag it does not know goes to ipe-slurm: README "Running on a Slurm
+cluster"); `status` shows each run's state from squeue, sacct and the run folders. `pull` measures,
+at an IPE-TD3 run's learner checkpoints, how hard eq. (6)'s IPE term pulls against its Q term.
 """
 
 from __future__ import annotations
@@ -37,12 +41,33 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--jobs", type=int, help="at most this many runs at once (default: the machine's cores; "
                      "runs start only while their learners' cores fit)")
     run.add_argument("--retries", type=int, default=1, help="start a failed run again this many times (default 1)")
+    run.add_argument("--slurm", action="store_true", help="submit each run as a Slurm job (ipe-slurm) instead; "
+                     "the flags this command does not know go to ipe-slurm (--partition, --time, --nodes, ...)")
+    status = sub.add_parser("status", help="each run's state on Slurm: queued, running (with its ETA), complete, "
+                            "failed (with its exit code and its log's tail)")
+    status.add_argument("grid", help="the grid's TOML file")
+    status.add_argument("--out", type=Path, help="the grid's folder (default results/<grid name>)")
     sub.add_parser("pull", add_help=False, help="how hard eq. (6)'s IPE term pulls against its Q term, at an "
                    "IPE-TD3 run's checkpoints (python -m experiments pull --help)")
     rep = sub.add_parser("report", help="plots and a Table-1 table from a grid folder's CSVs")
     rep.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
-    args = ap.parse_args(argv)
+    args, slurm_argv = ap.parse_known_args(argv)
+    if slurm_argv and not (args.command == "run" and args.slurm):
+        ap.error(f"unrecognized arguments: {' '.join(slurm_argv)}")
     try:
+        if args.command in ("run", "status") and (args.slurm if args.command == "run" else True):
+            from experiments import slurmgrid
+
+            grid = load_grid(args.grid)
+            runner = slurmgrid.runner_for(grid, args.out or RESULTS / grid.name)
+            runner.out.mkdir(parents=True, exist_ok=True)
+            if args.command == "status":
+                return slurmgrid.show(runner)
+            from experiments.runner import check_flags
+
+            check_flags(grid)
+            (runner.out / "grid.toml").write_text(grid.source)
+            return slurmgrid.submit_grid(runner, slurm_argv, args.jobs)
         if args.command == "run":
             if args.jobs is not None and args.jobs < 1:
                 raise GridError("--jobs must be at least 1")

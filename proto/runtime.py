@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -155,7 +156,11 @@ def refuse_if_foreign(session: Any, cfg: Any, timeout: float, stop: threading.Ev
 def setup_logging(role: str) -> logging.Logger:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s {role} %(levelname)s %(message)s", datefmt="%H:%M:%S")
-    return logging.getLogger(role)
+    log = logging.getLogger(role)
+    if "SLURMD_NODENAME" in os.environ:  # a Slurm job step (deploy/slurm.py): where this process runs
+        log.info("on Slurm node %s (job %s, step %s)", os.environ["SLURMD_NODENAME"],
+                 os.environ.get("SLURM_JOB_ID", "?"), os.environ.get("SLURM_STEP_ID", "?"))
+    return log
 
 
 def stop_event() -> threading.Event:

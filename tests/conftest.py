@@ -281,3 +281,16 @@ def poll_until(pred: Callable[[], bool], timeout: float, what: str, every: float
     while not pred():
         assert time.monotonic() < deadline, f"timed out after {timeout:.0f} s waiting for {what}"
         time.sleep(every)
+
+
+def curve_is_continuous(folder, budget: int) -> None:
+    """One row per evaluation index, none twice, steps that only grow, the last at the run's steps."""
+    import csv
+    import json
+
+    rows = list(csv.DictReader(open(folder / "curve.csv")))
+    assert [int(r["index"]) for r in rows] == list(range(1, len(rows) + 1)), [r["index"] for r in rows]
+    steps = [int(r["env_steps"]) for r in rows]
+    assert steps == sorted(set(steps)) and steps[-1] == budget, steps
+    periods = [json.loads(line)["period"] for line in open(folder / "periods.jsonl")]
+    assert periods == sorted(set(periods)), periods

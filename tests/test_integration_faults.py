@@ -13,6 +13,7 @@ import time
 import pytest
 from conftest import (
     SMALL_RUN,
+    curve_is_continuous,
     evaluator_pid,
     finish,
     learner_pid,
@@ -34,16 +35,6 @@ CHECKPOINTS = ["--checkpoint-steps", "200", "--snapshot-every", "2"]
 # wait on the signal. The bound is loose on purpose: on a loaded machine the exit itself (a checkpoint,
 # closing the Zenoh session) takes seconds, and a test asserts behaviour, not speed.
 STOPPED = 15.0
-
-
-def _curve_is_continuous(folder, budget: int) -> None:
-    """One row per evaluation index, none twice, steps that only grow, the last at the run's steps."""
-    rows = list(csv.DictReader(open(folder / "curve.csv")))
-    assert [int(r["index"]) for r in rows] == list(range(1, len(rows) + 1)), [r["index"] for r in rows]
-    steps = [int(r["env_steps"]) for r in rows]
-    assert steps == sorted(set(steps)) and steps[-1] == budget, steps
-    periods = [json.loads(line)["period"] for line in open(folder / "periods.jsonl")]
-    assert periods == sorted(set(periods)), periods
 
 
 def _one(pids: list[int]) -> int:
@@ -70,7 +61,7 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     # restarts the run may end up to n - 1 steps past its budget; never short of it.
     done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
     assert budget <= done < budget + n, out[-2000:]
-    _curve_is_continuous(tmp_path / run, done)
+    curve_is_continuous(tmp_path / run, done)
     # The restarted chief took up the run where its checkpoint left it, and the learner its own.
     assert "resumed run it-faults from its checkpoint" in (tmp_path / run / "chief.log").read_text()
     learner1_log = (tmp_path / run / "learner1.log").read_text()
@@ -119,7 +110,7 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     assert late_code == 0, late_out[-3000:]
     assert "behind the run" not in late_out, late_out[-3000:]
     assert f"done: {budget} of {budget} env steps" in out
-    _curve_is_continuous(folder, budget)
+    curve_is_continuous(folder, budget)
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert rows[:len(rows_before)] == rows_before  # the rows written before the stop stay as they were
     # Both learners' reports in the first period after the checkpoint, and no step taken without one.
@@ -165,7 +156,7 @@ def test_a_stop_while_evaluations_are_in_flight_loses_no_curve_row(tmp_path, end
     procs.append(again)
     code, out = finish(again, timeout=300)
     assert code == 0, out[-3000:]
-    _curve_is_continuous(folder, budget)
+    curve_is_continuous(folder, budget)
     assert [int(r["env_steps"]) for r in csv.DictReader(open(folder / "curve.csv"))] == [300, 600, 900, 1200, 1500]
     log = (folder / "learner0.log").read_text()
     in_flight = [(int(k), int(t)) for k, t in re.findall(r"evaluation (\d+) of t = (\d+) was in flight", log)]

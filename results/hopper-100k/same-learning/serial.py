@@ -13,6 +13,6 @@ if plain:
     if hasattr(td3, "params_of"):
         orig = td3.params_of
         td3.params_of = lambda cfg: dataclasses.replace(orig(cfg), batched_critic=False)
-from experiments import serial
+from experiments import serial  # noqa: E402  (after the patch above, which it must see)
 
 raise SystemExit(serial.main(sys.argv[2:]))

@@ -92,6 +92,10 @@ class Run:
             self.roles.append(role)
         return p
 
+    def other_endpoint(self) -> str:
+        """The endpoint to try after the chosen one was taken between the check and the bind."""
+        return free_endpoint(self.cfg.endpoint, taken=True)
+
     def command(self, role: Role, args: list[str]) -> list[str]:
         """How `role`'s process is started: here, as it is (deploy/slurm.py: as an srun step)."""
         return args
@@ -292,7 +296,7 @@ def supervise(run: Run) -> int:
     for _ in range(3):  # a port we chose, taken between our check and the bind (two runs started at once)
         if code != EXIT_TRANSPORT or not run.chose_endpoint:
             break
-        cfg.endpoint = free_endpoint(cfg.endpoint, taken=True)
+        cfg.endpoint = run.other_endpoint()
         run.argv[-1] = cfg.endpoint
         cfg.write(cfg.run_path() / "config.json")
         code = run.wait_replay(run.start(replay))

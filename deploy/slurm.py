@@ -236,17 +236,13 @@ def node_addr(node: str) -> str:
     return m.group(1) if m else node
 
 
-def free_port(preferred: int) -> int:
+def free_port() -> int:
+    """A port free on this node now (the batch script runs on the job's first node)."""
     import socket
 
-    for port in (preferred, 0):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("", port))
-            except OSError:
-                continue
-            return s.getsockname()[1]
-    raise RuntimeError("no free port")
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("", 0))
+        return s.getsockname()[1]
 
 
 class SlurmRun(launch.Run):
@@ -255,6 +251,9 @@ class SlurmRun(launch.Run):
     def __init__(self, cfg: RunConfig, argv: list[str], nodes: list[str], layout: Layout, gpus: int):
         super().__init__(cfg, argv)
         self.nodes, self.layout, self.gpus = nodes, layout, gpus
+
+    def other_endpoint(self) -> str:
+        return f"{self.cfg.endpoint.rpartition(':')[0]}:{free_port()}"
 
     def node(self, role: launch.Role) -> str:
         if role.module != "learner":
@@ -287,13 +286,13 @@ def in_job(argv: list[str]) -> int:
 
     restarts = int(os.environ.get("SLURM_RESTART_COUNT", "0") or 0)
     resume = checkpoint.find(cfg.run_path() / "checkpoints" / "chief") is not None
-    proto = "tls" if cfg.zenoh_config else "tcp"
-    port = int(cfg.endpoint.rpartition(":")[2]) if cfg.endpoint.rpartition(":")[2].isdigit() else 7447
-    cfg.endpoint = f"{proto}/{node_addr(nodes[0])}:{free_port(port)}"
+    # A port the system hands out as free (jobs that share a node never race for one default port), on
+    # the first node's address; taken between the check and the bind, another one (launch.supervise).
+    base = f"{'tls' if cfg.zenoh_config else 'tcp'}/{node_addr(nodes[0])}"
+    cfg.endpoint = f"{base}:{free_port()}"
     cfg.resume = resume
-    flags = [*_without(rest, "--run", "--run-dir", "--endpoint"), "--run", cfg.run, "--run-dir", cfg.run_dir,
-             "--endpoint", cfg.endpoint,
-             *(["--resume"] if resume and "--resume" not in rest else [])]
+    flags = [*_without([a for a in rest if a != "--resume"], "--run", "--run-dir", "--endpoint"), "--run", cfg.run,
+             "--run-dir", cfg.run_dir, *(["--resume"] if resume else []), "--endpoint", cfg.endpoint]
     (cfg.run_path() / "slurm").mkdir(parents=True, exist_ok=True)
     cfg.write(cfg.run_path() / "config.json")
     placed = {i: nodes[layout.node_of(i)] for i in range(cfg.learners)}
@@ -302,6 +301,7 @@ def in_job(argv: list[str]) -> int:
          + ("; going on from the run's checkpoints" if resume else ""))
     launch.NAME = PROG
     run = SlurmRun(cfg, flags, nodes, layout, ns.gpus_per_learner)
+    run.chose_endpoint = True
     started = time.monotonic()
 
     def interrupted(signum, _frame) -> None:

@@ -205,24 +205,23 @@ def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]
              "Two metrics per run, over its evaluation points (each the max over learners of their 10-episode "
              "deterministic means, section 4.2): **AUC**, the mean over all its points, and the **final**, the "
              f"mean of its last {FINAL_POINTS}. Each is given as the mean ± the sample standard deviation over "
-             "seeds, and as the interquartile mean (IQM) over runs with its 95% stratified bootstrap interval "
+             "seeds; AUC also as the interquartile mean (IQM) over runs with its 95% stratified bootstrap interval "
              f"(rliable, {stats.REPS} resamples; over 3 runs the IQM is their mean and the interval hardly more "
              "than their range). \"Mean over learners\" is the final of each point's mean over learners instead "
              "of the max. Rebuild with `python -m experiments report`.", "",
              "The paper's column is its Table 1: gym's MuJoCo **v1** envs, **10^6** environment steps, 5 seeds; "
              f"these runs use gymnasium's **v5** envs and **{grid.env_steps:,}** environment steps, so compare the "
              "ordering of the methods, not the numbers.", "",
-             "| env | variant | env steps | seeds | AUC | AUC IQM [95%] | final | final IQM [95%] "
+             "| env | variant | env steps | seeds | AUC | AUC IQM [95%] | final "
              "| mean over learners | per seed: AUC / final | paper, Table 1 |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+             "|---|---|---:|---:|---:|---:|---:|---:|---|---:|"]
     for env in grid.envs:
         scores = scores_of(runs, grid, env)
         auc_iqm = stats.iqm({k: list(v["auc"].values()) for k, v in scores.items()})
-        final_iqm = stats.iqm({k: list(v["final"].values()) for k, v in scores.items()})
         for v in grid.variants:
             seeds = runs.get((v.name, env), {})
             if not seeds:
-                lines.append(f"| {env} | {v.label} | - | 0 | no complete run yet | | | | | | "
+                lines.append(f"| {env} | {v.label} | - | 0 | no complete run yet | | | | | "
                              f"{_fmt(paper_value(v, env), 2)} |")
                 continue
             curves = {s: read_curve(p / "curve.csv") for s, p in sorted(seeds.items())}
@@ -236,7 +235,7 @@ def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]
             lines.append(
                 f"| {env} | {v.label} | {reached} | {len(curves)} | {a:.0f} ± {asd:.0f} "
                 f"| {_iqm_cell(*auc_iqm[v.name])} "
-                f"| {m:.0f} ± {sd:.0f} | {_iqm_cell(*final_iqm[v.name])} | {mm:.0f} ± {msd:.0f} | {per_seed} "
+                f"| {m:.0f} ± {sd:.0f} | {mm:.0f} ± {msd:.0f} | {per_seed} "
                 f"| {_fmt(paper_value(v, env), 2)} |")
     lines += comparisons(folder, grid, runs)
     guided = [(v, env) for env in grid.envs for v in grid.variants if v.method == "ipe" and runs.get((v.name, env))]

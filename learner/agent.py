@@ -243,7 +243,13 @@ class Learner:
                terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
         """Transition t into the shared D (line 11), once the replay server is there (Experience.ensure_server);
         the episode's books; the next state."""
-        self.experience.ensure_server(t, self.cfg.peer_timeout, self.stop)
+        try:
+            self.experience.ensure_server(t, self.cfg.peer_timeout, self.stop)
+        except Stopped:
+            # A stop while the server is away (a whole run stopped: it went first): t is taken, so its
+            # transition goes into the checkpoint unsent, and the resumed learner sends it.
+            self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated, send=False)
+            raise
         if not self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated):
             return next_obs
         return reset_obs if reset_obs is not None else self.env.reset()[0]
@@ -278,8 +284,12 @@ class Learner:
         if self.envproc is not None:
             # Lines 6-10 in the env process while this one runs the time step's updates (envproc.py).
             self.envproc.act(explore=t < cfg.t_initial, version=self.algo.policy_steps, t=t)
-            if updating:
-                self._update(t)
+            try:
+                if updating:
+                    self._update(t)
+            except Stopped:  # t is taken: its transition is kept for the checkpoint all the same (_store)
+                self.experience.store(t, obs, *self.envproc.collect()[:5], send=False)
+                raise
             env_action, s_next, r, term, trunc, reset_obs = self.envproc.collect()
             obs = self._store(t, obs, env_action, s_next, r, term, trunc, reset_obs)
         else:

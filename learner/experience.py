@@ -163,14 +163,16 @@ class Experience:
                      received)
 
     def store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
-              terminated: bool, truncated: bool) -> bool:
-        """Publish transition t and keep the episode's books; True when the episode ended."""
+              terminated: bool, truncated: bool, send: bool = True) -> bool:
+        """Publish transition t and keep the episode's books; True when the episode ended. `send=False`:
+        kept only (a stop came first), for the checkpoint, sent by the resumed learner."""
         # Both flags travel: the TD target bootstraps through a truncation (eq. 5).
         payload = Transition(
             learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
             reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
             truncated=bool(truncated), incarnation=self.incarnation).encode()
-        self._transition.put(payload)
+        if send:
+            self._transition.put(payload)
         self._trim()
         self.kept.append((t, payload))
         if len(self.kept) > KEEP_MAX:
@@ -184,8 +186,9 @@ class Experience:
             return False
         self.episodes += 1
         self.last_reward = self._return
-        self._episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._return,
-                                        length=self._length).encode())
+        if send:
+            self._episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._return,
+                                            length=self._length).encode())
         self._return, self._length = 0.0, 0
         return True
 

@@ -128,8 +128,13 @@ class Cluster:
         return out
 
     def stop(self) -> None:
-        """Every job cancelled, then every daemon stopped by its pid (KILL after 10 s)."""
+        """Every job cancelled (up to 30 s for them to end), every daemon stopped by its pid (KILL after
+        10 s), then whatever of their jobs is left: step daemons and tasks, with SIGKILL."""
         subprocess.run(["scancel", "--full", "--user=root"], env=self.env, capture_output=True)
+        try:
+            self.wait(lambda: not self.run("squeue", "-h", check=False).stdout.strip(), 30, "the jobs to end")
+        except AssertionError:
+            pass  # killed below
         for pid in self.pids():
             _signal(pid, signal.SIGTERM)
         deadline = time.monotonic() + 10
@@ -137,7 +142,29 @@ class Cluster:
             while _alive(pid) and time.monotonic() < deadline:
                 time.sleep(0.1)  # a daemon's own exit: nothing to block on
             _signal(pid, signal.SIGKILL)
+        for pid in self._leftovers():
+            _signal(pid, signal.SIGKILL)
         shutil.rmtree(self.munge, ignore_errors=True)
+
+    def _leftovers(self, node: str | None = None) -> list[int]:
+        """Processes of this cluster's jobs (on `node`, or on any): tasks (by their environment) and the
+        step daemons that serve them (by the spool folder they keep open)."""
+        found = []
+        for d in Path("/proc").iterdir():
+            if not d.name.isdigit() or int(d.name) == os.getpid():
+                continue
+            try:
+                env = (d / "environ").read_bytes().split(b"\0")
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            ours = f"SLURM_CONF={self.conf}".encode() in env and b"SLURM_JOB_ID=" in b"".join(env)
+            if ours and (node is None or f"SLURMD_NODENAME={node}".encode() in env):
+                found.append(int(d.name))
+            elif cmd.startswith(b"slurmstepd") and (served := self._stepd_of(int(d.name))) is not None:
+                if node is None or served == node:
+                    found.append(int(d.name))
+        return found
 
     # --- what the tests do --------------------------------------------------------------------------
     def run(self, *cmd: str, check: bool = True, **kw) -> subprocess.CompletedProcess:
@@ -154,19 +181,7 @@ class Cluster:
 
     def kill_node(self, node: str) -> list[int]:
         """Node `node` is lost: its slurmd and every process of its job steps, with SIGKILL. The pids."""
-        victims = [int(self.folder.joinpath(f"slurmd-{node}.pid").read_text())]
-        for d in Path("/proc").iterdir():
-            if not d.name.isdigit():
-                continue
-            try:
-                env = (d / "environ").read_bytes().split(b"\0")
-                cmd = (d / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if f"SLURMD_NODENAME={node}".encode() in env and f"SLURM_CONF={self.conf}".encode() in env:
-                victims.append(int(d.name))
-            elif cmd.startswith(b"slurmstepd") and self._stepd_of(int(d.name)) == node:
-                victims.append(int(d.name))
+        victims = [int(self.folder.joinpath(f"slurmd-{node}.pid").read_text()), *self._leftovers(node)]
         for pid in victims:
             _signal(pid, signal.SIGKILL)
         return victims

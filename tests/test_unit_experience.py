@@ -29,6 +29,7 @@ def _experience() -> tuple[Experience, Pub]:
     e.env_steps = e.transitions_sent = e.resent = e.episodes = e.forgotten = 0
     e.last_reward, e._return, e._length = None, 0.0, 0
     e.kept = collections.deque()
+    e.inherited = []
     e._acks, e._status, e._statuses = threading.Condition(), None, 0
     return e, pub
 
@@ -69,3 +70,14 @@ def test_a_server_that_never_saw_this_incarnation_gets_everything_kept():
     threading.Timer(0.05, _status, (e, 50, 50, "someone-else")).start()
     e.resend(5.0, threading.Event())
     assert [Transition.decode(p).t for p in pub.sent] == [1, 2, 3]
+
+
+def test_a_transition_taken_as_a_stop_came_is_kept_unsent_for_the_checkpoint():
+    # A whole run stopped: the server went first and the learner's wait for it ended on the signal.
+    # Its time step t is taken (the checkpoint says t), so its transition must be in the checkpoint.
+    e, pub = _experience()
+    _store(e, 1)
+    z = np.zeros(2, np.float32)
+    assert e.store(2, z, z[:1], z, 1.0, False, True, send=False)  # an episode's end, books kept
+    assert [Transition.decode(p).t for p in pub.sent] == [1] and e._episode.sent == []
+    assert [t for t, _ in e.unsnapshotted()[-1][1]] == [1, 2] and (e.env_steps, e.episodes) == (2, 1)

@@ -133,9 +133,9 @@ def test_the_report_table_from_hand_made_csvs(tmp_path, few_resamples):
     assert cells[2] == "12,000" and cells[3] == "3"
     assert cells[4] == f"{mean:.0f} ± {sd:.0f}" == cells[6]
     iqm, low, high = stats.iqm({"ipe": finals})["ipe"]
-    assert cells[5] == f"{iqm:.0f} [{low:.0f}, {high:.0f}]" == cells[7] and iqm == pytest.approx(mean)
-    assert cells[9] == "s0 1147 / 1147, s1 2 / 2, s2 5 / 5"
-    assert cells[10] == "3729.92"  # the paper's Table 1, Hopper, IPE-TD3
+    assert cells[5] == f"{iqm:.0f} [{low:.0f}, {high:.0f}]" and iqm == pytest.approx(mean)
+    assert cells[8] == "s0 1147 / 1147, s1 2 / 2, s2 5 / 5"
+    assert cells[9] == "3729.92"  # the paper's Table 1, Hopper, IPE-TD3
     single = next(line for line in text.splitlines() if line.startswith("| Hopper-v5 | single-x4 |"))
     assert "9 ± 8" not in single and "8 ± 0" in single and single.split("|")[-2].strip() == "-"
     assert "Paired comparisons" not in text  # none declared

@@ -67,3 +67,9 @@ def test_flags_of_its_own_are_checked():
         assert exc.value.code == 2
     ns, rest = slurm.split(["--learners", "8", "--nodes", "3"])  # --learners is the run's, not --learners-per-node
     assert ns.learners_per_node == 1 and rest == ["--learners", "8"]
+
+
+def test_the_job_s_flags_keep_every_run_flag_once():
+    flags = ["--env", "Hopper-v5", "--resume", "--run", "a", "--run-dir=/x", "--endpoint", "tcp/h:1", "--seed", "3"]
+    assert slurm._without(flags, "--run", "--run-dir", "--endpoint") == ["--env", "Hopper-v5", "--resume", "--seed",
+                                                                        "3"]

@@ -21,8 +21,9 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 @dataclass
-class RunConfig:
-    # --- the run -------------------------------------------------------------------------------
+class RunFlags:
+    """The run: what it learns, on what, how long, and its name."""
+
     config: str | None = None
     """A TOML, YAML or JSON file of flags (a run folder's config.json is one): its values over the presets,
     the flags given here over it (proto/configfile.py)."""
@@ -44,22 +45,13 @@ class RunConfig:
     """Parallel method (section 4.3): ipe (guide + IPE term), reload (copy phi^b into every learner every M
     time steps; default M = 5000), eso (shared buffer only), drl (learner 0 updates, the others act with
     its policy), single (one learner, the base algorithm alone)."""
-    run_dir: str = "runs"
-    """Folder under which <run>/ holds logs, the resolved config and the learning curve."""
 
-    # --- Zenoh ---------------------------------------------------------------------------------
-    endpoint: str = DEFAULT_ENDPOINT
-    """The run's Zenoh endpoint: the replay server (a Zenoh router) listens here, the others connect."""
-    listen: list[str] | None = None
-    """Override: endpoints this process listens on (default: the endpoint for the replay server, none otherwise)."""
-    connect: list[str] | None = None
-    """Override: endpoints this process connects to (default: the endpoint, none for the replay server)."""
-    zenoh_config: str | None = None
-    """A Zenoh JSON5 config file, or a folder of one per role (replay.json5, chief.json5, learner<i>.json5 or
-    learner.json5, watch.json5; deploy/secure.py writes one): TLS, credentials, access control. The role's
-    mode, endpoints and lease apply where the file does not set them; --listen/--connect always apply."""
 
-    # --- networks and updates: TD3's values (section 4.1); --algo, --method and --env presets (PRESETS) ---
+@dataclass
+class AlgoFlags:
+    """The base algorithm and its updates: TD3's values (section 4.1); the --algo, --method and --env
+    presets (PRESETS) change some."""
+
     hidden: tuple[int, ...] = (400, 300)
     """Hidden layer sizes of the Q networks and the policy (ReLU; tanh on the policy output)."""
     lr: float = 1e-3
@@ -83,59 +75,35 @@ class RunConfig:
     2500 on HalfCheetah and Ant, section 4.1; TD3 alone 1000 and 10000, SAC alone 1000)."""
     updates_per_step: int | None = None
     """Gradient updates per time step per learner (default: N, as in Algorithm 1)."""
-    prefetch: int = 2
-    """Sample queries each learner keeps in flight, so compute never waits on the network."""
-    torch_threads: int = 1
-    """torch intra-op threads per learner (1 keeps N learners from oversubscribing the cores)."""
-    env_process: Literal["auto", "on", "off"] = "auto"
-    """Act and step each learner's env copy in a child process, overlapped with the updates.
-    auto: on where the machine has 2 cores per learner of the run."""
-    device: Literal["auto", "cpu", "cuda"] = "auto"
-    """Where a learner's networks live: auto = CUDA when torch sees a GPU, else the CPU."""
     distance: Literal["sum", "mean"] = "sum"
     """Policy distance, eq. (4): 'sum' = 1/2 sum over action dims (paper); 'mean' = per-dimension mean (P3S code)."""
     distance_batches: int = 10
     """Mini-batches of states from D used for each distance report, eq. (3)."""
-
-    # --- SAC (Appendix A.2, D.1) --------------------------------------------------------------
     sac_variant: Literal["v1", "v2"] = "v1"
     """SAC: v1 = the paper's (Appendix A.2: V net and its target, fixed temperature as a reward scale);
     v2 = the later SAC (no V net, target Q nets, learned temperature with target entropy -act_dim)."""
     reward_scale: float | None = None
     """SAC: the 1/alpha of eq. (17), Q regresses onto scale * r (default: 10 for Humanoid envs, as D.1; 5 otherwise)."""
-
-    # --- DQN (Appendix E) ----------------------------------------------------------------------
-    # Appendix E gives no values; these make single-learner DQN solve CartPole-v1 (README "Presets").
     train_freq: int = 1
     """DQN f: one gradient update every f update opportunities (N per time step, Algorithm 3 lines 17-21;
     tuned here)."""
     target_update: int = 100
-    """DQN d: the target Q net is a copy of the Q net every d time steps (Algorithm 3, line 24; tuned here:
-    500 and 200 were slower)."""
+    """DQN d: the target Q net is a copy of the Q net every d time steps (Algorithm 3, line 24; Appendix E
+    gives none: tuned on CartPole-v1)."""
     eps_start: float = 1.0
     """DQN: epsilon of epsilon-greedy acting at T_initial (linear schedule; SB3 rl-zoo)."""
     eps_end: float = 0.04
     """DQN: epsilon after --eps-decay time steps (SB3 rl-zoo)."""
     eps_decay: int = 8000
     """DQN: time steps over which epsilon falls linearly from --eps-start to --eps-end (SB3 rl-zoo)."""
+    capacity: int = 1_000_000
+    """Replay buffer capacity in transitions (FIFO ring)."""
 
-    # --- the parallel methods (section 4.3) ----------------------------------------------------
-    reload_reset_optimizer: bool = True
-    """reload: a learner that receives phi^b also starts a fresh Adam state for its policy (its moments
-    belong to the parameters it had). Its Q networks, their targets and optimiser are kept."""
-    actor_sync: int = 1
-    """drl: learner 0 publishes its policy every this many time steps; an actor at time step t acts with
-    a policy of time step t - actor_sync or later (1: the learner's current policy, as one shared policy)."""
 
-    # --- evaluation (section 4.2) --------------------------------------------------------------
-    eval_every: int = 4000
-    """R_eval: evaluate every this many environment steps (0 disables)."""
-    eval_episodes: int = 10
-    """Deterministic episodes per evaluation, on a separate env copy."""
-    eval_inline: bool = False
-    """Run evaluations in the learner's own loop instead of its evaluation child process."""
+@dataclass
+class MethodFlags:
+    """The parallel method (section 4.3), the chief's rules (section 3.1) and the evaluation (section 4.2)."""
 
-    # --- chief (section 3.1) -------------------------------------------------------------------
     period: int = 250
     """M: best-policy and beta update period, in time steps."""
     recent_episodes: int = 10
@@ -152,38 +120,82 @@ class RunConfig:
     """Upper clamp of beta."""
     barrier: bool = True
     """Period barrier: a learner at t = kM waits for guide k (faithful). --no-barrier never waits."""
-    serial: bool = False
-    """deploy/local.sh: run the N learners and the chief in one process, in lock-step, with no transport
-    (Algorithm 1 as printed; deterministic; N times slower: experiments/serial.py)."""
+    reload_reset_optimizer: bool = True
+    """reload: a learner that receives phi^b also starts a fresh Adam state for its policy (its moments
+    belong to the parameters it had). Its Q networks, their targets and optimiser are kept."""
+    actor_sync: int = 1
+    """drl: learner 0 publishes its policy every this many time steps; an actor at time step t acts with
+    a policy of time step t - actor_sync or later (1: the learner's current policy, as one shared policy)."""
+    eval_every: int = 4000
+    """R_eval: evaluate every this many environment steps (0 disables)."""
+    eval_episodes: int = 10
+    """Deterministic episodes per evaluation, on a separate env copy."""
+
+
+@dataclass
+class TransportFlags:
+    """How this process reaches the run (Zenoh) and how long it waits for its peers: its own."""
+
+    endpoint: str = DEFAULT_ENDPOINT
+    """The run's Zenoh endpoint: the replay server (a Zenoh router) listens here, the others connect."""
+    listen: list[str] | None = None
+    """Override: endpoints this process listens on (default: the endpoint for the replay server, none otherwise)."""
+    connect: list[str] | None = None
+    """Override: endpoints this process connects to (default: the endpoint, none for the replay server)."""
+    zenoh_config: str | None = None
+    """A Zenoh JSON5 config file, or a folder of one per role (replay.json5, chief.json5, learner<i>.json5 or
+    learner.json5, watch.json5; deploy/secure.py writes one): TLS, credentials, access control. The role's
+    mode, endpoints and lease apply where the file does not set them; --listen/--connect always apply."""
+    status_period: float = 0.5
+    """Seconds between status messages of every process."""
     barrier_timeout: float = 60.0
     """Seconds a learner waits for guide k, and the chief for period k's reports, before going on."""
     start_timeout: float = 120.0
     """Seconds the chief waits for all N learners before starting with those present."""
     peer_timeout: float = 60.0
     """Seconds a process waits for the replay server and the chief to appear before giving up (exit 3)."""
-    status_period: float = 0.5
-    """Seconds between status messages of every process."""
 
-    # --- replay server -------------------------------------------------------------------------
-    capacity: int = 1_000_000
-    """Replay buffer capacity in transitions (FIFO ring)."""
-    snapshot_every: float = 300.0
-    """Seconds between snapshots of the buffer in the run folder (0: only at a clean stop). Learners keep what
-    they sent after the last one and send it again to a server restarted from it."""
 
-    # --- faults and resuming (docs/design.md, "Checkpoints") ---------------------------------
+@dataclass
+class DeploymentFlags:
+    """Where and how this process runs, its files and its faults: its own."""
+
+    run_dir: str = "runs"
+    """Folder under which <run>/ holds logs, the resolved config and the learning curve."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where a learner's networks live: auto = CUDA when torch sees a GPU, else the CPU."""
+    torch_threads: int = 1
+    """torch intra-op threads per learner (1 keeps N learners from oversubscribing the cores)."""
+    env_process: Literal["auto", "on", "off"] = "auto"
+    """Act and step each learner's env copy in a child process, overlapped with the updates.
+    auto: on where the machine has 2 cores per learner of the run."""
+    prefetch: int = 2
+    """Sample queries each learner keeps in flight, so compute never waits on the network."""
+    eval_inline: bool = False
+    """Run evaluations in the learner's own loop instead of its evaluation child process."""
+    serial: bool = False
+    """deploy/local.sh: run the N learners and the chief in one process, in lock-step, with no transport
+    (Algorithm 1 as printed; deterministic; N times slower: experiments/serial.py)."""
     resume: bool = False
     """Start from the run folder's checkpoints (each process its own: the buffer's snapshot, the chief's and
     each learner's checkpoint) instead of afresh; a process without one starts afresh."""
     checkpoint_steps: int = 5000
     """Learners checkpoint at every time step t that is a multiple of this (at a period end, after its guide);
     the chief at every period end."""
+    snapshot_every: float = 300.0
+    """Seconds between snapshots of the buffer in the run folder (0: only at a clean stop). Learners keep what
+    they sent after the last one and send it again to a server restarted from it."""
     local_learners: int | None = None
     """deploy/local.sh: start only learners 0..K-1 on this machine; the others join from other machines
     (README "Running across machines"). All N by default."""
     restarts: int = 3
     """deploy/local.sh: a process that dies abnormally is started again from its checkpoint, at most this
     many times per process (with a backoff of 1, 2, 4, ... s)."""
+
+
+@dataclass
+class RunConfig(DeploymentFlags, TransportFlags, MethodFlags, AlgoFlags, RunFlags):
+    """Every flag of a run, by concern (the sections above): one flat set of flags every process parses."""
 
     def validate(self) -> None:
         """Raise ValueError with one clear message for a configuration that cannot run."""
@@ -300,12 +312,10 @@ def _show(v) -> str:
 
 
 # Fields that are one process's own business: they may differ between the processes of one run, and
-# between a run and its resumption (RunConfig.digest leaves them out).
-PROCESS_FIELDS = frozenset({
-    "config", "id", "run_dir", "endpoint", "listen", "connect", "zenoh_config", "device", "torch_threads",
-    "env_process", "prefetch", "eval_inline", "status_period", "peer_timeout", "start_timeout", "barrier_timeout",
-    "serial", "resume", "restarts", "snapshot_every", "checkpoint_steps", "local_learners",
-})
+# between a run and its resumption (RunConfig.digest leaves them out): the transport and deployment
+# sections, the --config file and a learner's --id.
+PROCESS_FIELDS = frozenset({"config", "id", *(f.name for cls in (TransportFlags, DeploymentFlags)
+                                               for f in dataclasses.fields(cls))})
 
 
 @dataclass(frozen=True)

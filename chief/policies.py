@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable
 
 import zenoh
 
 from proto import Guide, Keys, PolicyReply, RejectCounter, layout_mismatch
+from proto.waiting import until
 
 
 class PolicyFetcher:
@@ -21,9 +21,10 @@ class PolicyFetcher:
 
     def __call__(self, i: int, period: int | None, timeout: float = 10.0) -> PolicyReply | None:
         """Ask learner i for phi^i (the snapshot it took at t = period * M when `period` is given)."""
-        deadline = time.monotonic() + timeout
         guide = self.layout()
-        while time.monotonic() < deadline and not self.stop.is_set():
+
+        def ask() -> tuple[PolicyReply | None] | None:
+            """(the reply,) to keep; (None,) to give up (a bad layout, a learner gone); None to ask again."""
             for reply in self.session.get(self.keys.policy(i), timeout=2.0):
                 if reply.ok is None:
                     continue
@@ -37,11 +38,12 @@ class PolicyFetcher:
                         or ("" if pol.params else "no parameters")
                 if bad:
                     self.rejects.reject(PolicyReply.KIND, f"learner {i}'s policy does not fit phi^init's layout: {bad}")
-                    return None
+                    return (None,)
                 if period is None or pol.period >= period:
-                    return pol
-            if i not in self.live():
-                return None
-            self.drain(0.05)  # a learner still on its way to the barrier: keep ingesting meanwhile
-        return None
+                    return (pol,)
+            return None if i in self.live() else (None,)
+
+        # Between rounds the chief keeps ingesting (a learner may still be on its way to the barrier).
+        got = until(ask, timeout, self.stop, every=0.05, pause=self.drain)
+        return got[0] if got else None
 

@@ -29,6 +29,7 @@ from chief.records import RunRecords
 from chief.status import chief_status, period_line
 from proto import ChiefStatus, Control, Guide, Keys, RunConfig, RunIdentity
 from proto.transport import BLOCK
+from proto.waiting import until
 
 log = logging.getLogger("chief")
 REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
@@ -165,9 +166,7 @@ class Chief:
         been gone for --peer-timeout (`gone`: then the exit message says so, whatever was counted)."""
         # An evaluation published just before a learner's final status can still be on its way:
         # the curve waits for every one the statuses promise (at most a few seconds).
-        deadline = time.monotonic() + 10.0
-        while self.curve.owed() and time.monotonic() < deadline and not self.stop.is_set():
-            self.drain(0.05)
+        until(lambda: not self.curve.owed(), 10.0, self.stop, every=0.05, pause=self.drain)
         if self.curve.owed():
             log.warning("%d evaluations announced by the learners never arrived", self.curve.owed())
         total = self.learners.env_steps()

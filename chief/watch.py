@@ -42,6 +42,7 @@ from proto.runtime import (
     stop_event,
 )
 from proto.transport import TransportError, close_session, open_session
+from proto.waiting import until
 
 log = logging.getLogger("watch")
 
@@ -326,13 +327,9 @@ def _runs_with_a_chief(session: zenoh.Session) -> list[str]:
 
 
 def _wait(cond: Callable[[], bool], stop: threading.Event, timeout: float) -> bool:
-    """Wait until cond() holds (True), or until Ctrl-C or `timeout` (False)."""
-    end = time.monotonic() + timeout
-    while not cond():
-        if stop.is_set() or time.monotonic() >= end:
-            return False
-        stop.wait(0.1)  # polling: cond() reads state that Zenoh callbacks set
-    return True
+    """Wait until cond() holds (True), or until Ctrl-C or `timeout` (False): cond() reads state that
+    Zenoh callbacks set."""
+    return until(cond, timeout, stop, every=0.1, pause=stop.wait) is not None
 
 
 def main(args: list[str] | None = None) -> int:

@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,6 +23,7 @@ if str(ROOT) not in sys.path:
 
 from proto import RunConfig  # noqa: E402
 from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRANSPORT, fail, parse  # noqa: E402
+from proto.waiting import until  # noqa: E402
 
 DESCRIPTION = """Run a whole IPE job on this machine: the replay server, the chief and N learners.
 
@@ -123,23 +125,55 @@ class Run:
             if role.proc is None:
                 continue
             p = role.proc
-            limit = start + (replay_grace if role.module == "replay" else grace)
-            while p.poll() is None and time.monotonic() < limit:
-                time.sleep(0.1)  # polling child exits: a grace period, not synchronisation
-            if p.poll() is None:
-                _say(f"{role.name} did not stop within {limit - start:.0f} s of SIGTERM: killing it")
+            limit = replay_grace if role.module == "replay" else grace
+            if until(partial(_ended, p), start + limit - time.monotonic(), every=0.1) is None:
+                _say(f"{role.name} did not stop within {limit:.0f} s of SIGTERM: killing it")
                 p.kill()
         for p in self.procs:
             p.wait()
 
     def wait_replay(self, replay: subprocess.Popen) -> int | None:
-        """Until the replay server listens (its log says so); its exit code if it ended instead."""
-        log = self.logs / "replay.log"
-        while "replay server for run" not in (log.read_text() if log.exists() else ""):
-            if replay.poll() is not None:
-                return replay.returncode
-            time.sleep(0.1)  # the log line is the signal; nothing else to block on
-        return None
+        """Until the replay server's liveliness token is there (it listens and serves D), asked of the run
+        through a session of the watcher's role; its exit code if it ended instead."""
+        import threading
+        from types import SimpleNamespace
+
+        import zenoh
+
+        from proto import Keys
+        from proto.transport import TransportError, close_session, open_session
+
+        up = threading.Event()
+        sessions: list[zenoh.Session] = []
+        where = SimpleNamespace(zenoh_config=self.cfg.zenoh_config, listen=None, connect=None,
+                                endpoint=self.cfg.endpoint)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                up.set()
+
+        def settled() -> bool:
+            if replay.poll() is not None or up.is_set():
+                return True
+            if not sessions:
+                try:
+                    sessions.append(open_session(where, role="watch"))
+                except TransportError:
+                    return False  # not listening yet
+                sessions[0].liveliness().declare_subscriber(Keys(self.cfg.run).alive("replay", 0), on_token,
+                                                            history=True)
+            return False
+
+        try:
+            until(settled, float("inf"), every=0.1, pause=up.wait)
+        finally:
+            for session in sessions:
+                close_session(session)
+        return None if up.is_set() else replay.returncode
+
+
+def _ended(p: subprocess.Popen) -> bool:
+    return p.poll() is not None
 
 
 def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
@@ -348,9 +382,7 @@ def _finish(run: Run, code: int) -> int:
     if code != 0:
         _say(f"the chief exited with {code}; last lines of its log:")
         print("\n".join((run.logs / "chief.log").read_text().splitlines()[-5:]), file=sys.stderr)
-    deadline = time.monotonic() + 15.0
-    while run.alive() and time.monotonic() < deadline:
-        time.sleep(0.1)  # polling child exits: the grace period, not synchronisation
+    until(lambda: not run.alive(), 15.0, every=0.1)
     run.stop()
     return code
 

@@ -16,6 +16,7 @@ import zenoh
 from learner.guides import PeerLost, Stopped
 from learner.nets import Batch
 from proto import Keys, RejectCounter, SampleReply, SampleRequest
+from proto.waiting import until
 
 log = logging.getLogger("learner")
 
@@ -47,33 +48,32 @@ class Sampler:
 
     def next(self, give_up_at: float) -> SampleReply:
         """The next reply; re-asks while the buffer is empty or a reply is lost."""
-        while True:
+        def attempt() -> SampleReply | None:
             while len(self.pending) < self.depth:
                 self._issue()
             handler = self.pending.popleft()
             self._issue()
-            got = None
             for reply in handler:
                 if reply.ok is not None:
-                    got = self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
+                    return self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
                 break
-            if got is not None:
-                if self._waiting_since is not None:
-                    log.info("sample replies again after %.0f s", time.monotonic() - self._waiting_since)
-                    self._waiting_since, self._told = None, False
-                return got
-            if self.stop.is_set():
-                raise Stopped
             now = time.monotonic()
-            if now > give_up_at:
-                raise PeerLost("no sample reply from the replay server")
             if self._waiting_since is None:
                 self._waiting_since = now
             elif now - self._waiting_since > 5.0 and not self._told:
                 log.warning("no sample reply from the replay server for 5 s; asking again until %.0f s have passed",
                             give_up_at - self._waiting_since)
                 self._told = True
-            time.sleep(0.01)  # pacing while the buffer fills or the server restarts
+            return None
+
+        # Paced at 10 ms while the buffer fills or the server restarts.
+        got = until(attempt, give_up_at - time.monotonic(), self.stop, every=0.01)
+        if got is None:
+            raise Stopped if self.stop.is_set() else PeerLost("no sample reply from the replay server")
+        if self._waiting_since is not None:
+            log.info("sample replies again after %.0f s", time.monotonic() - self._waiting_since)
+            self._waiting_since, self._told = None, False
+        return got
 
 
 class ToBatches:

@@ -12,12 +12,12 @@ from __future__ import annotations
 import collections
 import dataclasses
 import logging
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from learner.child import child_setup, start_child, stop_child
+from proto.waiting import until
 
 log = logging.getLogger("learner")
 RESEND_EVALS = 4
@@ -134,11 +134,13 @@ class Evaluator:
 
     def drain(self, timeout: float) -> list[EvalDone]:
         """Every result still owed, waiting at most `timeout` s (the end of a run)."""
-        deadline = time.monotonic() + timeout
-        done = self.poll()
-        while self.owed and not self.dead and time.monotonic() < deadline:
-            if self.conn.poll(min(0.5, max(deadline - time.monotonic(), 0.0))) or not self.alive:
-                done += self.poll()
+        done: list[EvalDone] = []
+
+        def all_back() -> bool:
+            done.extend(self.poll())
+            return not self.owed or self.dead
+
+        until(all_back, timeout, every=0.5, pause=self.conn.poll)
         if self.owed and not self.dead:
             log.warning("%d evaluations did not finish within %.0f s", len(self.owed), timeout)
         return done

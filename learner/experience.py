@@ -16,7 +16,6 @@ from __future__ import annotations
 import collections
 import logging
 import threading
-import time
 
 import numpy as np
 import zenoh
@@ -24,6 +23,7 @@ import zenoh
 from learner.guides import PeerLost, Stopped
 from proto import EpisodeReward, Keys, RejectCounter, ReplayStatus, Transition
 from proto.transport import BLOCK, PeerWatch
+from proto.waiting import condition_pause, until
 
 log = logging.getLogger("learner")
 
@@ -116,14 +116,12 @@ class Experience:
         `timeout` s."""
         with self._acks:
             n0 = self._statuses
-            deadline = time.monotonic() + timeout
-            while self._statuses == n0:
-                if stop.is_set() or time.monotonic() > deadline:
-                    log.warning("no status from the replay server%s", f": sending again all {kept} kept transitions"
-                                if kept else "")
-                    return None
-                self._acks.wait(0.2)
-            return self._status
+        fresh = lambda: self._statuses != n0  # noqa: E731
+        if not until(fresh, timeout, stop, pause=condition_pause(self._acks, fresh)):
+            log.warning("no status from the replay server%s", f": sending again all {kept} kept transitions"
+                        if kept else "")
+            return None
+        return self._status
 
     def resend_inherited(self, timeout: float, stop: threading.Event) -> None:
         """Send again what the checkpoint's incarnations kept and the restored server lacks: those after

@@ -16,6 +16,7 @@ import zenoh
 
 from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
 from proto.transport import token_present
+from proto.waiting import condition_pause, until
 
 log = logging.getLogger("learner")
 NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
@@ -130,18 +131,19 @@ class GuideInbox:
     def wait(self, ready: Callable[[], bool], timeout: float, tick: Callable[[], None]) -> bool:
         """Wait until `ready()` (checked under the condition), the exit message, or `timeout` s;
         `tick()` at least every POLL_S s (status). False on timeout. Raises PeerLost."""
-        deadline = time.monotonic() + timeout
-        while True:
+        def done() -> bool:
             with self.cond:
-                if ready() or self.exit_requested.is_set() or self.stop.is_set():
-                    return True
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return False
-                self.cond.wait(min(left, POLL_S))
+                return ready() or self.exit_requested.is_set() or self.stop.is_set()
+
+        wait = condition_pause(self.cond, lambda: ready() or self.exit_requested.is_set() or self.stop.is_set())
+
+        def pause(seconds: float) -> None:
+            wait(seconds)
             # Outside the condition: the Zenoh callbacks that take it must never wait on a query.
             self.check_chief()
             tick()
+
+        return until(done, timeout, every=POLL_S, pause=pause) is not None
 
     def wait_for(self, period: int, timeout: float, tick: Callable[[], None], resend: Callable[[], None]) -> None:
         """The period barrier: wait for guide `period` (or newer), at most `timeout` s.
@@ -173,16 +175,18 @@ class GuideInbox:
 
     def fetch_initial(self, timeout: float) -> Guide | None:
         """Ask the chief for its current guide (a late joiner gets the run's current one)."""
-        deadline = time.monotonic() + timeout
-        while self.newest is None and not self.exit_requested.is_set() and not self.stop.is_set():
-            self.ask_current()
-            if self.newest is not None:
-                break
+        def got() -> bool:
+            if self.newest is None and not self.exit_requested.is_set():
+                self.ask_current()
+            return self.newest is not None or self.exit_requested.is_set()
+
+        def pause(seconds: float) -> None:
             self.check_chief()
-            if time.monotonic() > deadline:
-                raise PeerLost(f"the chief of run {self.keys.run} gave no guide within {timeout:.0f} s")
             with self.cond:
-                self.cond.wait(POLL_S)  # a published guide wakes us earlier
+                self.cond.wait(seconds)  # a published guide wakes us earlier
+
+        if not until(got, timeout, self.stop, every=POLL_S, pause=pause) and not self.stop.is_set():
+            raise PeerLost(f"the chief of run {self.keys.run} gave no guide within {timeout:.0f} s")
         return self.newest
 
     def close(self) -> None:

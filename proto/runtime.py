@@ -8,11 +8,12 @@ import os
 import signal
 import sys
 import threading
-import time
 import typing
 from typing import Any, NoReturn, TypeVar, cast
 
 import tyro
+
+from proto.waiting import until
 
 # Exit codes shared by every process (README "Exit codes").
 EXIT_OK = 0
@@ -132,25 +133,26 @@ def refuse_if_foreign(session: Any, cfg: Any, timeout: float, stop: threading.Ev
     from proto.messages import DecodeError, RunIdentity
 
     key = Keys(cfg.run).identity
-    deadline = time.monotonic() + timeout
-    while True:
+
+    def identity() -> RunIdentity | None:
         for r in session.get(key, timeout=1.0):  # short: a SIGTERM is never kept waiting
             if r.ok is None:
                 continue
             try:
-                ident = RunIdentity.decode(r.ok.payload.to_bytes())
+                return RunIdentity.decode(r.ok.payload.to_bytes())
             except DecodeError as exc:
                 logging.getLogger("proto").warning("dropped a run identity: %s", exc)
-                continue
-            if ident.digest != cfg.digest():
-                diffs = cfg.differences(ident.config)
-                fail(f"this process's flags differ from those of run {cfg.run}: " + "; ".join(diffs or ["(digest)"]),
-                     EXIT_BAD_INPUT)
-            return
-        if stop is not None and stop.wait(0.2):  # no queryable yet: a chief that is still starting
+        return None  # no queryable yet: a chief that is still starting
+
+    ident = until(identity, timeout, stop, pause=stop.wait if stop is not None else None)
+    if ident is None:
+        if stop is not None and stop.is_set():
             raise SystemExit(EXIT_INTERRUPTED)
-        if time.monotonic() >= deadline:
-            fail(f"the chief of run {cfg.run} did not say its configuration within {timeout:.0f} s", EXIT_PEER_MISSING)
+        fail(f"the chief of run {cfg.run} did not say its configuration within {timeout:.0f} s", EXIT_PEER_MISSING)
+    if ident.digest != cfg.digest():
+        diffs = cfg.differences(ident.config)
+        fail(f"this process's flags differ from those of run {cfg.run}: " + "; ".join(diffs or ["(digest)"]),
+             EXIT_BAD_INPUT)
 
 
 def setup_logging(role: str) -> logging.Logger:

@@ -11,12 +11,13 @@ from __future__ import annotations
 import json
 import logging
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import zenoh
+
+from proto.waiting import until
 
 log = logging.getLogger("proto.transport")
 
@@ -100,23 +101,24 @@ def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
 def open_session(cfg: Any, hub: bool = False, wait_s: float = 0.0, what: str = "the replay server",
                  role: str = "") -> zenoh.Session:
     """Open a session; a client retries for `wait_s` seconds while the router is not up yet."""
-    conf_err = None
-    deadline = time.monotonic() + wait_s
-    told = False
-    while True:
+    failed: list[Exception] = []
+
+    def attempt() -> zenoh.Session | None:
         conf = zenoh_config(cfg, hub, role)
         try:
             return zenoh.open(conf)
         except Exception as exc:  # zenoh.ZError for unreachable or unbindable endpoints
-            conf_err = exc
-        if hub or time.monotonic() >= deadline:
-            where = (cfg.listen or [cfg.endpoint]) if hub else (cfg.connect or [cfg.endpoint])
-            verb = "listen on" if hub else "reach " + what + " at"
-            raise TransportError(f"cannot {verb} {', '.join(where)}: {conf_err}")
-        if not told:
-            log.info("waiting up to %.0f s for %s at %s", wait_s, what, ", ".join(cfg.connect or [cfg.endpoint]))
-            told = True
-        time.sleep(0.2)  # retry pacing while the router starts, not synchronisation
+            if not failed and not hub:
+                log.info("waiting up to %.0f s for %s at %s", wait_s, what, ", ".join(cfg.connect or [cfg.endpoint]))
+            failed.append(exc)
+            return None
+
+    session = until(attempt, 0.0 if hub else wait_s)  # a router binds at once or never
+    if session is None:
+        where = (cfg.listen or [cfg.endpoint]) if hub else (cfg.connect or [cfg.endpoint])
+        verb = "listen on" if hub else "reach " + what + " at"
+        raise TransportError(f"cannot {verb} {', '.join(where)}: {failed[-1]}")
+    return session
 
 
 def close_session(session: zenoh.Session, limit_s: float = 5.0) -> None:
@@ -136,12 +138,8 @@ def wait_alive(session: zenoh.Session, key: str, timeout: float, stop: threading
             seen.set()
 
     sub = session.liveliness().declare_subscriber(key, on_sample, history=True)
-    deadline = time.monotonic() + timeout
     try:
-        while not seen.wait(0.2):
-            if time.monotonic() > deadline or (stop is not None and stop.is_set()):
-                return False
-        return True
+        return until(seen.is_set, timeout, stop, pause=seen.wait) is not None
     finally:
         sub.undeclare()
 
@@ -171,15 +169,12 @@ class PeerWatch:
 
     def wait(self, timeout: float, stop: threading.Event) -> bool:
         """Until the peer is there (True), `timeout` s pass or `stop` is set (False)."""
-        deadline = time.monotonic() + timeout
-        while not self._present.is_set():
-            if token_present(self.session, self.key, timeout=1.0):
+        def there() -> bool:
+            if not self._present.is_set() and token_present(self.session, self.key, timeout=1.0):
                 self._present.set()
-                break
-            if stop.is_set() or time.monotonic() > deadline:
-                return False
-            self._present.wait(0.2)
-        return True
+            return self._present.is_set()
+
+        return until(there, timeout, stop, pause=self._present.wait) is not None
 
     def undeclare(self) -> None:
         self._sub.undeclare()

@@ -75,7 +75,6 @@ def _writer(data: bytes):
 
 def learner_cost(reps: int) -> dict:
     from learner.algorithm import build_algorithm
-    from learner.checkpoint import algorithm_state
 
     cfg = RunConfig(env="Hopper-v5")
     algo = build_algorithm(cfg, dims_of("Hopper-v5"), torch.device("cpu"), 0)
@@ -83,7 +82,7 @@ def learner_cost(reps: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(reps):
             t0 = time.perf_counter()
-            state = algorithm_state(algo)
+            state = algo.state_dict()
             buf = io.BytesIO()
             torch.save(state, buf)
             data = buf.getvalue()

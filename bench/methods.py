@@ -21,6 +21,8 @@ import tyro
 
 from bench.__main__ import machine
 from bench.learner import ROOT, completed_run, steal_seconds
+from chief.methods import METHODS
+from proto.config import preset_values
 
 
 @dataclass
@@ -28,9 +30,9 @@ class MethodsConfig:
     env_steps: int = 10_000
     """Budget of each run, in environment steps."""
     algos: tuple[str, ...] = ("td3", "sac", "dqn")
-    methods: tuple[str, ...] = ("ipe", "reload", "eso", "drl", "single")
+    methods: tuple[str, ...] = tuple(METHODS)
     learners: int = 4
-    """N of every method but single."""
+    """N of every method whose presets do not fix it (single: 1)."""
     out: Path = ROOT / "bench" / "METHODS.md"
 
 
@@ -40,7 +42,7 @@ def main() -> int:
     t_all = time.monotonic()
     for algo in cfg.algos:
         for method in cfg.methods:
-            n = 1 if method == "single" else cfg.learners
+            n = int(preset_values(algo, method, None).get("learners", cfg.learners))
             st0, w0 = steal_seconds(), time.monotonic()
             r = completed_run(n, cfg.env_steps, env="CartPole-v1" if algo == "dqn" else "Hopper-v5",
                               extra=["--algo", algo, "--method", method])

@@ -158,7 +158,9 @@ class Client:
 class Server:
     """A real replay-server process on its own port, plus this process's client session watching it."""
 
-    def __init__(self, procs: list[subprocess.Popen], logdir: Path, env: str, capacity: int):
+    def __init__(self, procs: list[subprocess.Popen], logdir: Path, env: str, capacity: int,
+                 extra: list[str] | None = None):
+        """`extra`: more of the server's flags (bench/journal.py: --run-dir, --no-journal)."""
         self.run = f"bench-replay-{os.getpid()}-{env.split('-')[0].lower()}"
         self.keys = Keys(self.run)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -169,7 +171,7 @@ class Server:
                  "--env", env, "--capacity", str(capacity), "--status-period", str(STATUS_PERIOD_S),
                  # No chief runs here: a server that waits --peer-timeout (60 s) for one stops, and filling
                  # the 10^6 transitions of the memory row takes longer than that on a slow machine.
-                 "--peer-timeout", "86400"],
+                 "--peer-timeout", "86400", *(extra or [])],
                 cwd=ROOT, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT)
         procs.append(self.p)
         self.pid = self.p.pid

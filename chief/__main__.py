@@ -6,6 +6,7 @@ from proto import Keys, RunConfig
 from proto.runtime import (
     EXIT_FAILED,
     EXIT_INTERRUPTED,
+    EXIT_LOST,
     EXIT_PEER_MISSING,
     exit_now,
     join_run,
@@ -42,11 +43,11 @@ def main(args: list[str] | None = None) -> int:
         if stop.is_set():
             # Complete rows only: the learners' checkpoints carry the rest, which a resumed run's
             # learners publish again (a row written now with some learners' results would stay so).
-            chief.curve.write()
-            if chief.phase == "run":
+            chief.core.curve.write()
+            if chief.core.phase == "run":
                 chief.save(stopping=True)  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED
-        return code if code in (0, 1) else EXIT_FAILED
+        return code if code in (0, 1, EXIT_LOST) else EXIT_FAILED
     finally:
         if token is not None:
             token.undeclare()

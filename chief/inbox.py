@@ -7,22 +7,24 @@ from __future__ import annotations
 import logging
 import queue
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import zenoh
 
 from proto import DistanceReport, EpisodeReward, EvalResult, Keys, LearnerStatus, RejectCounter, TrainStats
-
-if TYPE_CHECKING:
-    from chief.server import Chief
 
 log = logging.getLogger("chief")
 INBOX_MAX = 1 << 16  # messages waiting for the chief's thread
 
 
 class Inbox:
-    def __init__(self, chief: Chief):
-        self.chief = chief
+    def __init__(self, learners: int, handlers: dict[type, Callable[[int, Any], None]],
+                 on_alive: Callable[[int, bool], None]):
+        """`handlers`: for each kind of message, what takes a checked one from learner i;
+        `on_alive(i, up)`: a learner's liveliness token came or went."""
+        self.learners = learners
+        self.handlers = handlers
+        self.on_alive = on_alive
         self.rejects = RejectCounter(log)
         self.queue: queue.Queue = queue.Queue(maxsize=INBOX_MAX)
 
@@ -36,17 +38,15 @@ class Inbox:
         return lambda sample: put((kind, sample))
 
     def alive(self, i: int, up: bool) -> None:
-        """A learner's liveliness token came or went (Learners' AliveSet)."""
+        """A learner's liveliness token came or went (Learners' AliveSet): handled on the chief's thread."""
         self.queue.put(("alive", (i, up)))
 
     def _ingest(self, item) -> None:
-        c = self.chief
         kind, obj = item
         if kind == "alive":
             i, up = obj
-            if 0 <= i < c.cfg.learners:
-                if up:
-                    c.learners.view[i].ever_alive = True
+            if 0 <= i < self.learners:
+                self.on_alive(i, up)
                 log.info("learner %d %s", i, "joined" if up else "is gone (liveliness token dropped)")
             return
         key = str(obj.key_expr)
@@ -54,19 +54,10 @@ class Inbox:
         if msg is None:
             return
         i = msg.learner
-        if not 0 <= i < c.cfg.learners or Keys.last_chunk_int(key, 2) != i:
+        if not 0 <= i < self.learners or Keys.last_chunk_int(key, 2) != i:
             self.rejects.reject(kind.KIND, f"learner id {i} outside the run or not its key", key)
-        elif kind is EpisodeReward:
-            c.learners.episode(i, msg)
-        elif kind is DistanceReport:
-            if c.periods.add(i, msg):
-                c.learners.view[i].count(msg.incarnation, msg.env_steps, msg.t)
-        elif kind is LearnerStatus:
-            c.learners.status(i, msg)
-        elif kind is EvalResult:
-            c.curve.add(i, msg)
-        elif kind is TrainStats:
-            c.records.train_stats(i, msg.means, msg.updates_per_s, c.learners.steps_at(msg.t))
+        else:
+            self.handlers[kind](i, msg)
 
     def drain(self, timeout: float) -> None:
         """Handle what has arrived, waiting up to `timeout` s for the first message."""

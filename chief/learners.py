@@ -6,11 +6,8 @@ from __future__ import annotations
 import collections
 from dataclasses import dataclass, field
 
-import zenoh
-
 from chief.logic import committed_steps, select_best
-from proto import DistanceReport, EpisodeReward, Keys, LearnerStatus
-from proto.transport import AliveSet
+from proto import DistanceReport, EpisodeReward, LearnerStatus
 
 
 @dataclass
@@ -97,13 +94,29 @@ class LearnerView:
     def mean_reward(self) -> float | None:
         return sum(self.recent) / len(self.recent) if self.recent else None
 
+    def state_dict(self) -> dict:
+        return {"recent": list(self.recent), "episodes": self.episodes, "last_reward": self.last_reward,
+                "steps": self.steps, "sent": self.sent, "starts": self.starts, "credited": sorted(self.credited),
+                "t": self.t, "ever_alive": self.ever_alive, "evals": {str(k): r for k, r in self.evals.items()},
+                "status": self.status.encode().hex() if self.status is not None else None}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.recent.extend(s["recent"])
+        self.episodes, self.last_reward = s["episodes"], s["last_reward"]
+        self.t, self.ever_alive = s["t"], s["ever_alive"]
+        self.steps, self.sent, self.starts = dict(s["steps"]), dict(s["sent"]), dict(s["starts"])
+        self.credited = set(s.get("credited", []))
+        self.evals = {int(k): r for k, r in s["evals"].items()}
+        self.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
+
 
 class Learners:
-    def __init__(self, session: zenoh.Session, keys: Keys, n: int, recent_episodes: int, on_alive_change):
+    def __init__(self, n: int, recent_episodes: int, alive):
+        """`alive`: the live ids (`snapshot()`, `refresh()`, `undeclare()`; proto/transport.py AliveSet)."""
         self.n = n
         self.recent_episodes = recent_episodes
         self.view = {i: LearnerView(recent=collections.deque(maxlen=recent_episodes)) for i in range(n)}
-        self.alive = AliveSet(session, keys.alive_all("learner"), on_alive_change)
+        self.alive = alive
 
     def live(self) -> set[int]:
         return self.alive.snapshot()
@@ -162,6 +175,13 @@ class Learners:
     def best_of(self, candidates: set[int], fallback: int) -> int:
         """b = argmax over `candidates` of the mean of the last E_r episodic rewards (chief.logic)."""
         return select_best({i: self.view[i].recent for i in candidates}, candidates, self.recent_episodes, fallback)
+
+    def state_dict(self) -> dict:
+        return {str(i): v.state_dict() for i, v in self.view.items()}
+
+    def load_state_dict(self, state: dict) -> None:
+        for key, s in state.items():
+            self.view[int(key)].load_state_dict(s)
 
     def close(self) -> None:
         self.alive.undeclare()

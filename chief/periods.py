@@ -66,6 +66,17 @@ class Periods:
         self.expected_back = set()
         return False
 
+    def state_dict(self) -> dict:
+        """Its part of the chief's checkpoint: the period step's state and the guide out now."""
+        return {"period": self.period, "beta": self.beta, "best": self.best, "d_best": self.d_best,
+                "d_change": self.d_change, "guide": self.guide.encode().hex() if self.guide is not None else None}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.period, self.beta, self.best, self.d_best, self.d_change = (
+            state[k] for k in ("period", "beta", "best", "d_best", "d_change"))
+        if state.get("guide"):
+            self.guide = Guide.decode(bytes.fromhex(state["guide"]))
+
     def publish(self, g: Guide, announce: bool = False) -> None:
         self.guide = g
         (self.announce if announce else self.send)(g)
@@ -146,7 +157,7 @@ class Periods:
         """b by the E_r rule and its snapshot of period k; the next best if b does not answer; the
         previous reference if none does."""
         fallback = prev_best if prev_best in candidates else min(candidates, default=prev_best)
-        b = self.learners.best_of(candidates, fallback)
+        b = self.method.choose_best(k, candidates, self.learners.best_of(candidates, fallback))
         tried = set()
         while b not in tried and b >= 0:
             tried.add(b)

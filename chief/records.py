@@ -25,10 +25,8 @@ def _sync(f: IO[str]) -> None:
 
 
 class Scalars:
-    """TensorBoard scalars, written with tensorboard's own event-file writer: the one
-    torch.utils.tensorboard.SummaryWriter wraps, the same files, without importing torch. The chief
-    trains nothing; torch would cost it 4 s of CPU at every start, while its learners import theirs
-    on the same cores, and 190 MB of memory."""
+    """TensorBoard scalars with tensorboard's own event-file writer (the one SummaryWriter wraps, the same
+    files): the chief trains nothing and does not load torch (bench/NOTES.md, section 15)."""
 
     def __init__(self, folder: Path, flush_secs: float = 5.0, purge_step: int | None = None):
         """`purge_step`: a resumed run's first step. TensorBoard's readers drop the events an earlier
@@ -60,6 +58,7 @@ class RunRecords:
         """`resume_at`: a chief restored from its checkpoint at that many environment steps appends to the
         files as they are (TensorBoard drops what an earlier chief wrote from that step on)."""
         folder.mkdir(parents=True, exist_ok=True)
+        self.folder = folder
         self.learners = learners
         self.tb = Scalars(folder, purge_step=resume_at)
         fresh = resume_at is None or not (folder / "curve.csv").is_file()
@@ -102,6 +101,13 @@ class RunRecords:
         self.tb.add_scalar("eval/mean_return", mean, env_steps)
         for i, r in returns.items():
             self.tb.add_scalar(f"eval/learner{i}", r, env_steps)
+
+    def end(self, record: dict) -> None:
+        """end.json: how the run ended (its exit code, steps against the budget, transitions D lost)."""
+        path = self.folder / "end.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
+        os.replace(tmp, path)
 
     def period_row(self, row: dict) -> None:
         """One period step: beta, b, D_best, D_change of eq. (2)-(3) and each learner's mean reward."""

@@ -22,7 +22,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from proto import RunConfig  # noqa: E402
-from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_TRANSPORT, fail, parse  # noqa: E402
+from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_LOST, EXIT_TRANSPORT, fail, parse  # noqa: E402
 from proto.waiting import until  # noqa: E402
 
 DESCRIPTION = """Run a whole IPE job on this machine: the replay server, the chief and N learners.
@@ -318,7 +318,7 @@ def serial(cfg: RunConfig) -> int:
 
 # Exit codes after which a process is not started again: done (0), bad input (2), or (the chief) a run that
 # ended short of its budget (1) or was stopped (130).
-FINAL = {"replay": {0, 2}, "chief": {0, 1, 2, 130}, "learner": {0, 2}}
+FINAL = {"replay": {0, 2, EXIT_LOST}, "chief": {0, 1, 2, EXIT_LOST, 130}, "learner": {0, 2}}
 
 
 def supervise(run: Run) -> int:

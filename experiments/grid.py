@@ -25,6 +25,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from chief.methods import METHODS
+from proto.config import RunConfig, preset_values
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
@@ -48,27 +51,31 @@ class Variant:
 
     @property
     def method(self) -> str:
-        return str(self.flags.get("method", "ipe"))
+        return str(self.flags.get("method", RunConfig.method))
 
     @property
     def learners(self) -> int:
         if "learners" in self.flags:
             return int(self.flags["learners"])
-        return 1 if self.method == "single" else 4
+        algo = str(self.flags.get("algo", RunConfig.algo))
+        return int(preset_values(algo, self.method, None).get("learners", RunConfig.learners))
+
+    def _learning(self) -> int:
+        """How many of its learners update a policy of their own (the method says: chief/methods/)."""
+        return len(METHODS[self.method]().learning(self.learners)) if self.method in METHODS else self.learners
 
     @property
     def updates_per_env_step(self) -> float:
-        """Gradient updates per environment step of the run (what its time is mostly made of):
-        N learners x N updates per N environment steps for ipe, reload, eso; learner 0's N updates
-        per N environment steps for drl; --updates-per-step (1) for single."""
+        """Gradient updates per environment step of the run (what its time is mostly made of): each
+        learning learner's N updates (--updates-per-step) per N environment steps."""
         per_learner = float(self.flags.get("updates-per-step", self.learners))
-        return per_learner / self.learners if self.method == "drl" else per_learner
+        return per_learner * self._learning() / self.learners
 
     @property
     def updating_learners(self) -> int:
         """Processes of a run that do gradient updates: what it needs of the machine's cores (a serial
         run is one process)."""
-        return 1 if self.method in ("single", "drl") or self.flags.get("serial") is True else self.learners
+        return 1 if self.flags.get("serial") is True else self._learning()
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from chief.methods import METHODS
 from experiments.grid import GridError
 
 
@@ -99,7 +100,7 @@ def learner_rows(run: Path, n_states: int) -> list[tuple[int, int, float, bool, 
     if not cfg_path.is_file():
         raise GridError(f"{run} is not a run folder (no config.json)")
     values = json.loads(cfg_path.read_text())
-    if values.get("algo") != "td3" or values.get("method") != "ipe":
+    if values.get("algo") != "td3" or not (values.get("method") in METHODS and METHODS[values["method"]].adapts_beta):
         raise GridError(f"{run} is a {values.get('algo')}/{values.get('method')} run; this reads IPE-TD3 runs")
     cfg = RunConfig.from_dict(values)
     obs, act_dim = replay_states(run, n_states)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from chief.methods import METHODS
 from experiments.grid import Grid, GridError, Variant, load_grid, tomllib
 from experiments.runner import MARKER
 
@@ -157,6 +158,11 @@ def guidance(run: Path, d_search: float, rho: float) -> dict | None:
     }
 
 
+def _adapts_beta(method: str) -> bool:
+    """Runs whose guidance the report shows: beta by eq. (2) (chief/methods/)."""
+    return method in METHODS and METHODS[method].adapts_beta
+
+
 def _fmt(x: float | None, digits: int = 0) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
@@ -238,7 +244,8 @@ def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]
                 f"| {m:.0f} ± {sd:.0f} | {mm:.0f} ± {msd:.0f} | {per_seed} "
                 f"| {_fmt(paper_value(v, env), 2)} |")
     lines += comparisons(folder, grid, runs)
-    guided = [(v, env) for env in grid.envs for v in grid.variants if v.method == "ipe" and runs.get((v.name, env))]
+    guided = [(v, env) for env in grid.envs for v in grid.variants
+              if _adapts_beta(v.method) and runs.get((v.name, env))]
     if guided:
         lines += ["", "## Guidance (IPE runs, from periods.jsonl)", "",
                   "Per run, over its periods with a distance step: beta's median and range; the medians of D_best "

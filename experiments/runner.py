@@ -33,6 +33,7 @@ from experiments.grid import Grid, GridError, RunSpec
 ROOT = Path(__file__).resolve().parent.parent
 MARKER = "complete.json"
 EXIT_TRANSPORT = 4  # local.sh: the endpoint could not be bound (the port was taken meanwhile)
+EXIT_LOST = 5  # the run ended, but D lost transitions (proto/runtime.py)
 
 
 def machine_cores() -> int:
@@ -170,6 +171,10 @@ class Runner:
                  "commit": json.loads((folder / "attempt.json").read_text())["commit"],
                  "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, indent=2) + "\n")
             self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min")
+        elif code == EXIT_LOST:  # the run ended; going on from its checkpoints cannot bring D's loss back
+            self.failures[a.spec.name] = self.retries + 1
+            self.say(f"{a.spec.name}: D lost transitions (exit {code}, see {folder.relative_to(self.out)}/end.json); "
+                     f"not complete, not run again")
         else:
             self.failures[a.spec.name] = self.failures.get(a.spec.name, 0) + (code != EXIT_TRANSPORT)
             self.say(f"{a.spec.name}: exit {code} after {wall / 60:.1f} min (see {folder.relative_to(self.out)}/)")

@@ -31,7 +31,7 @@ def main(args: list[str] | None = None) -> int:
     # (learner/child.py).
     from learner.agent import Learner, fork_children
     from learner.envproc import EnvProcessError
-    from learner.guides import PeerLost
+    from learner.stops import PeerLost
 
     children = fork_children(cfg)
     if stop.is_set():
@@ -72,7 +72,7 @@ def main(args: list[str] | None = None) -> int:
             return EXIT_INTERRUPTED
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,
-                 learner.status.mean_update_rate(), learner.barrier_s)
+                 learner.mean_update_rate(), learner.barrier_s)
         return EXIT_OK
     finally:
         if token is not None:

@@ -1,16 +1,11 @@
-"""Learner i of an IPE run: its env copy E^i, its base algorithm, and its side of the protocol.
-
-The time-step loop follows Algorithm 1 (Appendix B) for one i: act (uniform random while
-t < T_initial, else the algorithm's exploring action), publish the transition, N updates on
-mini-batches from D, and at t = kM the period step (docs/design.md, "The period protocol"). What the
-parallel method changes (section 4.3) is its LearnerMethod (learner/methods/); the pieces around the
-loop are the guide inbox (guides.py), the mini-batches (batches.py), the evaluations (evaluator.py)
-and the status (status.py).
+"""Learner i of an IPE run over Zenoh: the learner core (learner/core.py: Algorithm 1 for one i)
+driven in its own process, with the run around it: the guide inbox and the barrier (guides.py), the
+transitions and episodes to D and the chief (experience.py), the mini-batches from D (batches.py),
+the evaluations (evaluator.py), the status (status.py) and the checkpoint (checkpoint.py).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import threading
@@ -18,30 +13,25 @@ import time
 import uuid
 from dataclasses import dataclass
 
-import numpy as np
-import torch
 import zenoh
 
 from learner import checkpoint as learner_checkpoint
-from learner.algorithm import build_acting, build_algorithm
+from learner.algorithm import build_acting
 from learner.batches import MIN_REPLY_BATCHES, BatchStream, Sampler
+from learner.core import LearnerCore, Parts
 from learner.device import configure_torch, resolve_device
-from learner.envproc import ActingSpec, EnvProcess, choose_action, env_process_wanted
-from learner.envs import action_scale, env_dims, make_env
-from learner.evaluator import Evaluations, Evaluator
+from learner.envproc import ActingSpec, EnvProcess, env_process_wanted
+from learner.envs import env_dims, make_env
+from learner.evaluator import Evaluator
 from learner.experience import Experience
-from learner.guides import NUDGE_S, GuideInbox, PeerLost, Stopped
+from learner.guides import NUDGE_S, GuideInbox
 from learner.methods import METHODS
+from learner.methods.base import MethodContext
 from learner.seeds import LearnerSeeds
-from learner.status import StatusReporter
-from proto import (
-    DistanceReport,
-    Guide,
-    Keys,
-    LearnerConfig,
-    PolicyReply,
-    RejectCounter,
-)
+from learner.shared import ZenohSharedPolicy
+from learner.status import Rates, StatusReporter
+from learner.stops import PeerLost, Stopped
+from proto import Guide, Keys, LearnerConfig, RejectCounter
 from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
@@ -111,6 +101,31 @@ def fork_children(cfg: LearnerConfig) -> Children:
     return children
 
 
+class ZenohStore:
+    """D for the core: each transition published once the replay server is there (Experience)."""
+
+    def __init__(self, experience: Experience, peer_timeout: float, stop: threading.Event):
+        self.experience, self.peer_timeout, self.stop = experience, peer_timeout, stop
+        self.books = experience.books
+
+    @property
+    def env_steps(self) -> int:
+        return self.experience.env_steps
+
+    def store(self, t: int, obs, action, next_obs, reward: float, terminated: bool, truncated: bool) -> bool:
+        try:
+            self.experience.ensure_server(t, self.peer_timeout, self.stop)
+        except Stopped:
+            self.kept(t, obs, action, next_obs, reward, terminated, truncated)
+            raise
+        return self.experience.store(t, obs, action, next_obs, reward, terminated, truncated)
+
+    def kept(self, t: int, obs, action, next_obs, reward: float, terminated: bool, truncated: bool) -> None:
+        """A stop came first (a whole run stopped: the server went first): t is taken, so its transition
+        goes into the checkpoint unsent, and the resumed learner sends it."""
+        self.experience.store(t, obs, action, next_obs, reward, terminated, truncated, send=False)
+
+
 class Learner:
     def __init__(self, cfg: LearnerConfig, session: zenoh.Session, children: Children,
                  stop: threading.Event | None = None):
@@ -119,64 +134,64 @@ class Learner:
         self.stop = stop if stop is not None else threading.Event()  # a signal: every wait ends
         self.rejects = RejectCounter(log)
         configure_torch(cfg.torch_threads)
-        self.device = resolve_device(cfg.device)
-        self.env, self.eval_env = make_env(cfg.env, cfg.algo), make_env(cfg.env, cfg.algo)
-        self.scale = action_scale(self.env.action_space)
-        dims = env_dims(self.env)
-        self.seeds = LearnerSeeds.of(cfg.seed, self.i)
-        self.acting = build_acting(cfg, dims)
-        self.algo = build_algorithm(cfg, dims, self.device, self.seeds.update_noise)
-        self.param_shapes = {k: tuple(v.shape) for k, v in self.algo.policy.state_dict().items()}
-        self.rng = np.random.default_rng(self.seeds.acting_noise)  # the acting streams, here or in the
-        self.env.action_space.seed(self.seeds.actions)  # env process (envproc.py): the same seeds
+        device = resolve_device(cfg.device)
+        self.parts = parts = Parts.build(cfg, device)
+        algo = parts.algo
+        shapes = {k: tuple(v.shape) for k, v in algo.policy.state_dict().items()}
         # run() resets the env process's env once the run's t is known.
         self.envproc: EnvProcess | None = children.envproc
         if self.envproc is not None:
-            self.envproc.bind(self.algo.policy)
+            self.envproc.bind(algo.policy)
 
-        # Run state.
         self.incarnation = uuid.uuid4().hex[:12]
-        self.t = 0
-        self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
         self.phase = "wait"
-        self.resumed_at = -1  # the t of the checkpoint this process went on from (learner_checkpoint.resume)
+        self.resumed_at = -1  # the t of the checkpoint this process went on from
         self._chief_returns_seen = 0
-        self.update_s = 0.0  # wall time inside the updates (status: the learner's busy share)
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
 
-        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, self.param_shapes,
-                                 self.stop)
+        self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, shapes, self.stop)
         self.links = Links(session, self.keys, self.i)
-        self.snapshot_policy()
         self.experience = Experience(session, self.keys, self.i, self.incarnation, cfg.run)
-        self.method = METHODS[cfg.method](self)
-        self.n_updates = cfg.n_updates if self.method.updates() else 0
-        per_reply = max(self.n_updates, MIN_REPLY_BATCHES)
+        self.shared = ZenohSharedPolicy(session, self.keys, shapes, self.rejects, self.stop,
+                                        self.guides.exit_requested.is_set)
+        method = METHODS[cfg.method](MethodContext(self.i, cfg, algo, self.shared, self.snapshot_policy))
+        per_reply = max(cfg.n_updates if method.updates() else 0, MIN_REPLY_BATCHES)
         self.sampler = Sampler(session, self.keys, self.i, per_reply, cfg.batch_size, cfg.prefetch, timeout=10.0,
                                stop=self.stop)
-        self.batches = BatchStream(self.sampler, per_reply, self.device, self.scale, cfg.peer_timeout)
-        self.status = StatusReporter(self)
-        self.evals = (Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
-                                  self.seeds.evaluation, self.links.evaluation, children.evaluator)
-                      if cfg.eval_every and self.method.evaluates() else None)
-        if self.evals is None and children.evaluator is not None:
+        batches = BatchStream(self.sampler, per_reply, device, parts.scale, cfg.peer_timeout)
+        evals = parts.evaluations(cfg, method.evaluates(), self.links.evaluation, children.evaluator)
+        if evals is None and children.evaluator is not None:
             children.evaluator.close()  # a DRL actor: nothing of it is evaluated
+        self.d = ZenohStore(self.experience, cfg.peer_timeout, self.stop)
+        self.core = LearnerCore(cfg, parts, method, self.d, batches, evals, device, self.envproc,
+                                snapshot=lambda t: self.snapshot_policy())
+        self.algo, self.method, self.evals = algo, method, evals
+        self.status = StatusReporter(cfg.status_period, self._send_status)
+        self.rates = Rates()
+        self.snapshot_policy()
         # --resume: go on from this learner's checkpoint, its guide applied once the chief is heard.
-        self.restored: Guide | None = learner_checkpoint.resume(self) if cfg.resume else None
+        self.restored: Guide | None = self._resume() if cfg.resume else None
         self.resumed = self.resumed_at >= 0
 
-    # --- phi in and out --------------------------------------------------------------------------
-    def numpy_params(self) -> dict[str, np.ndarray]:
-        return {k: v.numpy() for k, v in self.algo.policy_params().items()}
+    @property
+    def t(self) -> int:
+        return self.core.t
 
-    @staticmethod
-    def torch_params(params: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        return {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in params.items()}
+    def _resume(self) -> Guide | None:
+        """This learner's latest checkpoint into its parts; the guide it held. A restored learner is a new
+        incarnation: its env steps count from 0, and `resumed_at` tells the chief from which t its
+        predecessors' steps run."""
+        state = learner_checkpoint.load(self.cfg)
+        if state is None:
+            return None
+        g = learner_checkpoint.restore(state, self.core, self.experience, self.evals)
+        self.resumed_at = self.core.t
+        log.info("resumed from its checkpoint at t = %d", self.core.t)
+        return g
 
     def snapshot_policy(self) -> None:
         """What a policy query answers from now on: phi^i as it is (taken at each period end)."""
-        self.links.policy_reply = PolicyReply(learner=self.i, t=self.t, period=self.t // self.cfg.period,
-                                              params=self.numpy_params()).encode()
+        self.links.policy_reply = self.core.policy_reply().encode()
 
     # --- guides ----------------------------------------------------------------------------------
     def fetch_initial_guide(self, timeout: float) -> None:
@@ -187,126 +202,77 @@ class Learner:
             self._apply_newest()
         g = self.guides.fetch_initial(timeout)
         if g is not None and g.period > 0 and not self.resumed:
-            self.t = g.t
-            self.algo.load_policy(self.torch_params(g.params), reset_optimizer=False)
+            self.core.join(g)
             log.info("joined run %s at period %d (t = %d), policy initialised from learner %d",
                      self.cfg.run, g.period, g.t, g.best)
         self._apply_newest()
 
     def _apply_newest(self) -> None:
-        applied = self.guides.applied
-        g: Guide | None = self.guides.take()
-        if g is None:
-            return
-        if applied is not None and dataclasses.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
-            # The same guide with another t_stop (the chief spreading the rest of the budget): only the
-            # time step to stop at changes; a method acts on a guide once (Re-TD3 copies phi^b once).
-            self.t_stop = g.t_stop
-            return
-        if g.t > self.t:
-            # The run went on without this learner (its link lapsed past the lease, or it missed the
-            # barrier's timeout): it takes the run's clock from the guide and goes on from there.
-            log.warning("behind the run: guide %d is for t = %d, this learner is at t = %d; going on from t = %d",
-                        g.period, g.t, self.t, g.t)
-            self.t = g.t
-        self.algo.set_reference(self.torch_params(g.params))
-        self.beta, self.best, self.t_stop = g.beta, g.best, g.t_stop
-        self.method.on_guide(g)
+        g = self.guides.take()
+        if g is not None:
+            self.core.take(g)
 
     def _period_end(self, k: int) -> None:
-        """t = kM: snapshot phi^i (what the chief fetches if i is b) and the period's statistics; for the
-        methods that exchange periods, from the first kM >= T_initial on (Algorithm 1, line 13: the
-        random phase takes no period step), the distance report of eq. (3) and the barrier."""
-        self.snapshot_policy()
-        self.status.publish_stats()
-        if not (self.method.exchanges_periods and k >= self.cfg.first_period):
+        """t = kM: phi^i's snapshot and the period's statistics; the report, and with the barrier the wait
+        for guide k (docs/design.md, "The period protocol")."""
+        report = self.core.period_end(k, self.incarnation)
+        self._publish_stats()
+        if report is None:
             return
-        states = self.batches.states(self.cfg.distance_batches)
-        obs = torch.from_numpy(states.reshape(-1, states.shape[-1])).to(self.device)
-        applied = self.guides.applied
-        report = DistanceReport(
-            learner=self.i, period=k, t=self.t, ref_period=applied.period if applied is not None else 0,
-            distance=self.algo.distance_to_ref(obs), env_steps=self.experience.env_steps, updates=self.algo.updates,
-            incarnation=self.incarnation).encode()
-        self.links.report.put(report)
+        payload = report.encode()
+        self.links.report.put(payload)
         if self.cfg.barrier:
             t0 = time.monotonic()
             self.phase = "wait"
             self.guides.wait_for(k, self.cfg.barrier_timeout, tick=self.status.maybe,
-                                 resend=lambda: self.links.report.put(report))
+                                 resend=lambda: self.links.report.put(payload))
             self.phase = "run"
             self.barrier_s += time.monotonic() - t0
             self._apply_newest()
 
-    # --- the time-step loop ----------------------------------------------------------------------
-    def _store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
-               terminated: bool, truncated: bool, reset_obs: np.ndarray | None) -> np.ndarray:
-        """Transition t into the shared D (line 11), once the replay server is there (Experience.ensure_server);
-        the episode's books; the next state."""
-        try:
-            self.experience.ensure_server(t, self.cfg.peer_timeout, self.stop)
-        except Stopped:
-            # A stop while the server is away (a whole run stopped: it went first): t is taken, so its
-            # transition goes into the checkpoint unsent, and the resumed learner sends it.
-            self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated, send=False)
-            raise
-        if not self.experience.store(t, obs, env_action, next_obs, reward, terminated, truncated):
-            return next_obs
-        return reset_obs if reset_obs is not None else self.env.reset()[0]
+    # --- status ----------------------------------------------------------------------------------
+    def _publish_stats(self) -> None:
+        """The means of the update's values since the last call (nothing if no update ran)."""
+        stats = self.core.train_stats(self.incarnation, self.rates.updates_per_s)
+        if stats is not None:
+            self.links.stats.put(stats.encode())
 
-    def _update(self, t: int) -> None:
-        """The time step's updates, each on its own mini-batch from D (lines 16-24)."""
-        guided = self.method.guided(self.best)
-        self.status.updating()
-        for _ in range(self.algo.updates_at(t, self.n_updates)):
-            batch = self.batches.next()
-            t0 = time.perf_counter()
-            out = self.algo.update(batch, self.beta, guided)
-            self.update_s += time.perf_counter() - t0
-            self.status.add(out)
-        self.algo.end_of_step(t)
-        self.status.updated()
+    def _send_status(self) -> None:
+        """The status message; results of finished evaluations are published on the way."""
+        if self.evals is not None:
+            self.evals.collect()
+        self.rates.update(self.algo.updates, self.experience.env_steps)
+        xp, g = self.experience, self.guides
+        rejected = {**g.rejects.counts, **self.rejects.counts, **xp.rejects.counts,
+                    **{f"sample/{k}": n for k, n in self.sampler.rejects.counts.items()}}
+        held = xp.predecessor or ("", -1)
+        self.links.status.put(self.core.status(
+            self.phase, self.incarnation, updates_per_s=self.rates.updates_per_s, steps_per_s=self.rates.steps_per_s,
+            transitions_sent=xp.transitions_sent, rejected=rejected, resumed_at=self.resumed_at,
+            held_incarnation=held[0], held_t=held[1]).encode())
 
+    def mean_update_rate(self) -> float:
+        return self.core.stats.rate(self.algo.updates)
+
+    # --- the run ---------------------------------------------------------------------------------
     def save(self) -> None:
         """This learner's checkpoint, at its current time step (learner/checkpoint.py)."""
         t0 = time.monotonic()
-        learner_checkpoint.save(self)
-        log.info("checkpoint at t = %d in %.2f s", self.t, time.monotonic() - t0)
+        learner_checkpoint.save(self.cfg, self.core, self.experience, self.evals)
+        log.info("checkpoint at t = %d in %.2f s", self.core.t, time.monotonic() - t0)
 
     def _time_step(self, obs):
-        """One time step t of Algorithm 1 for this learner (lines 4-29); the next state."""
+        """One time step t of Algorithm 1 for this learner (lines 4-29), then the run's business at t;
+        the next state."""
         cfg = self.cfg
-        self.t += 1
-        t = self.t
-        updating = t >= cfg.t_initial and self.n_updates > 0
-        if t >= cfg.t_initial:
-            self.method.before_act(t)
-        if self.envproc is not None:
-            # Lines 6-10 in the env process while this one runs the time step's updates (envproc.py).
-            self.envproc.act(explore=t < cfg.t_initial, version=self.algo.policy_steps, t=t)
-            try:
-                if updating:
-                    self._update(t)
-            except Stopped:  # t is taken: its transition is kept for the checkpoint all the same (_store)
-                self.experience.store(t, obs, *self.envproc.collect()[:5], send=False)
-                raise
-            env_action, s_next, r, term, trunc, reset_obs = self.envproc.collect()
-            obs = self._store(t, obs, env_action, s_next, r, term, trunc, reset_obs)
-        else:
-            env_action = choose_action(self.acting, self.algo.policy, obs, t < cfg.t_initial,
-                                       self.env.action_space, self.rng, t, self.scale)
-            next_obs, reward, terminated, truncated, _ = self.env.step(self.scale.step_action(env_action))
-            obs = self._store(t, obs, env_action, next_obs, float(reward), terminated, truncated, None)
-            if updating:
-                self._update(t)
-        self.method.after_step(t)
-        # Evaluation every R_eval environment steps (section 4.2; environment steps = N t).
-        if self.evals is not None and self.evals.due(t):
-            self.evals.evaluate(t, (cfg.learners * t) // cfg.eval_every)
+        obs = self.core.time_step(obs, kept=self.d.kept)
+        t = self.core.t
         if t % cfg.period == 0:
             self._period_end(t // cfg.period)
         self._apply_newest()
-        if t % cfg.checkpoint_steps == 0:  # after the period end's barrier and guide
+        # After the period end's barrier and guide; the first also at the first period step, so that a
+        # learner killed early has a checkpoint to go on from, whatever --checkpoint-steps is.
+        if t % cfg.checkpoint_steps == 0 or t == cfg.first_period * cfg.period:
             self.save()
         self.guides.check_chief()
         if self.guides.chief_returns != self._chief_returns_seen:
@@ -317,47 +283,38 @@ class Learner:
         return obs
 
     def run(self, stop: threading.Event) -> None:
-        cfg = self.cfg
-        env_seed = self.seeds.env + self.t  # a restored learner starts a new episode, not the first one again
-        obs = self.envproc.reset(env_seed) if self.envproc is not None else self.env.reset(seed=env_seed)[0]
+        cfg, core = self.cfg, self.core
+        obs = core.reset()
         if self.evals is not None:
-            self.evals.index = (cfg.learners * self.t) // cfg.eval_every  # a late joiner's next one
+            self.evals.index = (cfg.learners * core.t) // cfg.eval_every  # a late joiner's next one
             self.evals.resume()  # a restored learner: what its checkpoint had in flight
         self.phase = "run"
         log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
-                 self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, self.t_stop, self.n_updates)
+                 self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, core.t_stop, core.n_updates)
         try:
             # A resumed learner's first updates sample D: what its checkpoint kept goes back in first
             # (D may have come back without it, or empty: learner/experience.py).
-            self.experience.ensure_server(self.t, cfg.peer_timeout, stop)
+            self.experience.ensure_server(core.t, cfg.peer_timeout, stop)
             while True:
-                while self.t < self.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
+                while core.t < core.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
                     obs = self._time_step(obs)
                 if stop.is_set():
                     return
-                self._end_of_share()
+                core.end_of_share(wait=cfg.peer_timeout)  # every evaluation owed is published before "done"
+                self.phase = "done"
+                self.status.maybe(force=True)
                 if not self._more_to_do():
                     return
-                log.info("t_stop moved to %d: going on from t = %d", self.t_stop, self.t)
+                log.info("t_stop moved to %d: going on from t = %d", core.t_stop, core.t)
                 self.phase = "run"
         except Stopped:
             return
-
-    def _end_of_share(self) -> None:
-        """At t_stop (or the chief's exit): the curve's last point, every evaluation owed published, "done"."""
-        cfg = self.cfg
-        if self.evals is not None and self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:
-            self.evals.evaluate(self.t, self.evals.index + 1)  # the curve's last point: the end of the budget
-        if self.evals is not None:
-            self.evals.collect(wait=cfg.peer_timeout)  # every evaluation owed is published before "done"
-        self.phase = "done"
-        self.status.maybe(force=True)
 
     def _more_to_do(self) -> bool:
         """At t_stop, stay reachable (policy queries) and say "done" until the chief says exit (False) or
         moves t_stop past t (True): a learner that died meanwhile left budget for those still here
         (docs/design.md, "Budget"). A chief gone for --peer-timeout ends the wait (False)."""
-        g = self.guides
+        g, core = self.guides, self.core
         nudged = [time.monotonic()]
 
         def tick() -> None:
@@ -367,23 +324,22 @@ class Learner:
                 g.ask_current()
 
         try:
-            g.wait(lambda: g.newest is not None and g.newest.t_stop > self.t, math.inf, tick)
+            g.wait(lambda: g.newest is not None and g.newest.t_stop > core.t, math.inf, tick)
         except PeerLost as exc:
             log.warning("%s; leaving at t_stop", exc)
             return False
         if g.exit_requested.is_set() or self.stop.is_set():
             return False
         self._apply_newest()
-        return self.t < self.t_stop
+        return core.t < core.t_stop
 
     def close(self) -> None:
         self.experience.close()
         self.guides.close()
-        self.method.close()
+        self.shared.close()
         self.links.close()
         if self.envproc is not None:
             self.envproc.close()
-        self.env.close()
-        self.eval_env.close()
+        self.parts.close()
         if self.evals is not None:
             self.evals.close()

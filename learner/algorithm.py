@@ -74,6 +74,14 @@ class Algorithm(Protocol):
         """phi <- params (the reloading method; a learner joining a running run)."""
         ...
 
+    def state_dict(self) -> dict:
+        """Everything the next update depends on, copied (learner/nets.py Checkpointed)."""
+        ...
+
+    def load_state_dict(self, state: dict) -> None:
+        """A state_dict of an algorithm built with the same flags, in place."""
+        ...
+
 
 @dataclass(frozen=True)
 class AlgoEntry:

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 import zenoh
 
-from learner.guides import PeerLost, Stopped
 from learner.nets import Batch
+from learner.stops import PeerLost, Stopped
 from proto import Keys, RejectCounter, SampleReply, SampleRequest
 from proto.waiting import until
 

@@ -33,17 +33,10 @@ def start_child(target, args: tuple, name: str, start_method: str = "spawn"):
 
 
 def child_setup(name: str) -> None:
-    """In a learner's child process: SIGINT is ignored, SIGTERM is the default again (a forked child
-    inherits the learner's handler, which would only set the learner's stop flag in the child), the
-    kernel kills it when the learner dies (even by SIGKILL; Linux), its copies of the learner's ends of
-    the pipes are closed, and `name` is its name in ps and top: /proc/PID/comm, and its command line
-    ("ipe-env of pid 1234"), which a forked child would otherwise share with its learner (a
-    `pkill -f "learner --id 1"` must find the learner alone).
-
-    A Ctrl-C in a terminal (or the grid runner's SIGINT to a run's process group) reaches every process
-    of the group at once. Were the child to die of it, the learner's next time step would fail on the
-    dead pipe and the learner would exit without the checkpoint a signal promises; the learner ends its
-    children itself (stop_child) once it has stopped."""
+    """In a learner's child process: SIGINT ignored (a Ctrl-C reaches the whole group, and the learner
+    must checkpoint before its children go: it ends them itself), SIGTERM the default again, killed by
+    the kernel when the learner dies, the learner's pipe ends closed, and `name` in ps and top, so that
+    `pkill -f "learner --id 1"` finds the learner alone."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from learner.envs import EnvDims
     from proto import RunConfig
 
-from learner.nets import Batch, adam, mlp
+from learner.nets import Batch, Checkpointed, adam, mlp
 
 # The run's DQN defaults (batch size, f, T_initial, the epsilon schedule, capacity) are in
 # proto/config.py PRESETS (algo="dqn"), with where each comes from; the paper gives none for DQN.
@@ -99,8 +99,10 @@ def ipe_dqn_loss(q: nn.Module, batch: Batch, y: torch.Tensor, ref_q_values: torc
     return out, kl
 
 
-class DQN:
+class DQN(Checkpointed):
     """One learner's Q-network, target network and optimiser, with the IPE reference Q^b."""
+
+    STATE = ("policy", "target", "ref", "opt", "updates", "policy_steps")
 
     def __init__(self, obs_dim: int, n_actions: int, params: DQNParams, init_seed: int,
                  device: str | torch.device = "cpu"):

@@ -9,7 +9,7 @@ incarnation and a t not above the last it took).
 
 What is kept goes into the learner's checkpoint too (`unsnapshotted`), so a whole run stopped hard
 (power, a killed session) and resumed loses nothing: the resumed learner sends again, before its
-first transition, what its predecessor had sent and the server's snapshot lacks (`inherit`)."""
+first transition, what its predecessor had sent and the restored D lacks (`inherit`)."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ import threading
 import numpy as np
 import zenoh
 
-from learner.guides import PeerLost, Stopped
-from proto import EpisodeReward, Keys, RejectCounter, ReplayStatus, Transition
+from learner.core import EpisodeBooks
+from learner.stops import PeerLost, Stopped
+from proto import Keys, RejectCounter, ReplayStatus, Transition
 from proto.transport import BLOCK, PeerWatch
 from proto.waiting import condition_pause, until
 
@@ -44,9 +45,7 @@ class Experience:
         self.env_steps = 0  # steps this process has taken (a late joiner starts from the guide's t)
         self.transitions_sent = 0
         self.resent = 0
-        self.episodes = 0
-        self.last_reward: float | None = None
-        self._return, self._length = 0.0, 0
+        self.books = EpisodeBooks(i)
         self.kept: collections.deque[tuple[int, bytes]] = collections.deque()  # (t, payload) not yet durable
         self.forgotten = 0  # kept ones dropped at KEEP_MAX: what a crash of the server could lose
         # From the checkpoint this process went on from: (incarnation, [(t, payload)]) to send again.
@@ -87,6 +86,15 @@ class Experience:
         hold (this process's kept ones, and any inherited ones not sent again yet)."""
         self._trim()
         return [*self.inherited, (self.incarnation, list(self.kept))]
+
+    def state_dict(self) -> dict:
+        """For the checkpoint: the episode books and what no snapshot of D is known to hold."""
+        return {"episodes": self.books.episodes, "last_reward": self.books.last_reward,
+                "unsnapshotted": self.unsnapshotted()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.books.episodes, self.books.last_reward = state["episodes"], state["last_reward"]
+        self.inherit(state.get("unsnapshotted", []))  # an older checkpoint has none
 
     def inherit(self, groups: list[tuple[str, list[tuple[int, bytes]]]]) -> None:
         """A resumed learner: what its predecessors kept, sent again before its first transition."""
@@ -144,7 +152,7 @@ class Experience:
             for payload in again:
                 self._transition.put(payload)
             self.resent += len(again)
-            log.info("sent again %d transitions of the checkpoint's incarnation %s the server's snapshot lacks "
+            log.info("sent again %d transitions of the checkpoint's incarnation %s the restored D lacks "
                      "(after t = %d)", len(again), inc, received)
         self.inherited = []
 
@@ -178,17 +186,10 @@ class Experience:
             self.forgotten += 1
         self.transitions_sent += 1
         self.env_steps += 1
-        self._return += float(reward)
-        self._length += 1
-        if not (terminated or truncated):
-            return False
-        self.episodes += 1
-        self.last_reward = self._return
-        if send:
-            self._episode.put(EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._return,
-                                            length=self._length).encode())
-        self._return, self._length = 0.0, 0
-        return True
+        ended = self.books.add(t, reward, terminated or truncated)
+        if ended is not None and send:
+            self._episode.put(ended.encode())
+        return ended is not None
 
     def close(self) -> None:
         self._sub.undeclare()

@@ -14,6 +14,7 @@ from collections.abc import Callable
 
 import zenoh
 
+from learner.stops import PeerLost
 from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
 from proto.transport import token_present
 from proto.waiting import condition_pause, until
@@ -21,14 +22,6 @@ from proto.waiting import condition_pause, until
 log = logging.getLogger("learner")
 NUDGE_S = 5.0  # at the barrier: resend the report and ask for the current guide this often
 POLL_S = 0.2  # the longest a wait here sleeps before it looks at the stop event again (a signal)
-
-
-class PeerLost(RuntimeError):
-    """The replay server or the chief is gone for longer than --peer-timeout."""
-
-
-class Stopped(Exception):
-    """SIGINT or SIGTERM while the learner waited: it stops where it is."""
 
 
 class GuideInbox:

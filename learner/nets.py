@@ -1,11 +1,13 @@
-"""What every algorithm builds from: the mini-batch, MLPs, the twin Q critic, Adam, and the policy
-distance of eq. (4) that the IPE term of TD3 and SAC measures."""
+"""What every algorithm builds from: the mini-batch, MLPs, the twin Q critic, Adam, the policy
+distance of eq. (4) that the IPE term of TD3 and SAC measures, and the state a checkpoint keeps."""
 
 from __future__ import annotations
 
+import copy
 import inspect
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -148,3 +150,55 @@ class Adam(torch.optim.Adam):
 def adam(params, lr: float) -> torch.optim.Adam:
     """Adam with the fused kernel (one kernel for every tensor: ~10% of an update here, bench/NOTES.md)."""
     return Adam(params, lr=lr, fused=True)
+
+
+class Checkpointed:
+    """An algorithm's state for its checkpoint: the parts it names in STATE (its modules, optimisers,
+    generators, learnable leaf tensors and int counters), copied, since a state dict holds the live
+    tensors (and an optimiser loading one would share them). Each algorithm names all of its own
+    (tests/test_unit_checkpoint.py finds any it leaves out)."""
+
+    STATE: tuple[str, ...] = ()
+
+    def state_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in self.STATE:
+            v = getattr(self, name)
+            if isinstance(v, (nn.Module, torch.optim.Optimizer)):
+                out[name] = copy.deepcopy(v.state_dict())
+            elif isinstance(v, torch.Generator):
+                out[name] = v.get_state()
+            elif isinstance(v, torch.Tensor):
+                out[name] = v.detach().clone()
+            else:
+                out[name] = int(v)
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """In place: the parameter lists the algorithm keeps (its optimisers', its targets') stay valid."""
+        missing = set(self.STATE) - set(state)
+        if missing:
+            from proto.checkpoint import CheckpointError
+
+            raise CheckpointError(f"the algorithm state lacks {sorted(missing)}")
+        for name in self.STATE:
+            v, s = getattr(self, name), state[name]
+            if isinstance(v, (nn.Module, torch.optim.Optimizer)):
+                v.load_state_dict(s)
+            elif isinstance(v, torch.Generator):
+                v.set_state(s)
+            elif isinstance(v, torch.Tensor):
+                with torch.no_grad():
+                    v.copy_(s)
+            else:
+                setattr(self, name, int(s))
+
+
+def torch_params(params: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """phi from a message, as tensors."""
+    return {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in params.items()}
+
+
+def numpy_params(algo) -> dict[str, np.ndarray]:
+    """phi of an algorithm, as arrays (what travels in a message)."""
+    return {k: v.numpy() for k, v in algo.policy_params().items()}

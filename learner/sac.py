@@ -40,7 +40,7 @@ if TYPE_CHECKING:
     from learner.envs import EnvDims
     from proto import RunConfig
 
-from learner.nets import Batch, TwinQ, adam, mlp, policy_distance, twin_q
+from learner.nets import Batch, Checkpointed, TwinQ, adam, mlp, policy_distance, twin_q
 
 
 @dataclass
@@ -171,7 +171,7 @@ def sac_policy_loss(policy: GaussianPolicy, critic: TwinQ, obs: torch.Tensor, ep
     return _policy_loss(mean, log_pi, q_min, ref_mean, beta, distance)
 
 
-class _PolicySide:
+class _PolicySide(Checkpointed):
     """What both SACs do with their policy phi alone (learner/algorithm.py's interface): the distance
     report, phi's parameters in and out. Needs policy, ref, device, p (distance, lr), _policy_params,
     policy_opt and policy_steps."""
@@ -218,6 +218,9 @@ class _PolicySide:
 
 class SAC(_PolicySide):
     """One learner's SAC networks, the target V_psi', optimisers and the IPE reference policy pi^b."""
+
+    STATE = ("policy", "value", "critic", "value_t", "ref", "policy_opt", "value_opt", "critic_opt", "gen",
+             "updates", "policy_steps")
 
     def __init__(self, obs_dim: int, act_dim: int, params: SACParams, init_seed: int, noise_seed: int,
                  device: str | torch.device = "cpu"):
@@ -360,6 +363,9 @@ def sac2_alpha_loss(log_alpha: torch.Tensor, log_pi: torch.Tensor, target_entrop
 class SAC2(_PolicySide):
     """One learner's later-SAC networks (Haarnoja et al. 2018b): the policy, twin Q nets and their
     Polyak targets, the temperature, the optimisers and the IPE reference policy pi^b."""
+
+    STATE = ("policy", "critic", "critic_t", "ref", "log_alpha", "policy_opt", "critic_opt", "alpha_opt", "gen",
+             "updates", "policy_steps")
 
     def __init__(self, obs_dim: int, act_dim: int, params: SAC2Params, init_seed: int, noise_seed: int,
                  device: str | torch.device = "cpu"):

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from learner.nets import Batch, TwinQ, adam, mlp, policy_distance, twin_q
+from learner.nets import Batch, Checkpointed, TwinQ, adam, mlp, policy_distance, twin_q
 
 if TYPE_CHECKING:
     from learner.envs import EnvDims
@@ -79,8 +79,11 @@ def ipe_policy_loss(actor: Actor, critic: TwinQ, obs: torch.Tensor, ref_action: 
     return loss, dist
 
 
-class TD3:
+class TD3(Checkpointed):
     """One learner's TD3 networks, targets and optimisers, with the IPE reference policy pi^b."""
+
+    STATE = ("actor", "critic", "actor_t", "critic_t", "ref", "actor_opt", "critic_opt", "gen", "updates",
+             "policy_steps")
 
     def __init__(self, obs_dim: int, act_dim: int, params: TD3Params, init_seed: int,
                  noise_seed: int, device: str | torch.device = "cpu"):

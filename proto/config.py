@@ -183,8 +183,11 @@ class DeploymentFlags:
     """Learners checkpoint at every time step t that is a multiple of this (at a period end, after its guide);
     the chief at every period end."""
     snapshot_every: float = 300.0
-    """Seconds between snapshots of the buffer in the run folder (0: only at a clean stop). Learners keep what
-    they sent after the last one and send it again to a server restarted from it."""
+    """Seconds between snapshots of the buffer in the run folder (0: only at a clean stop); each compacts the
+    insert log."""
+    journal: bool = True
+    """The replay server's insert log (checkpoints/replay-log), on disk within a second of each insert: a
+    restarted server rebuilds D from the last snapshot and the log. --no-journal: the snapshots alone."""
     local_learners: int | None = None
     """deploy/local.sh: start only learners 0..K-1 on this machine; the others join from other machines
     (README "Running across machines"). All N by default."""
@@ -214,8 +217,12 @@ class RunConfig(DeploymentFlags, TransportFlags, MethodFlags, AlgoFlags, RunFlag
         if not self.run or self.run == "latest" or any(c in self.run for c in "/*$?# "):
             raise ValueError(f"--run must be a non-empty name other than 'latest' (the link to the newest run), "
                              f"without '/', '*', '$', '?', '#' or spaces: {self.run!r}")
-        if self.method == "single" and self.learners != 1:
-            raise ValueError(f"--method single is one learner alone: --learners must be 1, got {self.learners}")
+        for preset in PRESETS:  # the presets that are the method, not a default (single: one learner)
+            if preset.fixed and preset.matches(self.algo, self.method, self.env):
+                for key, value in preset.values.items():
+                    if getattr(self, key) != value:
+                        raise ValueError(f"{preset.fixed}: --{key.replace('_', '-')} must be {value}, "
+                                         f"got {getattr(self, key)}")
         for name in ("train_freq", "target_update", "actor_sync"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be at least 1, got {getattr(self, name)}")
@@ -327,6 +334,8 @@ class Preset:
     algo: str = "*"
     method: str = "*"
     env: str = "*"
+    fixed: str = ""
+    """Not a default but what the method is: a run may not change these values (the error says why)."""
 
     def matches(self, algo: str, method: str, env: str) -> bool:
         return (fnmatch.fnmatchcase(algo, self.algo) and fnmatch.fnmatchcase(method, self.method)
@@ -337,12 +346,9 @@ class Preset:
 # preset that matches a run applies, later rows over earlier ones; a flag given on the command line
 # still wins (proto/runtime.py). README "Presets" shows this table.
 #
-# T_initial: the paper gives IPE-TD3 250 time steps on Hopper and Walker2d and 2500 on HalfCheetah and
-# Ant (section 4.1). With N = 4 that is 1,000 and 10,000 random environment steps: exactly TD3's own
-# start-up (Fujimoto et al. 2018, section 6.1: 10,000 on HalfCheetah and Ant, 1,000 on the others),
-# which the single-learner baseline takes. The other multi-learner methods take IPE's time steps, so
-# every TD3 method of a comparison starts from the same number of random environment steps. Any other
-# env gets the Hopper/Walker2d value (TD3's rule for "the remaining environments").
+# T_initial: IPE-TD3's 250 / 2500 time steps (section 4.1) are, with N = 4, TD3's own 1,000 / 10,000
+# random environment steps (Fujimoto et al. 2018, 6.1), which single takes: every TD3 method of a
+# comparison starts from the same random environment steps. Other envs take Hopper's value.
 _HEAVY = ("HalfCheetah-v*", "Ant-v*")
 PRESETS: tuple[Preset, ...] = (
     # Appendix D.1: 256-256 ReLU nets, Adam 3e-4, tau 5e-3, B = 256; IPE-SAC: T_initial = 250, M = 500,
@@ -357,7 +363,8 @@ PRESETS: tuple[Preset, ...] = (
             "capacity": 100_000},
            "Appendix E gives none: tuned on CartPole-v1 (SB3 rl-zoo, CleanRL where they fit)", algo="dqn"),
     Preset({"period": 5000}, "section 4.3: M' = 5000 for Re-TD3", method="reload"),
-    Preset({"learners": 1}, "section 4.3: TD3 with one learner", method="single"),
+    Preset({"learners": 1}, "section 4.3: TD3 with one learner", method="single",
+           fixed="--method single is one learner alone"),
     *(Preset({"t_initial": 2500}, "section 4.1: T_initial = 2500 for HalfCheetah and Ant", algo="td3", env=e)
       for e in _HEAVY),
     Preset({"t_initial": 1000}, "Fujimoto et al. 2018, section 6.1: 1,000 random steps", algo="td3",

@@ -21,6 +21,7 @@ EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
 EXIT_PEER_MISSING = 3
 EXIT_TRANSPORT = 4
+EXIT_LOST = 5  # the chief: the budget was spent, but D lost transitions the learners had sent
 EXIT_INTERRUPTED = 130
 
 C = TypeVar("C")

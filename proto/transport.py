@@ -241,5 +241,16 @@ class AliveSet:
         self._sub.undeclare()
 
 
+class Handover:
+    """A publisher in one process: each payload, decoded as `kind`, goes to `handler(i, msg)` (the
+    lock-step run's learners to its chief, through the wire's codec)."""
+
+    def __init__(self, kind: Any, handler: Callable[[int, Any], None], i: int):
+        self.kind, self.handler, self.i = kind, handler, i
+
+    def put(self, payload: bytes) -> None:
+        self.handler(self.i, self.kind.decode(payload))
+
+
 def payload_bytes(sample_or_reply_ok: Any) -> bytes:
     return sample_or_reply_ok.payload.to_bytes()

@@ -8,6 +8,11 @@ import numpy as np
 class RingBuffer:
     """FIFO ring of capacity C; dimensions fixed at the first insert (or given up front)."""
 
+    @classmethod
+    def of_run(cls, capacity: int, run_seed: int, obs_dim: int, act_dim: int) -> RingBuffer:
+        """A run's D: its sampling stream seeded from the run's seed, apart from every learner's streams."""
+        return cls(capacity, seed=run_seed + 7919, obs_dim=obs_dim, act_dim=act_dim)
+
     def __init__(self, capacity: int, seed: int = 0, obs_dim: int | None = None, act_dim: int | None = None):
         self.capacity = capacity
         self.rng = np.random.default_rng(seed)
@@ -52,6 +57,17 @@ class RingBuffer:
         self.pos = (p + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
         self.inserts += 1
+
+    def add_rows(self, rows: np.ndarray) -> None:
+        """Whole rows [n, width] in order, as n calls of `add` would put them (a restart's log)."""
+        n, i = len(rows), 0
+        while i < n:
+            m = min(n - i, self.capacity - self.pos)
+            self.rows[self.pos:self.pos + m] = rows[i:i + m]
+            self.pos = (self.pos + m) % self.capacity
+            self.size = min(self.size + m, self.capacity)
+            i += m
+        self.inserts += n
 
     def sample(self, batches: int, batch_size: int) -> dict[str, np.ndarray]:
         """`batches` mini-batches of `batch_size`, drawn uniformly with replacement from D."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import queue
+import shutil
 import sys
 import time
 from typing import Any
@@ -17,9 +18,12 @@ import zenoh
 
 from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transition
 from proto.envspec import dims_of
-from proto.runtime import EXIT_PEER_MISSING
+from proto.runtime import EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
 from replay.buffer import RingBuffer
+from replay.journal import Journal
+from replay.journal import folder_of as journal_folder
+from replay.journal import read as read_log
 from replay.snapshot import Snapshots, restore
 
 log = logging.getLogger("replay")
@@ -30,14 +34,9 @@ _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
 
 def keep_freed_memory(trim: int = 64 << 20, mmap: int = 32 << 20) -> bool:
-    """Let glibc's malloc keep freed memory for the next request instead of returning it to the kernel.
-
-    A large reply (Ant-v5, B = 256: 225 KB, copied a few times while it is encoded) is allocated and
-    freed on every request. By default glibc hands the freed top of the heap back to the kernel and
-    the next request faults it in again: ~150-200 page faults per request, a third of the server's
-    time per request for such replies. Process-wide; the replay server owns its process. Returns
-    whether the settings took (only glibc has them).
-    """
+    """Let glibc's malloc keep freed memory for the next request instead of returning it to the kernel,
+    which the next large reply would fault in again (bench/NOTES.md, section 15). Process-wide; the
+    replay server owns its process. Returns whether the settings took (only glibc has them)."""
     if not sys.platform.startswith("linux"):
         return False
     try:
@@ -56,7 +55,7 @@ class ReplayServer:
         self.keys = Keys(cfg.run)
         # The layout of D comes from the run's env, not from the first transition that arrives.
         dims = dims_of(cfg.env)
-        self.buffer = RingBuffer(cfg.capacity, seed=cfg.seed + 7919, obs_dim=dims.obs_dim, act_dim=dims.act_dim)
+        self.buffer = RingBuffer.of_run(cfg.capacity, cfg.seed, dims.obs_dim, dims.act_dim)
         self.rejects = RejectCounter(log)
         # Bounded: a flood makes the Zenoh callbacks wait (back-pressure to the publishers) instead of
         # growing the server's memory without end.
@@ -64,10 +63,20 @@ class ReplayServer:
         # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
         self.last: dict[int, tuple[str, int]] = {}
         self.duplicates = 0
-        if cfg.resume and restore(cfg, self.buffer, self.last):
+        segment = restore(cfg, self.buffer, self.last) if cfg.resume else None
+        if segment is not None:
             log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
                      self.buffer.inserts)
-        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every, self.last)
+        self.journal: Journal | None = None
+        self._log_meta = {"digest": cfg.digest(), "width": self.buffer.width}
+        if cfg.journal:
+            if cfg.resume:
+                self._replay_log(segment or 0)
+            else:  # a fresh run in a folder that held one: that run's log is not this run's D
+                shutil.rmtree(journal_folder(cfg), ignore_errors=True)
+            self.journal = Journal(journal_folder(cfg), meta=self._log_meta)
+        self.synced: dict[int, tuple[str, int]] = dict(self.last)  # what is on disk (the log's last sync)
+        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every, self.last, self.journal)
         self.chief = AliveSet(session, self.keys.alive("chief", 0))
         self._chief_gone_since = time.monotonic() + cfg.start_timeout  # the chief's first appearance
         self.sample_requests = 0
@@ -84,6 +93,24 @@ class ReplayServer:
             session.declare_queryable(self.keys.replay_sample, lambda q: self.inbox.put(("q", q))),
         ]
         self.token = session.liveliness().declare_token(self.keys.alive("replay", 0))
+
+    def _replay_log(self, first_segment: int) -> None:
+        """The inserts the log holds beyond the snapshot, back into D in their order (replay/journal.py)."""
+        t0 = time.monotonic()
+        rec = read_log(journal_folder(self.cfg), self.buffer.width, first_segment, self._log_meta)
+        self.buffer.add_rows(rec.rows)
+        seen: set[int] = set()
+        for k in reversed(range(len(rec.ts))):  # each learner's last transition the log holds
+            i = int(rec.learners[k])
+            if i not in seen:
+                seen.add(i)
+                self.last[i] = (rec.incarnations[k], int(rec.ts[k]))
+                if len(seen) == self.cfg.learners:
+                    break
+        if len(rec.ts) or rec.dropped:
+            log.info("resumed %d transitions from the insert log (segments %s) in %.2f s%s", len(rec.ts),
+                     rec.segments, time.monotonic() - t0,
+                     f"; dropped {rec.dropped} cut short or corrupt" if rec.dropped else "")
 
     # --- handlers, all on the worker thread ------------------------------------------------------
     def _on_transition(self, sample: zenoh.Sample) -> None:
@@ -104,6 +131,8 @@ class ReplayServer:
             return
         self.buffer.add(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)
         self.last[msg.learner] = (msg.incarnation, msg.t)
+        if self.journal is not None:
+            self.journal.append(msg.learner, msg.t, msg.incarnation, self.buffer.rows[self.buffer.pos - 1])
 
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
@@ -144,10 +173,19 @@ class ReplayServer:
                             insert_rate=self.insert_rate, sample_rate=self.sample_rate,
                             rejected=dict(self.rejects.counts), obs_dim=self.buffer.obs_dim or 0,
                             received={str(i): t for i, (_, t) in self.last.items()},
-                            durable={str(i): t for i, (_, t) in self.snapshots.durable().items()},
+                            durable={str(i): t for i, (_, t) in self.durable().items()},
                             incarnations={str(i): inc for i, (inc, _) in self.last.items()},
                             duplicates=self.duplicates,
                             act_dim=self.buffer.act_dim or 0, phase=phase)
+
+    def durable(self) -> dict[int, tuple[str, int]]:
+        """Per learner, the last transition a crash of the server cannot lose: on disk in the log, or in
+        the last complete snapshot without it."""
+        return self.synced if self.journal is not None else self.snapshots.durable()
+
+    def _sync(self, now: float) -> None:
+        if self.journal is not None and self.journal.maybe_sync(now):
+            self.synced = dict(self.last)
 
     def _handle(self, item: tuple) -> None:
         kind, obj = item
@@ -181,6 +219,7 @@ class ReplayServer:
             except queue.Empty:
                 pass
             now = time.monotonic()
+            self._sync(now)
             self.snapshots.maybe()
             if self.exit_msg is None and self._chief_gone_too_long(now):
                 log.error("the chief of run %s has been gone for %.0f s: stopping", self.cfg.run,
@@ -204,10 +243,12 @@ class ReplayServer:
         if self.exit_msg is not None and self.buffer.inserts < self.exit_msg.expected_transitions:
             log.error("only %d of %d promised transitions arrived", self.buffer.inserts,
                       self.exit_msg.expected_transitions)
-            return 1
+            return EXIT_LOST
         return 0
 
     def close(self) -> None:
+        if self.journal is not None:
+            self.journal.close()
         self.chief.undeclare()
         self.token.undeclare()
         for d in self.decls:

@@ -24,6 +24,7 @@ import setproctitle  # imported here, not in the forked child: an import there c
 
 from proto import RunConfig, checkpoint
 from replay.buffer import RingBuffer
+from replay.journal import Journal
 
 log = logging.getLogger("replay")
 
@@ -32,13 +33,15 @@ def folder_of(cfg: RunConfig) -> Path:
     return cfg.run_path() / "checkpoints" / "replay"
 
 
-def write(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> Path:
+def write(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]], journal_segment: int = 0) -> Path:
     """The buffer's snapshot, written by this process (the child of a fork, or at exit), with the last
-    transition taken from each learner (so that a restarted server knows what its learners must resend)."""
+    transition taken from each learner (so that a restarted server knows what its learners must resend)
+    and the first segment of the insert log it does not cover (replay/journal.py)."""
     rows = buffer.rows[:buffer.size] if buffer.obs_dim is not None else np.zeros((0, 0), np.float32)
     state = {"size": buffer.size, "pos": buffer.pos, "inserts": buffer.inserts, "capacity": buffer.capacity,
              "obs_dim": buffer.obs_dim, "act_dim": buffer.act_dim, "width": int(rows.shape[1]) if rows.ndim == 2 else 0,
-             "rng": buffer.rng.bit_generator.state, "last": {str(i): list(v) for i, v in last.items()}}
+             "rng": buffer.rng.bit_generator.state, "last": {str(i): list(v) for i, v in last.items()},
+             "journal_segment": journal_segment}
     return checkpoint.save(folder_of(cfg), {
         "rows.f32": lambda f: f.write(np.ascontiguousarray(rows).data),
         "state.json": lambda f: f.write(json.dumps(state).encode()),
@@ -50,12 +53,12 @@ def read(folder: Path) -> tuple[dict, np.ndarray]:
     return json.loads((folder / "state.json").read_text()), np.fromfile(folder / "rows.f32", dtype=np.float32)
 
 
-def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> bool:
+def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]) -> int | None:
     """Load the latest complete snapshot into an empty `buffer` of the run's dimensions and the learners'
-    last transitions into `last`; False if there is none."""
+    last transitions into `last`; the first log segment it does not cover, or None if there is none."""
     folder = checkpoint.find(folder_of(cfg))
     if folder is None:
-        return False
+        return None
     checkpoint.load_marker(folder, cfg.digest())
     state, rows = read(folder)
     if (state["capacity"], state["obs_dim"], state["act_dim"]) != (buffer.capacity, buffer.obs_dim, buffer.act_dim):
@@ -66,15 +69,19 @@ def restore(cfg: RunConfig, buffer: RingBuffer, last: dict[int, tuple[str, int]]
     buffer.size, buffer.pos, buffer.inserts = n, state["pos"], state["inserts"]
     buffer.rng.bit_generator.state = state["rng"]
     last.update({int(i): (inc, int(t)) for i, (inc, t) in state.get("last", {}).items()})
-    return True
+    return int(state.get("journal_segment", 0))
 
 
 class Snapshots:
     """Takes the periodic snapshot in a forked child and reaps it; `last` is the latest complete one's
     (inserts, wall time of the fork, seconds the fork took)."""
 
-    def __init__(self, cfg: RunConfig, buffer: RingBuffer, every: float, taken: dict[int, tuple[str, int]]):
+    def __init__(self, cfg: RunConfig, buffer: RingBuffer, every: float, taken: dict[int, tuple[str, int]],
+                 journal: Journal | None = None):
+        """`journal`: the insert log, which each snapshot compacts (replay/journal.py)."""
         self.cfg = cfg
+        self.journal = journal
+        self._segment = 0  # the log segment the snapshot in flight does not cover
         self.buffer = buffer
         self.every = every
         self.taken = taken  # the server's per-learner (incarnation, last t), live
@@ -101,6 +108,8 @@ class Snapshots:
             self.child = None
             if os.waitstatus_to_exitcode(status) == 0:
                 self._durable = self._forked_taken
+                if self.journal is not None:
+                    self.journal.compact(self._segment)
                 self.last = {"inserts": inserts, "write_s": now - t0, "fork_s": self.last_fork_s}
                 log.info("snapshot of D: %d transitions (%d inserted in all), written in %.1f s; the fork took "
                          "%.1f ms", min(inserts, self.buffer.capacity), inserts, now - t0, 1e3 * self.last_fork_s)
@@ -112,6 +121,7 @@ class Snapshots:
 
     def _fork(self) -> None:
         t0 = time.perf_counter()
+        self._segment = self.journal.rotate() if self.journal is not None else 0
         pid = os.fork()
         if pid == 0:  # the child: write the image it inherited, then leave without any of the parent's cleanup
             code = 1
@@ -119,7 +129,7 @@ class Snapshots:
                 # Its own name in ps, not the server's command line, which `pkill -f "replay --run X"`
                 # (or a supervisor looking up the server) would otherwise find twice while it writes.
                 setproctitle.setproctitle(f"ipe-snapshot of pid {os.getppid()}")
-                write(self.cfg, self.buffer, self.taken)
+                write(self.cfg, self.buffer, self.taken, self._segment)
                 code = 0
             finally:
                 os._exit(code)
@@ -133,6 +143,9 @@ class Snapshots:
             os.waitpid(self.child[0], 0)
             self.child = None
         t0 = time.monotonic()
-        write(self.cfg, self.buffer, self.taken)
+        segment = self.journal.rotate() if self.journal is not None else 0
+        write(self.cfg, self.buffer, self.taken, segment)
         self._durable = dict(self.taken)
+        if self.journal is not None:
+            self.journal.compact(segment)
         log.info("final snapshot of D: %d transitions in %.1f s", self.buffer.size, time.monotonic() - t0)

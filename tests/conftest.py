@@ -130,26 +130,30 @@ def children(pid: int, needle: str = "") -> list[int]:
     return found
 
 
-def evaluator_pid(learner: int, timeout: float = 60.0) -> int:
-    """The evaluation process of a learner (its other child: the env process, where it has one). It
-    takes its name once it is up, which on a loaded machine can be a while after the learner started
-    it: look again until it has one, at most `timeout` s."""
-    import time
+def child_pid(learner: int, name: str, timeout: float = 60.0) -> int:
+    """A learner's child process by its name (`ipe-evaluator`, `ipe-env`). It takes its name once it is
+    up, which on a loaded machine can be a while after the learner started it: look again until it has
+    one, at most `timeout` s."""
+    from proto.waiting import until
 
-    deadline = time.monotonic() + timeout
-    while True:
+    def named() -> list[int]:
         found = []
         for pid in children(learner):
             try:
-                if Path(f"/proc/{pid}/comm").read_text().strip() == "ipe-evaluator":
+                if Path(f"/proc/{pid}/comm").read_text().strip() == name:
                     found.append(pid)
             except OSError:
                 continue
-        if found or time.monotonic() > deadline:
-            break
-        time.sleep(0.1)  # polling /proc: there is nothing to block on
+        return found
+
+    found = until(named, timeout, every=0.1) or []  # polling /proc: there is nothing to block on
     assert len(found) == 1, found
     return found[0]
+
+
+def evaluator_pid(learner: int, timeout: float = 60.0) -> int:
+    """The evaluation process of a learner."""
+    return child_pid(learner, "ipe-evaluator", timeout)
 
 
 def wait_gone(pid: int, timeout: float) -> None:

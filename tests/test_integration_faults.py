@@ -6,7 +6,9 @@ from __future__ import annotations
 import csv
 import json
 import os
+import random
 import re
+import shutil
 import signal
 import time
 
@@ -222,14 +224,13 @@ def test_a_learner_at_the_barrier_ends_on_sigterm(tmp_path, endpoint, observed_r
         os.kill(chief, signal.SIGCONT)
 
 
-def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path, endpoint, procs):
-    """Every process SIGKILLed (a power cut) before the buffer's first snapshot (due after 10^5 s), so D
-    comes back empty; the learner sends again every transition up to its checkpoint, which it kept
-    there, and D ends with one transition for each time step of the learner's final history."""
-    run, budget = "it-hard", 6000
+def _power_cut(tmp_path, endpoint, procs, run: str, budget: int, *extra: str) -> tuple[list[str], int]:
+    """One learner's run SIGKILLed whole (a power cut) once its checkpoint is at t >= 1000 and before
+    the buffer's first snapshot (due after 10^5 s): the run's flags and the checkpoint's t."""
     folder = tmp_path / run
     args = ["--learners", "1", "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
-            "--run-dir", str(tmp_path), *SMALL_RUN, "--checkpoint-steps", "500", "--snapshot-every", "100000"]
+            "--run-dir", str(tmp_path), *SMALL_RUN, "--checkpoint-steps", "500", "--snapshot-every", "100000",
+            *extra]
     p = local_sh(args)
     procs.append(p)
 
@@ -244,7 +245,16 @@ def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
     assert not (folder / "checkpoints" / "replay" / "complete.json").exists()  # D has no snapshot
-    at = checkpointed()
+    return args, checkpointed()
+
+
+def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path, endpoint, procs):
+    """Every process SIGKILLed (a power cut) before the buffer's first snapshot (due after 10^5 s), and no
+    insert log, so D comes back empty; the learner sends again every transition up to its checkpoint,
+    which it kept there, and D ends with one transition for each time step of the learner's final history."""
+    run = "it-hard"
+    folder = tmp_path / run
+    args, at = _power_cut(tmp_path, endpoint, procs, run, 4000, "--no-journal")
 
     again = local_sh([*args, "--resume"])
     procs.append(again)
@@ -252,7 +262,7 @@ def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path
     assert code == 0, out[-3000:]
     log = (folder / "learner0.log").read_text()
     assert f"resumed from its checkpoint at t = {at}" in log
-    sent = re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation \w+ the server's snapshot lacks "
+    sent = re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation \w+ the restored D lacks "
                       r"\(after t = -1\)", log)
     assert sent == [str(at)], sent  # transitions 0 .. at-1, each once
     final_t = int(re.findall(r"done at t = (\d+)", log)[-1])
@@ -263,3 +273,115 @@ def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path
     # checkpoint, taken again by the second, are not owed twice (the buffer would wait and exit 1).
     expected = int(re.findall(r"expecting (\d+) transitions", replay_log)[-1])
     assert expected == final_t and "promised transitions arrived" not in replay_log, replay_log[-2000:]
+
+
+def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpoint, procs):
+    """The same power cut with the insert log on (the default): the restarted server rebuilds D from the
+    log, so the learner sends again only what was not yet on disk (at most a second of it), not its
+    checkpoint's whole history, and D ends with one transition for each time step of the final history."""
+    run = "it-hard-log"
+    folder = tmp_path / run
+    args, at = _power_cut(tmp_path, endpoint, procs, run, 4000)
+
+    again = local_sh([*args, "--resume"])
+    procs.append(again)
+    code, out = finish(again, timeout=600)
+    assert code == 0, out[-3000:]
+    replay_log = (folder / "replay.log").read_text()
+    recovered = int(re.findall(r"resumed (\d+) transitions from the insert log", replay_log)[0])
+    assert recovered > 0
+    log = (folder / "learner0.log").read_text()
+    # The checkpoint's transitions the log lacked (those of its last second before the checkpoint, if
+    # the kill came within a second of it), and no more.
+    resent = [int(n) for n in re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation", log)]
+    assert sum(resent) == max(0, at - recovered), (resent, at, recovered)
+    final_t = int(re.findall(r"done at t = (\d+)", log)[-1])
+    # D holds the final history and the killed process's steps after its checkpoint that reached the log
+    # (real transitions, taken again by its successor; the budget counts them once).
+    assert int(re.findall(r"final: size (\d+)", replay_log)[-1]) == final_t + max(0, recovered - at)
+    assert "promised transitions arrived" not in replay_log
+    assert json.loads((folder / "end.json").read_text())["transitions_lost"] == 0
+
+
+def test_a_run_whose_d_lost_transitions_says_so(tmp_path, endpoint, procs):
+    """The power cut again, and then the buffer's files deleted before the resume (a lost disk): the
+    learner's checkpoint holds only what was not yet durable, so D ends short; the run says by how much,
+    in its last line and end.json, and exits with code 5 (README "Exit codes")."""
+    run, budget = "it-lost", 4000
+    folder = tmp_path / run
+    args, _ = _power_cut(tmp_path, endpoint, procs, run, budget)
+    shutil.rmtree(folder / "checkpoints" / "replay-log")
+    shutil.rmtree(folder / "checkpoints" / "replay", ignore_errors=True)
+
+    again = local_sh([*args, "--resume"])
+    procs.append(again)
+    code, out = finish(again, timeout=600)
+    assert code == 5, out[-3000:]
+    end = json.loads((folder / "end.json").read_text())
+    assert end["exit"] == 5 and end["env_steps"] >= budget
+    assert end["transitions_lost"] > 0
+    assert end["transitions_lost"] == end["transitions_promised"] - end["transitions_held"]
+    assert f"D lost {end['transitions_lost']} of {end['transitions_promised']} promised transitions" in out
+
+
+CHAOS_SEED = int(os.environ.get("IPE_CHAOS_SEED", "20261218"))
+
+
+def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run):
+    """SIGKILLs one after another, by a seeded schedule (IPE_CHAOS_SEED): learner 2 after it has sent
+    transitions but before its first checkpoint, the replay server twice before any snapshot, then a
+    role drawn at random every 15-30 s. The run spends its budget once, its curve has no gap and no
+    duplicate, no log holds a traceback, and D holds every promised transition."""
+    rng = random.Random(CHAOS_SEED)
+    run, n, budget = "it-chaos", 3, 36000
+    # The first period step (the first checkpoint) at t = 2000; no snapshot of D before the end.
+    p, obs = observed_run(run, n, budget, "--period", "2000", "--restarts", "20", "--snapshot-every", "100000",
+                          "--checkpoint-steps", "2000")
+    folder = tmp_path / run
+    pid_of = {"chief": lambda: _one(pids_of(run, endpoint, "-m chief")),
+              "replay": lambda: _one(pids_of(run, endpoint, "-m replay")),
+              **{f"learner{i}": (lambda i=i: learner_pid(run, endpoint, i)) for i in range(n)}}
+    plan = ["learner2", "replay", "replay", *(rng.choice(sorted(pid_of)) for _ in range(3))]
+    gaps = [rng.uniform(15, 30) for _ in plan[1:]]
+    schedule: list[str] = []
+    try:
+        obs.wait(lambda: any(s.t >= 300 for s in obs.learners.get(2, [])), 240, "learner 2 past t = 300")
+        assert not (folder / "checkpoints" / "learner2" / "complete.json").exists()
+        for k, victim in enumerate(plan):
+            if k:
+                time.sleep(gaps[k - 1])  # the schedule's own pace, not a wait for something
+            pid = _wait_for_pid(pid_of[victim], p)
+            os.kill(pid, signal.SIGKILL)
+            wait_gone(pid, 10)
+            schedule.append(f"{victim} at {time.strftime('%H:%M:%S')}")
+        code, out = finish(p, timeout=900)
+        assert code == 0, out[-4000:]
+        for victim in set(plan):
+            assert f"{victim} exited with -9; starting it again from its checkpoint" in out
+        done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+        assert budget <= done < budget + n, out[-2000:]
+        curve_is_continuous(folder, done)
+        for log in [*folder.glob("*.log"), *folder.glob("*.out")]:
+            assert "Traceback" not in log.read_text(), f"{log.name}:\n{log.read_text()[-3000:]}"
+        end = json.loads((folder / "end.json").read_text())
+        assert end["transitions_lost"] == 0 and end["transitions_held"] >= end["transitions_promised"], end
+        assert "promised transitions arrived" not in (folder / "replay.log").read_text()
+    except AssertionError as exc:
+        raise AssertionError(f"chaos seed {CHAOS_SEED} (IPE_CHAOS_SEED), plan {plan}, gaps "
+                             f"{[round(g, 1) for g in gaps]}, done so far {schedule}: {exc}") from exc
+
+
+def _wait_for_pid(pid_of, p) -> int:
+    """The victim's pid once it is up again (local.sh restarts it after a backoff)."""
+    found: list[int] = []
+
+    def up() -> bool:
+        assert p.poll() is None, "the run ended before the schedule did"
+        try:
+            found.append(pid_of())
+        except AssertionError:
+            return False
+        return True
+
+    poll_until(up, 60, "the victim to be running")
+    return found[-1]

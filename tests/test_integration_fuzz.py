@@ -149,7 +149,8 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
                                                   (TrainStats, keys.train_stats)) for i in (0, 1, 5)],
         (Guide, keys.guide, None, [f"learner{i}" for i in range(N)]),
         (Control, keys.control, None, ["replay", *[f"learner{i}" for i in range(N)]]),
-        (ReplayStatus, keys.replay_status, None, [f"learner{i}" for i in range(N)]),
+        # The chief reads the server's statuses too: its last one is D's final count (end.json).
+        (ReplayStatus, keys.replay_status, None, ["chief", *[f"learner{i}" for i in range(N)]]),
     ]
     sent = 0
     # Sample requests first, while the run is surely going (a run past its budget has no server to

@@ -11,7 +11,7 @@ import signal
 import threading
 
 import pytest
-from conftest import finish, learner_pid, local_sh
+from conftest import child_pid, finish, learner_pid, local_sh
 
 from proto import DistanceReport, Keys, PolicyReply, RejectCounter, params_digest
 
@@ -166,7 +166,9 @@ def test_single_refuses_more_than_one_learner(tmp_path, endpoint):
 # of its own. The one at its t_stop waits for the chief's word, and the chief gives the dead learner's
 # share to those still there: the run spends its budget every time. Per method: its N, budget, and
 # extra flags (ipe: a period of 500, so that 400 steps of the last partial period run after the last
-# guide; single: its learner is the victim, started again from its checkpoint).
+# guide; single: its learner is the victim, started again from its checkpoint). Learners act in an env
+# process, so that freezing that process holds a learner back with its Zenoh session alive (no lease
+# runs out, however slow the machine).
 RACE = {
     "eso": (2, 6000, ["--restarts", "0"]),
     "drl": (2, 6000, ["--restarts", "0"]),
@@ -179,7 +181,7 @@ RACE = {
 def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path, endpoint, observed_run, method):
     n, budget, extra = RACE[method]
     run, t_stop = f"it-race-{method}", budget // n
-    p, obs = observed_run(run, n, budget, "--method", method, *extra)
+    p, obs = observed_run(run, n, budget, "--method", method, "--env-process", "on", *extra)
 
     def last(i: int):
         return obs.learners[i][-1] if obs.learners.get(i) else None
@@ -194,23 +196,22 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
     else:
         obs.wait(lambda: at_least(1, 300), 240, "learner 1 at t = 300")
         victim = learner_pid(run, endpoint, 1)
+        held = child_pid(victim, "ipe-env")
         if method == "eso":
-            # eso's learners never wait for each other: learner 1 is held back for a few seconds (less
-            # than the lease, so nothing notices), to be surely behind learner 0 near the end.
+            # eso's learners never wait for each other: learner 1 is held back, to be surely behind
+            # learner 0 near the end.
             held_at = last(0).t
-            os.kill(victim, signal.SIGSTOP)
-            try:
-                obs.wait(lambda: at_least(0, held_at + 300), 6, "learner 0 300 steps ahead")
-            except AssertionError:
-                pass  # a slow machine: a smaller lead
-            os.kill(victim, signal.SIGCONT)
+            os.kill(held, signal.SIGSTOP)
+            obs.wait(lambda: at_least(0, held_at + 300), 120, "learner 0 300 steps ahead")
+            os.kill(held, signal.SIGCONT)
         # ipe: past the last guide before t_stop (guide 5, t = 2500); eso, drl: 150 steps before t_stop.
         near = 2500 + 1 if method == "ipe" else t_stop - 150
         obs.wait(lambda: at_least(0, near), 300, f"learner 0 at t = {near}")
-        os.kill(victim, signal.SIGSTOP)  # frozen short of its t_stop, its token still there
-        obs.wait(lambda: last(0).phase == "done", 60, "learner 0 at its t_stop")
+        os.kill(held, signal.SIGSTOP)  # learner 1 frozen short of its t_stop, its session alive
+        obs.wait(lambda: last(0).phase == "done", 120, "learner 0 at its t_stop")
         assert last(0).t == t_stop and last(1).t < t_stop and last(1).phase != "done"
         os.kill(victim, signal.SIGKILL)
+        os.kill(held, signal.SIGKILL)
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "the run ended with ... env steps"
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")

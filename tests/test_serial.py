@@ -20,20 +20,20 @@ def test_the_serial_random_phase_is_the_distributed_one(tmp_path):
     cfg = parse(RunConfig, "test", [*SMALL_RUN, "--learners", "2", "--t-initial", str(T_INITIAL), "--seed", "3",
                                     "--run", "rec", "--run-dir", str(tmp_path)])
     run = SerialRun(cfg, out=lambda line: None)
-    assert params_digest({k: v.numpy() for k, v in run.ref.items()}) == RECORDED["guide0"]
+    assert params_digest(run.snapshots[0].params) == RECORDED["guide0"]
     got: dict[int, list[Transition]] = {0: [], 1: []}
-    for t in range(1, T_INITIAL):
-        for i in range(2):
-            obs = run.obs[i]
-            before = len(run.recent[i])
-            run._step(i, t)
-            b = run.buffer
+    b = run.d.buffer
+    for _ in range(1, T_INITIAL):
+        for i, core in enumerate(run.cores):
+            obs, before = run.obs[i], core.d.books.episodes
+            t = core.begin()
+            run.obs[i] = core.act(obs)
             row = (b.pos - 1) % b.capacity
             got[i].append(Transition(learner=i, t=t, obs=obs, action=b.action[row].copy(), reward=float(b.reward[row]),
                                      next_obs=b.next_obs[row].copy(), terminated=bool(b.terminated[row]),
                                      truncated=False))  # a 1000-step time limit: no truncation this early
-            assert len(run.recent[i]) - before == int(bool(b.terminated[row]))
-    run.records.close()
+            assert core.d.books.episodes - before == int(bool(b.terminated[row]))
+    run.chief.close()
     assert {i: _digest(got[i]) for i in range(2)} == RECORDED["transitions"]
 
 

@@ -155,7 +155,7 @@ def test_a_snapshot_restores_the_rows_the_counters_and_each_learners_last_transi
     taken = {0: ("inc-a", 40), 1: ("inc-b", 7)}
     write(cfg, buf, taken)
     again, last = RingBuffer(8, seed=5, obs_dim=OBS, act_dim=ACT), {}
-    assert restore(cfg, again, last)
+    assert restore(cfg, again, last) == 0  # the first insert-log segment it does not cover
     assert last == taken
     assert (again.size, again.pos, again.inserts) == (8, 3, 11)
     np.testing.assert_array_equal(again.rows, buf.rows)
@@ -177,7 +177,7 @@ def test_the_snapshot_child_names_itself(tmp_path, monkeypatch):
     from proto import RunConfig
 
     r, w = os.pipe()
-    monkeypatch.setattr(snap, "write", lambda cfg, buffer, taken: os.read(r, 1))  # holds the child
+    monkeypatch.setattr(snap, "write", lambda cfg, buffer, taken, segment: os.read(r, 1))  # holds the child
     s = snap.Snapshots(RunConfig(run="snap", run_dir=str(tmp_path), capacity=8), filled(8, 3), 300.0, {})
     s._fork()
     assert s.child is not None

@@ -9,7 +9,6 @@ import pytest
 import torch
 
 from learner.algorithm import build_algorithm
-from learner.checkpoint import algorithm_state, restore_algorithm
 from learner.envs import EnvDims
 from learner.nets import Batch
 from proto import RunConfig, checkpoint
@@ -75,9 +74,9 @@ def test_a_restored_algorithm_does_the_same_next_updates(args):
     for k in range(7):  # optimiser moments, target nets and generators away from their start
         a.update(_batch(k, 5, dims.act_dim, n_actions), 0.5, guided=k % 2 == 0)
         a.end_of_step(k + 1)
-    saved = algorithm_state(a)
+    saved = a.state_dict()
     b = build_algorithm(cfg, dims, cpu, noise_seed=99)  # another noise stream: the state must replace it
-    restore_algorithm(b, saved)
+    b.load_state_dict(saved)
     assert (b.updates, b.policy_steps) == (a.updates, a.policy_steps)
     for k in range(7, 12):
         batch = _batch(k, 5, dims.act_dim, n_actions)
@@ -85,7 +84,7 @@ def test_a_restored_algorithm_does_the_same_next_updates(args):
         a.end_of_step(k + 1)
         b.end_of_step(k + 1)
         assert {n: v.item() for n, v in out_a.items()} == {n: v.item() for n, v in out_b.items()}
-    sa, sb = algorithm_state(a), algorithm_state(b)
+    sa, sb = a.state_dict(), b.state_dict()
     for name, s in sa.items():
         if isinstance(s, dict) and "state" not in s:  # a module's state dict
             assert all(torch.equal(s[k], sb[name][k]) for k in s), name
@@ -94,7 +93,7 @@ def test_a_restored_algorithm_does_the_same_next_updates(args):
 def test_an_algorithm_state_without_a_network_is_refused():
     cfg = parse(RunConfig, "test", ["--hidden", "8"])
     a = build_algorithm(cfg, EnvDims(3, 1, 0), torch.device("cpu"), 0)
-    state = algorithm_state(a)
+    state = a.state_dict()
     del state["critic"]
     with pytest.raises(checkpoint.CheckpointError, match="critic"):
-        restore_algorithm(a, state)
+        a.load_state_dict(state)

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from learner.core import EpisodeBooks
 from learner.experience import Experience
 from proto import ReplayStatus, Transition
 
@@ -26,8 +27,8 @@ def _experience() -> tuple[Experience, Pub]:
     pub = Pub()
     e.i, e.incarnation = 1, "me"
     e._transition, e._episode = pub, Pub()
-    e.env_steps = e.transitions_sent = e.resent = e.episodes = e.forgotten = 0
-    e.last_reward, e._return, e._length = None, 0.0, 0
+    e.env_steps = e.transitions_sent = e.resent = e.forgotten = 0
+    e.books = EpisodeBooks(1)
     e.kept = collections.deque()
     e.inherited = []
     e._acks, e._status, e._statuses = threading.Condition(), None, 0
@@ -80,4 +81,4 @@ def test_a_transition_taken_as_a_stop_came_is_kept_unsent_for_the_checkpoint():
     z = np.zeros(2, np.float32)
     assert e.store(2, z, z[:1], z, 1.0, False, True, send=False)  # an episode's end, books kept
     assert [Transition.decode(p).t for p in pub.sent] == [1] and e._episode.sent == []
-    assert [t for t, _ in e.unsnapshotted()[-1][1]] == [1, 2] and (e.env_steps, e.episodes) == (2, 1)
+    assert [t for t, _ in e.unsnapshotted()[-1][1]] == [1, 2] and (e.env_steps, e.books.episodes) == (2, 1)

@@ -15,6 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from chief.core import ChiefCore
 from chief.inbox import Inbox
 from chief.learners import Learners
 from chief.logic import update_beta
@@ -31,8 +32,10 @@ from proto import (
     LearnerStatus,
     PolicyReply,
     RejectCounter,
+    ReplayStatus,
     RunConfig,
 )
+from proto.transport import AliveSet
 
 RUN = "rules"
 KEYS = Keys(RUN)
@@ -78,7 +81,7 @@ def cfg_of(n: int = 3, **kw) -> RunConfig:
 
 
 def learners_of(session: FakeSession, n: int, alive=None, recent_episodes: int = 10) -> Learners:
-    ls = Learners(session, KEYS, n, recent_episodes, None)
+    ls = Learners(n, recent_episodes, AliveSet(session, KEYS.alive_all("learner")))
     for i in range(n) if alive is None else alive:
         ls.alive._set(i, True)
     return ls
@@ -192,7 +195,7 @@ def test_guide_0_takes_phi_from_the_lowest_live_learner_that_answers_with_float3
     ns = SimpleNamespace(cfg=cfg, learners=learners, started_at=time.monotonic(), phase="start", t0_run=None)
     ns.periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, guides.append)
     ns.fetch_policy = fetcher(session, learners, lambda: ns.periods.guide)
-    assert Chief.start(ns)
+    assert ChiefCore.start(ns)
     assert session.asked[:3] == [1, 2, 3]
     (g,) = guides
     assert (g.period, g.t, g.best, g.beta) == (0, 0, -1, cfg.beta_init)
@@ -258,15 +261,24 @@ def test_t_stop_is_kept_when_no_learner_is_running():
     assert h.guides[-1].t_stop == 1000  # guide 0's
 
 
-def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control]) -> SimpleNamespace:
-    return SimpleNamespace(
-        cfg=cfg, phase="run", learners=learners, stop=threading.Event(), drain=lambda s: None,
-        curve=SimpleNamespace(owed=lambda: 0, best_eval=lambda: None), current_best=lambda: 0,
-        status=lambda: SimpleNamespace(encode=lambda: b""), write_results=lambda: None,
-        exports=SimpleNamespace(final=lambda steps_at: None), run_seconds=lambda: 1.0, out=lambda line: None,
-        pub_status=SimpleNamespace(put=lambda b: None),
-        pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))),
+def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control], held: int | None = None,
+             ends: list[dict] | None = None) -> SimpleNamespace:
+    """The Zenoh chief around a core of real Learners and Periods; the rest stands in. `held`: the
+    replay server's final count of D (None: as many as promised); `ends`: end.json's records."""
+    core = SimpleNamespace(
+        records=SimpleNamespace(end=(ends if ends is not None else []).append),
+        cfg=cfg, phase="run", learners=learners, final_best=None, current_best=lambda: 0, run_seconds=lambda: 1.0,
+        curve=SimpleNamespace(owed=lambda: 0, best_eval=lambda: None, write=lambda final=False: None),
+        exports=SimpleNamespace(final=lambda steps_at: None),
         periods=Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None))
+    core.conclude = lambda gone=False: ChiefCore.conclude(core, gone)
+    core.finished = lambda: ChiefCore.finished(core)
+    final = ReplayStatus(size=0, capacity=1, inserts=learners.transitions_promised() if held is None else held,
+                         sample_requests=0, batches_served=0, insert_rate=0.0, sample_rate=0.0, phase="done")
+    return SimpleNamespace(
+        cfg=cfg, core=core, stop=threading.Event(), drain=lambda s: None, out=lambda line: None, replay_final=final,
+        status=lambda: SimpleNamespace(encode=lambda: b""), pub_status=SimpleNamespace(put=lambda b: None),
+        pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))))
 
 
 def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
@@ -276,19 +288,19 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
     for i in range(2):
         learners.view[i].ever_alive = True
     ns = chief_ns(learners, cfg, [])
-    assert not Chief.finished(ns)  # live learners without a status count as running
+    assert not ns.core.finished()  # live learners without a status count as running
     learners.status(0, status(0, "done", t=1500, env_steps=1500))
     learners.status(1, status(1, "wait", t=1450, env_steps=1450))
-    assert not Chief.finished(ns)  # "wait" is running too
+    assert not ns.core.finished()  # "wait" is running too
     learners.alive._set(1, False)
     # Learner 1 gone with 50 steps of its share left: learner 0 waits at its t_stop for them, so the
     # run is not over (Periods.top_up gives it the 50), until the budget is spent or no one is left.
-    assert not Chief.finished(ns)
+    assert not ns.core.finished()
     learners.status(0, status(0, "done", t=1550, env_steps=1550))
-    assert Chief.finished(ns)  # learner 0 done again, the budget spent
+    assert ns.core.finished()  # learner 0 done again, the budget spent
     learners.status(0, status(0, "done", t=1520, env_steps=1520))
     learners.alive._set(0, False)
-    assert Chief.finished(ns)  # short, but no learner is left to spend it
+    assert ns.core.finished()  # short, but no learner is left to spend it
 
 
 def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
@@ -324,12 +336,12 @@ def test_a_resumed_run_does_not_end_while_its_other_learners_are_coming_back():
         learners.view[i].ever_alive = True
     learners.status(0, status(0, "done", t=1500, env_steps=1500))
     ns = chief_ns(learners, cfg, [])
-    ns.periods.expect_back({1})
-    assert not Chief.finished(ns)
-    ns.periods._restored_at -= 121.0
-    assert not Chief.finished(ns)  # learner 1 given up: learner 0, waiting at its t_stop, takes its share
+    ns.core.periods.expect_back({1})
+    assert not ns.core.finished()
+    ns.core.periods._restored_at -= 121.0
+    assert not ns.core.finished()  # learner 1 given up: learner 0, waiting at its t_stop, takes its share
     learners.status(0, status(0, "done", t=3000, env_steps=3000))
-    assert Chief.finished(ns)
+    assert ns.core.finished()
 
 
 @pytest.mark.parametrize("steps,reason,code", [((1500, 1500), "budget reached", 0),
@@ -344,6 +356,21 @@ def test_budget_reached_means_the_counted_env_steps_reach_the_budget(steps, reas
     controls: list[Control] = []
     assert Chief.finish(chief_ns(learners, cfg, controls)) == code
     assert [(c.command, c.reason, c.expected_transitions) for c in controls] == [("exit", reason, sum(steps))]
+
+
+def test_a_run_whose_d_holds_fewer_than_promised_ends_with_5_and_records_the_shortfall():
+    cfg = cfg_of(2)
+    learners = learners_of(FakeSession(), 2)
+    for i in range(2):
+        learners.status(i, status(i, "done", t=1500, env_steps=1500))
+    controls: list[Control] = []
+    ends: list[dict] = []
+    assert Chief.finish(chief_ns(learners, cfg, controls, held=2990, ends=ends)) == 5
+    assert controls[0].expected_transitions == 3000
+    assert {k: ends[0][k] for k in ("exit", "transitions_promised", "transitions_held", "transitions_lost")} == {
+        "exit": 5, "transitions_promised": 3000, "transitions_held": 2990, "transitions_lost": 10}
+    ends.clear()
+    assert Chief.finish(chief_ns(learners, cfg, [], ends=ends)) == 0 and ends[0]["transitions_lost"] == 0
 
 
 def test_every_learner_gone_for_the_peer_timeout_ends_with_1_and_says_why():
@@ -376,8 +403,8 @@ def test_ref_period_is_not_checked_and_a_report_of_an_ended_period_is_dropped():
 
 def test_a_dropped_report_does_not_count_env_steps():
     h = Harness()
-    chief = SimpleNamespace(cfg=h.cfg, learners=h.learners, periods=h.periods)
-    inbox = Inbox(chief)
+    core = SimpleNamespace(learners=h.learners, periods=h.periods)
+    inbox = Inbox(h.cfg.learners, {DistanceReport: lambda i, msg: ChiefCore.report(core, i, msg)}, lambda i, up: None)
 
     def deliver(msg: DistanceReport) -> None:
         inbox._ingest((DistanceReport, SimpleNamespace(key_expr=KEYS.report(msg.learner),

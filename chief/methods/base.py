@@ -13,13 +13,25 @@ class ChiefMethod:
     periods = False
     """Period steps: collect the distance reports, pick b, publish guide k (k, b, beta, phi^b)."""
 
-    def evaluators(self, n: int) -> set[int]:
-        """The learners whose policies are evaluated (section 4.2)."""
+    adapts_beta = False
+    """beta follows eq. (2) (IPE): the run's report shows how the guidance went (results/README.md)."""
+
+    def learning(self, n: int) -> set[int]:
+        """The learners that update a policy of their own: what a run needs of the machine's cores."""
         return set(range(n))
+
+    def evaluators(self, n: int) -> set[int]:
+        """The learners whose policies are evaluated (section 4.2): those that learn one."""
+        return self.learning(n)
 
     def next_beta(self, beta: float, d_best: float, d_change: float, cfg) -> float:
         """beta for the next period, from this period's distances (eq. 2, 3)."""
         return beta
+
+    def choose_best(self, period: int, candidates: set[int], by_reward: int) -> int:
+        """b for period `period` among the learners that reported; `by_reward`: the E_r rule's pick
+        (section 3: the highest mean of the last E_r episodic rewards)."""
+        return by_reward
 
     def on_best(self, period: int, best: int, params: dict) -> None:
         """Period `period` picked learner `best` with policy `params`."""

@@ -7,5 +7,5 @@ from chief.methods.base import ChiefMethod
 
 
 class DRL(ChiefMethod):
-    def evaluators(self, n: int) -> set[int]:
+    def learning(self, n: int) -> set[int]:
         return {0}

@@ -9,6 +9,7 @@ from chief.methods.base import ChiefMethod
 
 class IPE(ChiefMethod):
     periods = True
+    adapts_beta = True
 
     def next_beta(self, beta: float, d_best: float, d_change: float, cfg) -> float:
         return update_beta(beta, d_best, d_change, cfg.d_search, cfg.rho, cfg.beta_min, cfg.beta_max)

@@ -1,15 +1,31 @@
-"""What a parallel method (section 4.3) does on a learner, beside the time-step loop every method
-shares (act, store, update, evaluate). One subclass per method says everything it does differently;
-the registry in learner/methods/__init__.py maps --method to it (docs/design.md, "Adding a parallel
-method")."""
+"""What a parallel method (section 4.3) does on a learner, beside the time step every method shares
+(act, store, update, evaluate). One subclass per method says everything it does differently; the
+registry in learner/methods/__init__.py maps --method to it (docs/design.md, "Adding a parallel
+method"). A method is given its learner's `MethodContext` and nothing else."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from learner.agent import Learner
-    from proto import Guide
+    from learner.algorithm import Algorithm
+    from learner.shared import SharedPolicy
+    from proto import Guide, LearnerConfig
+
+
+@dataclass
+class MethodContext:
+    """All a method's hooks may use of its learner."""
+
+    i: int
+    cfg: LearnerConfig
+    algo: Algorithm
+    shared: SharedPolicy
+    """One learner's policy shared with the others as it learns (learner/shared.py)."""
+    snapshot: Callable[[], None]
+    """phi^i as it is now becomes what a policy query answers."""
 
 
 class LearnerMethod:
@@ -19,8 +35,8 @@ class LearnerMethod:
     """At every period end t = kM (k >= the first period step): publish the distance report of eq. (3)
     and, with the barrier, wait for guide k."""
 
-    def __init__(self, learner: Learner):
-        self.learner = learner
+    def __init__(self, ctx: MethodContext):
+        self.ctx = ctx
 
     @property
     def role(self) -> str:
@@ -46,6 +62,3 @@ class LearnerMethod:
 
     def after_step(self, t: int) -> None:
         """After time step t's transition and updates."""
-
-    def close(self) -> None:
-        """Undeclare what the method declared."""

@@ -10,4 +10,4 @@ class IPE(LearnerMethod):
     exchanges_periods = True
 
     def guided(self, best: int) -> bool:
-        return self.learner.i != best
+        return self.ctx.i != best

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 
 from learner.methods.base import LearnerMethod
+from learner.nets import numpy_params, torch_params
 from proto import Guide, params_digest
 
 log = logging.getLogger("learner")
@@ -15,9 +16,9 @@ class Reload(LearnerMethod):
     exchanges_periods = True
 
     def on_guide(self, guide: Guide) -> None:
-        me = self.learner
-        if guide.period > 0 and 0 <= guide.best != me.i:
-            me.algo.load_policy(me.torch_params(guide.params), reset_optimizer=me.cfg.reload_reset_optimizer)
-            me.snapshot_policy()  # what it holds now: phi^b, bit for bit
+        ctx = self.ctx
+        if guide.period > 0 and 0 <= guide.best != ctx.i:
+            ctx.algo.load_policy(torch_params(guide.params), reset_optimizer=ctx.cfg.reload_reset_optimizer)
+            ctx.snapshot()  # what it holds now: phi^b, bit for bit
             log.info("period %d: policy reloaded from learner %d (phi %s)", guide.period, guide.best,
-                     params_digest(me.numpy_params()))
+                     params_digest(numpy_params(ctx.algo)))

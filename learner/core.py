@@ -1,0 +1,379 @@
+"""Algorithm 1 (2 for SAC, 3 for DQN) for one learner i, with no transport in it.
+
+The core holds the time step (act, store into D, N updates on mini-batches from D), the period end
+(phi^i's snapshot and the distance report of eq. 3), a guide's application, and the evaluation
+schedule with its final evaluation at the end of the budget. What it reaches beyond itself it is
+given, as small ports: D as this learner adds to it and samples it (`Store`, `Batches`), the
+evaluations (learner/evaluator.py) and a hook for phi's snapshot. Two runners drive it: the learner
+process over Zenoh (learner/agent.py) and the lock-step serial run (experiments/serial.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+import torch
+
+from learner.algorithm import build_acting, build_algorithm
+from learner.batches import ToBatches
+from learner.envproc import choose_action
+from learner.envs import action_scale, env_dims, make_env
+from learner.evaluator import Evaluations
+from learner.nets import numpy_params, torch_params
+from learner.seeds import LearnerSeeds
+from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
+from replay.buffer import RingBuffer
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from learner.acting import Acting
+    from learner.algorithm import Algorithm
+    from learner.envproc import EnvProcess
+    from learner.envs import ActionScale, DiscreteActions, EnvDims
+    from learner.evaluator import Evaluator
+    from learner.methods import LearnerMethod
+    from learner.nets import Batch
+    from proto import LearnerConfig
+
+log = logging.getLogger("learner")
+
+
+class Store(Protocol):
+    """D as this learner adds to it (line 11), with the episode's books."""
+
+    def store(self, t: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float,
+              terminated: bool, truncated: bool) -> bool:
+        """Transition t into D; True when the episode ended."""
+        ...
+
+    @property
+    def env_steps(self) -> int:
+        """The transitions this process stored."""
+        ...
+
+    @property
+    def books(self) -> EpisodeBooks: ...
+
+
+class Batches(Protocol):
+    """Mini-batches from D (lines 17-18) and states for the distance report (eq. 3)."""
+
+    def next(self) -> Batch: ...
+
+    def states(self, batches: int) -> np.ndarray: ...
+
+
+class EpisodeBooks:
+    """The episode's return and length as its rewards come (line 11), and the episodic rewards the chief's
+    E_r rule takes (section 3)."""
+
+    def __init__(self, i: int):
+        self.i = i
+        self.episodes = 0
+        self.last_reward: float | None = None
+        self._return, self._length = 0.0, 0
+
+    def add(self, t: int, reward: float, ended: bool) -> EpisodeReward | None:
+        """Time step t's reward; the episode's message when it ended with it."""
+        self._return += float(reward)
+        self._length += 1
+        if not ended:
+            return None
+        self.episodes += 1
+        self.last_reward = self._return
+        msg = EpisodeReward(learner=self.i, t=t, episode=self.episodes, reward=self._return, length=self._length)
+        self._return, self._length = 0.0, 0
+        return msg
+
+
+@dataclasses.dataclass
+class Parts:
+    """What learner i is built of from the run's config alone, with the seeds of learner/seeds.py."""
+
+    env: Any
+    eval_env: Any
+    scale: ActionScale | DiscreteActions
+    dims: EnvDims
+    seeds: LearnerSeeds
+    acting: Acting
+    algo: Algorithm
+    rng: np.random.Generator  # the acting stream (here or in the env process: the same seed)
+
+    @classmethod
+    def build(cls, cfg: LearnerConfig, device: torch.device) -> Parts:
+        env, eval_env = make_env(cfg.env, cfg.algo), make_env(cfg.env, cfg.algo)
+        dims, seeds = env_dims(env), LearnerSeeds.of(cfg.seed, cfg.id)
+        env.action_space.seed(seeds.actions)
+        acting = build_acting(cfg, dims)
+        return cls(env, eval_env, action_scale(env.action_space), dims, seeds, acting,
+                   build_algorithm(cfg, dims, device, seeds.update_noise), np.random.default_rng(seeds.acting_noise))
+
+    def evaluations(self, cfg: LearnerConfig, evaluates: bool, publisher,
+                    process: Evaluator | None) -> Evaluations | None:
+        """Section 4.2's evaluations of this learner, if it has any; results go to `publisher.put`."""
+        if not (cfg.eval_every and evaluates):
+            return None
+        return Evaluations(cfg, self.acting, self.algo.policy_params, self.eval_env, self.scale,
+                           self.seeds.evaluation, publisher, process)
+
+    def close(self) -> None:
+        self.env.close()
+        self.eval_env.close()
+
+
+class LocalD:
+    """D in the same process as its learners (the lock-step run): the replay server's buffer and sampling
+    stream, mini-batches drawn from it as it is, and one draw of its states per instant `clock()`, so that
+    every learner's distance report of a period (eq. 3) is measured on the same states."""
+
+    def __init__(self, cfg: LearnerConfig, parts: Parts, device: torch.device, clock: Callable[[], int]):
+        self.buffer = RingBuffer.of_run(cfg.capacity, cfg.seed, parts.dims.obs_dim, parts.dims.act_dim)
+        self.to_batches, self.batch_size, self.clock = ToBatches(device, parts.scale), cfg.batch_size, clock
+        self._states: tuple[int, np.ndarray] | None = None
+
+    def next(self) -> Batch:
+        return next(self.to_batches(**self.buffer.sample(1, self.batch_size)))
+
+    def states(self, batches: int) -> np.ndarray:
+        if self._states is None or self._states[0] != self.clock():
+            self._states = (self.clock(), self.buffer.sample(batches, self.batch_size)["obs"])
+        return self._states[1]
+
+    def store_of(self, i: int, episode: Callable[[int, EpisodeReward], None]) -> LocalStore:
+        return LocalStore(self.buffer, EpisodeBooks(i), episode)
+
+
+@dataclasses.dataclass
+class LocalStore:
+    """Learner i's inserts into a LocalD; `episode(i, msg)` takes each episodic reward."""
+
+    buffer: RingBuffer
+    books: EpisodeBooks
+    episode: Callable[[int, EpisodeReward], None]
+    env_steps: int = 0
+
+    def store(self, t: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float,
+              terminated: bool, truncated: bool) -> bool:
+        self.buffer.add(np.asarray(obs, np.float32), action, float(reward), np.asarray(next_obs, np.float32),
+                        bool(terminated))
+        self.env_steps += 1
+        ended = self.books.add(t, reward, terminated or truncated)
+        if ended is not None:
+            self.episode(self.books.i, ended)
+        return ended is not None
+
+
+class UpdateStats:
+    """Sums of what the updates return (0-d tensors, so no device sync per update) and their wall time."""
+
+    def __init__(self) -> None:
+        self._sum: dict[str, torch.Tensor] = {}
+        self._n: dict[str, int] = {}
+        self.update_s = 0.0
+        self.first_at: float | None = None
+        self.last_at = 0.0
+
+    def add(self, out: dict[str, torch.Tensor]) -> None:
+        for k, v in out.items():
+            if k in self._sum:
+                self._sum[k].add_(v)
+                self._n[k] += 1
+            else:
+                self._sum[k], self._n[k] = v.clone(), 1
+
+    def means(self) -> dict[str, float]:
+        """The means since the last call (empty if no update ran)."""
+        out = {k: float(v.item()) / self._n[k] for k, v in self._sum.items()}
+        self._sum, self._n = {}, {}
+        return out
+
+    def rate(self, updates: int) -> float:
+        """Updates per second from the first update to the last."""
+        if self.first_at is None:
+            return 0.0
+        return updates / max(self.last_at - self.first_at, 1e-9)
+
+
+class LearnerCore:
+    def __init__(self, cfg: LearnerConfig, parts: Parts, method: LearnerMethod, d: Store, batches: Batches,
+                 evals: Evaluations | None, device: torch.device, envproc: EnvProcess | None = None,
+                 snapshot: Callable[[int], None] | None = None):
+        """`snapshot(t)`: phi^i as it is now becomes what a policy query answers (each period end)."""
+        self.cfg, self.i, self.parts = cfg, cfg.id, parts
+        self.algo, self.acting, self.env, self.scale = parts.algo, parts.acting, parts.env, parts.scale
+        self.rng = parts.rng
+        self.method, self.d, self.batches, self.evals = method, d, batches, evals
+        self.device, self.envproc = device, envproc
+        self.snapshot = snapshot or (lambda t: None)
+        self.n_updates = cfg.n_updates if method.updates() else 0
+        self.t = 0
+        self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
+        self.guide: Guide | None = None  # the guide applied last
+        self.stats = UpdateStats()
+
+    def reset(self) -> np.ndarray:
+        """E^i's first state; a restored learner starts a new episode, not the first one again."""
+        seed = self.parts.seeds.env + self.t
+        return self.envproc.reset(seed) if self.envproc is not None else self.env.reset(seed=seed)[0]
+
+    # --- one time step (lines 4-29) --------------------------------------------------------------
+    def begin(self) -> int:
+        """t <- t + 1, and the method's word before a_t is chosen (after T_initial)."""
+        self.t += 1
+        if self.t >= self.cfg.t_initial:
+            self.method.before_act(self.t)
+        return self.t
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Lines 6-11 here: a_t, the env copy's step, the transition into D; the next state."""
+        t = self.t
+        action = choose_action(self.acting, self.algo.policy, obs, t < self.cfg.t_initial, self.env.action_space,
+                               self.rng, t, self.scale)
+        next_obs, reward, terminated, truncated, _ = self.env.step(self.scale.step_action(action))
+        return self._stored(obs, action, next_obs, float(reward), terminated, truncated, None)
+
+    def act_overlapped(self, obs: np.ndarray, kept: Callable[..., None]) -> np.ndarray:
+        """Lines 6-11 in the env process while the updates run here (learner/envproc.py); the next state.
+        `kept(t, transition)`: where the transition goes if the updates are cut short by a stop."""
+        assert self.envproc is not None
+        t = self.t
+        self.envproc.act(explore=t < self.cfg.t_initial, version=self.algo.policy_steps, t=t)
+        try:
+            self.update()
+        except BaseException:
+            kept(t, *self.envproc.collect()[:5])
+            raise
+        action, next_obs, reward, terminated, truncated, reset_obs = self.envproc.collect()
+        return self._stored(obs, action, next_obs, reward, terminated, truncated, reset_obs)
+
+    def _stored(self, obs, action, next_obs, reward, terminated, truncated, reset_obs) -> np.ndarray:
+        if not self.d.store(self.t, obs, action, next_obs, reward, terminated, truncated):
+            return next_obs
+        return reset_obs if reset_obs is not None else self.env.reset()[0]
+
+    def update(self) -> None:
+        """The time step's updates, each on its own mini-batch from D (lines 16-24)."""
+        t = self.t
+        if t < self.cfg.t_initial or self.n_updates == 0:  # line 13: none in the random phase
+            return
+        guided = self.method.guided(self.best)
+        if self.stats.first_at is None:
+            self.stats.first_at = time.monotonic()
+        for _ in range(self.algo.updates_at(t, self.n_updates)):
+            batch = self.batches.next()
+            t0 = time.perf_counter()
+            out = self.algo.update(batch, self.beta, guided)
+            self.stats.update_s += time.perf_counter() - t0
+            self.stats.add(out)
+        self.algo.end_of_step(t)
+        self.stats.last_at = time.monotonic()
+
+    def finish(self) -> None:
+        """After time step t's transition and updates: the method's word, and the evaluation every
+        R_eval environment steps (section 4.2; environment steps = N t)."""
+        self.method.after_step(self.t)
+        if self.evals is not None and self.evals.due(self.t):
+            self.evals.evaluate(self.t, (self.cfg.learners * self.t) // self.cfg.eval_every)
+
+    def time_step(self, obs: np.ndarray, kept: Callable[..., None]) -> np.ndarray:
+        """One time step t of this learner alone (the order of Algorithm 1 for one i); the next state."""
+        self.begin()
+        if self.envproc is not None:
+            obs = self.act_overlapped(obs, kept)
+        else:
+            obs = self.act(obs)
+            self.update()
+        self.finish()
+        return obs
+
+    # --- the period end (lines 25-29) ------------------------------------------------------------
+    def period_end(self, k: int, incarnation: str = "") -> DistanceReport | None:
+        """t = kM: phi^i's snapshot (what the chief fetches if i is b); for the methods that exchange
+        periods, from the first kM >= T_initial on (line 13: no period step in the random phase), the
+        distance report of eq. (3) against the reference held during the period."""
+        self.snapshot(self.t)
+        if not (self.method.exchanges_periods and k >= self.cfg.first_period):
+            return None
+        states = self.batches.states(self.cfg.distance_batches)
+        obs = torch.from_numpy(states.reshape(-1, states.shape[-1])).to(self.device)
+        return DistanceReport(learner=self.i, period=k, t=self.t,
+                              ref_period=self.guide.period if self.guide is not None else 0,
+                              distance=self.algo.distance_to_ref(obs), env_steps=self.d.env_steps,
+                              updates=self.algo.updates, incarnation=incarnation)
+
+    def take(self, g: Guide) -> None:
+        """Guide k applied: the reference pi^b, beta, b, t_stop, and the method's word on it."""
+        applied, self.guide = self.guide, g
+        if applied is not None and dataclasses.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
+            # The same guide with another t_stop (the chief spreading the rest of the budget): only the
+            # time step to stop at changes; a method acts on a guide once (Re-TD3 copies phi^b once).
+            self.t_stop = g.t_stop
+            return
+        if g.t > self.t:
+            # The run went on without this learner (its link lapsed past the lease, or it missed the
+            # barrier's timeout): it takes the run's clock from the guide and goes on from there.
+            log.warning("behind the run: guide %d is for t = %d, this learner is at t = %d; going on from t = %d",
+                        g.period, g.t, self.t, g.t)
+            self.t = g.t
+        self.algo.set_reference(torch_params(g.params))
+        self.beta, self.best, self.t_stop = g.beta, g.best, g.t_stop
+        self.method.on_guide(g)
+
+    def join(self, g: Guide) -> None:
+        """A learner that joins a running run: the run's clock and phi^b as its policy."""
+        self.t = g.t
+        self.algo.load_policy(torch_params(g.params), reset_optimizer=False)
+
+    # --- the end of its share of the budget -------------------------------------------------------
+    def end_of_share(self, wait: float) -> None:
+        """At t_stop: the curve's last point at the end of the budget, and every evaluation owed published
+        (waiting at most `wait` s)."""
+        cfg = self.cfg
+        if self.evals is None:
+            return
+        if self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:
+            self.evals.evaluate(self.t, self.evals.index + 1)
+        self.evals.collect(wait=wait)
+
+    def policy_reply(self) -> PolicyReply:
+        """phi^i as it is now, as a policy query is answered."""
+        return PolicyReply(learner=self.i, t=self.t, period=self.t // self.cfg.period, params=numpy_params(self.algo))
+
+    # --- what it tells the chief ------------------------------------------------------------------
+    def status(self, phase: str, incarnation: str, **more) -> LearnerStatus:
+        """Its status message; `more`: the runner's own fields (rates, rejects, a resumed process's)."""
+        evals = self.evals
+        return LearnerStatus(learner=self.i, t=self.t, env_steps=self.d.env_steps, episodes=self.d.books.episodes,
+                             updates=self.algo.updates, last_reward=self.d.books.last_reward,
+                             guide_period=self.guide.period if self.guide is not None else -1,
+                             last_eval=evals.last if evals else None, evals=evals.published if evals else 0,
+                             update_s=self.stats.update_s, phase=phase, incarnation=incarnation,
+                             **{"updates_per_s": 0.0, "steps_per_s": 0.0, "transitions_sent": self.d.env_steps, **more})
+
+    def train_stats(self, incarnation: str, updates_per_s: float = 0.0) -> TrainStats | None:
+        """The means of the update's values since the last call (None if no update ran)."""
+        means = self.stats.means()
+        if not means:
+            return None
+        return TrainStats(learner=self.i, t=self.t, updates=self.algo.updates, updates_per_s=updates_per_s,
+                          means=means, incarnation=incarnation)
+
+    # --- what a checkpoint keeps of it ------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """The algorithm, t, the acting streams and the update time (the guide and the other parts are
+        their own: learner/checkpoint.py composes them)."""
+        return {"algorithm": self.algo.state_dict(), "t": self.t, "acting_rng": self.rng.bit_generator.state,
+                "action_space_rng": self.env.action_space.np_random.bit_generator.state,
+                "update_s": self.stats.update_s}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.algo.load_state_dict(state["algorithm"])
+        self.t = state["t"]
+        self.rng.bit_generator.state = state["acting_rng"]
+        self.env.action_space.np_random.bit_generator.state = state["action_space_rng"]
+        self.stats.update_s = state["update_s"]

@@ -333,7 +333,7 @@ def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run)
     role drawn at random every 15-30 s. The run spends its budget once, its curve has no gap and no
     duplicate, no log holds a traceback, and D holds every promised transition."""
     rng = random.Random(CHAOS_SEED)
-    run, n, budget = "it-chaos", 3, 36000
+    run, n, budget = "it-chaos", 3, 45000
     # The first period step (the first checkpoint) at t = 2000; no snapshot of D before the end.
     p, obs = observed_run(run, n, budget, "--period", "2000", "--restarts", "20", "--snapshot-every", "100000",
                           "--checkpoint-steps", "2000")

@@ -55,12 +55,14 @@ class LearnerView:
             return
         self.credited.add(incarnation)
         before = [inc for inc in self.starts if inc != incarnation]
-        for inc in before:
-            cap = max(0, at - self.starts[inc])
-            self.caps[inc] = min(self.caps.get(inc, cap), cap)
         if not before:
             return
         self._took_up_to(max(before, key=lambda inc: self.starts[inc] + self.steps[inc]), at)
+        for inc in before:
+            # D owes none of its steps from `at` on, and none it never took: an incarnation that died
+            # before the checkpoint's own began (killed before its first checkpoint) owes what it took.
+            cap = max(0, min(at - self.starts[inc], self.steps[inc]))
+            self.caps[inc] = min(self.caps.get(inc, cap), cap)
 
     def _took_up_to(self, incarnation: str, t: int) -> None:
         """Incarnation took every time step up to t: its count reaches t where it was short of it."""

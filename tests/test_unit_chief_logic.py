@@ -310,3 +310,25 @@ def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_c
     w.resumed("C", 350)  # A's to 349 stand; B (from 400) is redone entirely
     w.sent["C"] = 0
     assert w.caps == {"A": 350, "B": 0} and w.promised() == 350
+
+
+def test_an_incarnation_killed_before_any_checkpoint_owes_only_what_it_took():
+    # A took 336 steps and died before its first checkpoint; B started again from t = 0 (the run was
+    # still at guide 0), checkpointed at 2000 and died at 3670; C went on from B's checkpoint. D owes
+    # A's 336 (it sent them), B's up to 2000, and C's own: not 2000 of A's (seen in a chaos run).
+    import collections
+
+    from chief.learners import LearnerView
+
+    v = LearnerView(recent=collections.deque(maxlen=10))
+    v.count("A", 336, 336)
+    v.sent["A"] = 336
+    v.count("B", 3600, 3600)
+    v.sent["B"] = 3600
+    v.count("C", 0, 2000)
+    v.resumed("C", 2000)
+    v.held("B", 3670)
+    assert v.caps == {"A": 336, "B": 3670} and v.steps == {"A": 336, "B": 3670, "C": 0}
+    v.count("C", 1000, 3000)
+    v.sent["C"] = 1000
+    assert v.promised() == 336 + 3670 + 1000

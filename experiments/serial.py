@@ -39,7 +39,7 @@ class SerialRun:
             method = METHODS[cfg.method](MethodContext(i, lcfg, p.algo, shared, snap))
             evals = p.evaluations(lcfg, method.evaluates(), Handover(EvalResult, chief.curve.add, i), None)
             self.cores.append(LearnerCore(lcfg, p, method, self.d.store_of(i, chief.learners.episode), self.d,
-                                          evals, device, snapshot=lambda t, snap=snap: snap()))  # type: ignore[misc]
+                                          evals, device, snapshot=snap))
             snap()
         self.obs = [c.reset() for c in self.cores]
 

@@ -164,7 +164,7 @@ class Learner:
             children.evaluator.close()  # a DRL actor: nothing of it is evaluated
         self.d = ZenohStore(self.experience, cfg.peer_timeout, self.stop)
         self.core = LearnerCore(cfg, parts, method, self.d, batches, evals, device, self.envproc,
-                                snapshot=lambda t: self.snapshot_policy())
+                                snapshot=self.snapshot_policy)
         self.algo, self.method, self.evals = algo, method, evals
         self.status = StatusReporter(cfg.status_period, self._send_status)
         self.rates = Rates()

@@ -202,14 +202,14 @@ class UpdateStats:
 class LearnerCore:
     def __init__(self, cfg: LearnerConfig, parts: Parts, method: LearnerMethod, d: Store, batches: Batches,
                  evals: Evaluations | None, device: torch.device, envproc: EnvProcess | None = None,
-                 snapshot: Callable[[int], None] | None = None):
-        """`snapshot(t)`: phi^i as it is now becomes what a policy query answers (each period end)."""
+                 snapshot: Callable[[], None] | None = None):
+        """`snapshot()`: phi^i as it is now becomes what a policy query answers (each period end)."""
         self.cfg, self.i, self.parts = cfg, cfg.id, parts
         self.algo, self.acting, self.env, self.scale = parts.algo, parts.acting, parts.env, parts.scale
         self.rng = parts.rng
         self.method, self.d, self.batches, self.evals = method, d, batches, evals
         self.device, self.envproc = device, envproc
-        self.snapshot = snapshot or (lambda t: None)
+        self.snapshot = snapshot or (lambda: None)
         self.n_updates = cfg.n_updates if method.updates() else 0
         self.t = 0
         self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
@@ -296,7 +296,7 @@ class LearnerCore:
         """t = kM: phi^i's snapshot (what the chief fetches if i is b); for the methods that exchange
         periods, from the first kM >= T_initial on (line 13: no period step in the random phase), the
         distance report of eq. (3) against the reference held during the period."""
-        self.snapshot(self.t)
+        self.snapshot()
         if not (self.method.exchanges_periods and k >= self.cfg.first_period):
             return None
         states = self.batches.states(self.cfg.distance_batches)

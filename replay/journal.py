@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 log = logging.getLogger("replay")
-HEAD = struct.Struct("<Iiq16s")  # crc32, learner, t, incarnation
+BODY = struct.Struct("<iq16s")  # learner, t, incarnation; the crc32 before it, the row after it
 SYNC_S = 1.0
 
 
@@ -36,7 +36,7 @@ def folder_of(cfg) -> Path:
 
 
 def record_size(width: int) -> int:
-    return HEAD.size + 4 * width
+    return 4 + BODY.size + 4 * width
 
 
 def check_meta(folder: Path, meta: dict) -> None:
@@ -128,7 +128,7 @@ class Journal:
         return self.folder / f"{n:08d}.log"
 
     def append(self, learner: int, t: int, incarnation: str, row: np.ndarray) -> None:
-        body = HEAD.pack(0, learner, t, incarnation.encode()[:16])[4:] + row.tobytes()
+        body = BODY.pack(learner, t, incarnation.encode()[:16]) + row.tobytes()
         self._f.write(zlib.crc32(body).to_bytes(4, "little") + body)
         self.bytes += 4 + len(body)
         self._dirty = True

@@ -4,7 +4,9 @@
 2. against a peer: the same measurement for Stable-Baselines3 TD3 (the optional `bench` extra);
 3. the replay server: inserts/s, mini-batches/s and sample latency for 1..32 sampling clients;
 4. scaling with N learners on this box;
-5. the replay server's memory for 10^6 Ant-v5 transitions.
+5. the replay server's memory for 10^6 Ant-v5 transitions;
+6. every algorithm's update against the time its matrix products alone take;
+7. the replay server's CPU per inserted and per sampled message, beside a bare Zenoh endpoint's.
 
 Every figure is a median over --reps runs. In (1) each system window sits between two windows of
 one long-lived tight-loop process, and its ratio is against their mean, so a ratio compares
@@ -56,6 +58,9 @@ class BenchConfig:
     floor: bool = True
     """Row 6: every algorithm's update against its matrix products' floor (bench/floor.py; also writes
     FLOOR.md and floor.json beside --out)."""
+    cost: bool = True
+    """Row 7: the replay server's CPU per message beside a bare Zenoh subscriber's and queryable's
+    (bench/cost.py)."""
     max_steal: float = 0.02
     """A repetition of rows 1 and 2 in which the hypervisor took more than this many cores from the
     machine (steal time, /proc/stat) in any window is run again (another tenant's work, not ours)."""
@@ -309,6 +314,14 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
             out.append(f"| {name} | {'-'.join(map(str, c['hidden']))}, {c['batch_size']} | {c['macs'] / 1e6:.1f} M | "
                        f"{f['mix_gflops']:.1f} | {f['floor_ms']:.2f} | {f['update_ms']:.2f} | **{f['ratio']:.2f}** | "
                        f"{f['b1_ms']:.2f} |")
+    if "cost" in res:
+        from bench import cost
+
+        out += ["", "## 7. Replay server: CPU per message", "",
+                "The server's CPU-seconds per message (/proc, all its threads; insert log on) beside a bare Zenoh "
+                "subscriber's and a bare queryable's for the same messages (`python -m bench.cost`, which can run an "
+                "earlier commit's server in the same run with `--before REV`; the method in its docstring).", "",
+                cost.markdown(res["cost"]).rstrip("\n")]
     return "\n".join(out) + "\n"
 
 
@@ -334,6 +347,12 @@ def main() -> int:
             res["floor"] = floor.main([*(["--quick"] if cfg.quick else []), "--out",
                                        str(cfg.out.parent / "FLOOR.md"), "--json-out",
                                        str(cfg.out.parent / "floor.json")])
+    if cfg.cost:
+        from bench import cost
+
+        res["cost"] = cost.run(None, 2000 if cfg.quick else 20_000, (64,) if cfg.quick else (0, 16, 64),
+                               1 if cfg.quick else 3, 0.5 if cfg.quick else 5.0, log=log,
+                               samples=(1,) if cfg.quick else (1, 4))
     md = markdown(cfg, res, time.monotonic() - t0)
     print(md, end="")
     cfg.out.parent.mkdir(parents=True, exist_ok=True)

@@ -105,11 +105,12 @@ def log_tail(path: Path) -> str:
 class Client:
     """One bench/replay_client.py process, driven by JSON lines on its stdin and stdout."""
 
-    def __init__(self, procs: list[subprocess.Popen], logdir: Path, name: str, args: list[str]):
+    def __init__(self, procs: list[subprocess.Popen], logdir: Path, name: str, args: list[str], root: Path = ROOT):
+        """`root`: the source tree it runs from (bench/cost.py runs an earlier commit's beside this one)."""
         self.name = name
         self.log_path = logdir / f"{name}.log"
         with open(self.log_path, "w") as err:
-            self.p = subprocess.Popen([PY, "-m", "bench.replay_client", *args], cwd=ROOT, stdin=subprocess.PIPE,
+            self.p = subprocess.Popen([PY, "-m", "bench.replay_client", *args], cwd=root, stdin=subprocess.PIPE,
                                       stdout=subprocess.PIPE, stderr=err, text=True, bufsize=1)
         procs.append(self.p)
         self.lines: queue.Queue = queue.Queue()
@@ -159,8 +160,9 @@ class Server:
     """A real replay-server process on its own port, plus this process's client session watching it."""
 
     def __init__(self, procs: list[subprocess.Popen], logdir: Path, env: str, capacity: int,
-                 extra: list[str] | None = None):
-        """`extra`: more of the server's flags (bench/journal.py: --run-dir, --no-journal)."""
+                 extra: list[str] | None = None, root: Path = ROOT):
+        """`extra`: more of the server's flags (bench/journal.py: --run-dir, --no-journal); `root`: the
+        source tree it runs from."""
         self.run = f"bench-replay-{os.getpid()}-{env.split('-')[0].lower()}"
         self.keys = Keys(self.run)
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -172,7 +174,7 @@ class Server:
                  # No chief runs here: a server that waits --peer-timeout (60 s) for one stops, and filling
                  # the 10^6 transitions of the memory row takes longer than that on a slow machine.
                  "--peer-timeout", "86400", *(extra or [])],
-                cwd=ROOT, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT)
+                cwd=root, stdin=subprocess.DEVNULL, stdout=err, stderr=subprocess.STDOUT)
         procs.append(self.p)
         self.pid = self.p.pid
         self.cond = threading.Condition()
@@ -237,12 +239,13 @@ class Server:
 class Floor:
     """The floor's minimal queryable (replay_client.py --role floor) in place of the replay server."""
 
-    def __init__(self, procs: list[subprocess.Popen], logdir: Path, env: str):
-        self.run = f"bench-floor-{os.getpid()}-{env.split('-')[0].lower()}"
+    def __init__(self, procs: list[subprocess.Popen], logdir: Path, env: str, role: str = "floor"):
+        """`role`: "floor" (the bare queryable) or "bare-sub" (a bare subscriber on the transitions' keys)."""
+        self.run = f"bench-{role}-{os.getpid()}-{env.split('-')[0].lower()}"
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         obs_dim, act_dim = SHAPES[env]
-        self.proc = Client(procs, logdir, f"floor-{env}", ["--role", "floor", *self.client_args(),
-                                                           "--obs-dim", str(obs_dim), "--act-dim", str(act_dim)])
+        self.proc = Client(procs, logdir, f"{role}-{env}", ["--role", role, *self.client_args(),
+                                                            "--obs-dim", str(obs_dim), "--act-dim", str(act_dim)])
         self.proc.recv(START_TIMEOUT_S)
         self.pid = self.proc.p.pid
 

@@ -7,16 +7,19 @@ The benchmark drives it through stdin/stdout, one JSON object per line:
   insert``: its publishers match the server's subscriber) and prints ``{"ready": true}``;
 - ``{"cmd": "sample", "batch_size": B, "mode": "paced"|"saturating", "rate": r, "start": T,
   "warmup": w, "duration": d}``: from wall-clock time T for w + d seconds, send SampleRequests (one
-  mini-batch each, one in flight) and print ``{"latencies_ms": [...], "requests": n, "errors": e,
+  mini-batch each, or ``"batches": k``; one in flight) and print ``{"latencies_ms": [...], "requests": n, "errors": e,
   "first_error": why}`` for the requests sent in the last d seconds (the first w warm caches up);
 - ``{"cmd": "insert", "count": n}``: publish n Transitions as fast as possible and print
-  ``{"sent": n, "t_first": wall-clock time of the first put, "t_last": ...}``;
+  ``{"sent": n, "t_first": wall-clock time of the first put, "t_last": ...}`` (``--group G``: in
+  groups of G, a learner's Transitions messages; n transitions in all);
 - ``{"cmd": "quit"}`` or the end of stdin (the benchmark is gone): close the session and exit.
 
 ``--role floor`` is no client but the baseline the sampling figures are compared with: a Zenoh router
 on the endpoint, configured like the replay server, whose worker thread answers every SampleRequest
 with the same pre-encoded SampleReply of the requested shape (no buffer, no sampling, no encoding).
 What the clients measure against it is what Zenoh and the machine cost, whatever the server does.
+``--role bare-sub`` is the same for inserts: a subscriber on the transitions' keys whose callback only
+counts what arrives (``{"cmd": "count"}`` prints ``{"count": n}``).
 
 A request's latency runs from the query to the reply's bytes in hand; decoding (with the full
 validation a learner does) follows and is not part of it.
@@ -37,7 +40,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from proto import Keys, SampleReply, SampleRequest, Transition
+from proto import Keys, SampleReply, SampleRequest, Transition, Transitions
 from proto.messages import DecodeError
 from proto.transport import BLOCK, close_session, open_session
 
@@ -64,20 +67,21 @@ def request(session: zenoh.Session, key: str, payload: bytes) -> tuple[float, by
     return time.perf_counter() - t0, data
 
 
-def check_reply(data: bytes | str, batch_size: int) -> str:
-    """'' for a valid SampleReply of one mini-batch of `batch_size`, else what is wrong with it."""
+def check_reply(data: bytes | str, batch_size: int, batches: int = 1) -> str:
+    """'' for a valid SampleReply of `batches` mini-batches of `batch_size`, else what is wrong with it."""
     if isinstance(data, str):
         return data
     try:
         msg = SampleReply.decode(data)
     except DecodeError as exc:
         return str(exc)
-    return "" if msg.reward.shape == (1, batch_size) else f"reply of shape {msg.reward.shape}"
+    return "" if msg.reward.shape == (batches, batch_size) else f"reply of shape {msg.reward.shape}"
 
 
 def sample_window(session: zenoh.Session, key: str, learner: int, cmd: dict) -> dict:
     b = int(cmd["batch_size"])
-    payload = SampleRequest(learner=learner, batches=1, batch_size=b).encode()
+    k = int(cmd.get("batches", 1))
+    payload = SampleRequest(learner=learner, batches=k, batch_size=b).encode()
     paced = cmd["mode"] == "paced"
     period = 1.0 / float(cmd["rate"]) if paced else 0.0
     # The window is given in wall-clock time (shared by all clients); run it on the fine clock.
@@ -99,7 +103,7 @@ def sample_window(session: zenoh.Session, key: str, learner: int, cmd: dict) -> 
         dt, data = request(session, key, payload)
         if now < start:
             pass  # warm-up
-        elif why := check_reply(data, b):
+        elif why := check_reply(data, b, k):
             errors += 1
             first_error = first_error or why
         else:
@@ -129,15 +133,23 @@ def sampler(session: zenoh.Session, keys: Keys, learner: int) -> None:
         emit(sample_window(session, keys.replay_sample, learner, cmd))
 
 
-def payload_pool(learners: int, obs_dim: int, act_dim: int, per_learner: int = 64) -> list[list[bytes]]:
-    """Distinct, pre-encoded Transitions per learner: the client then measures the server, not its
-    own encoder (a learner encodes one transition per environment step, far below these rates). Each has
-    an incarnation of its own, so the server never takes a pooled one sent again for a duplicate."""
+def payload_pool(learners: int, obs_dim: int, act_dim: int, per_learner: int = 64, group: int = 0) -> list[list[bytes]]:
+    """Distinct, pre-encoded Transitions per learner (`group` > 0: Transitions messages of that many): the
+    client then measures the server, not its own encoder (a learner encodes one transition per
+    environment step, far below these rates). Each has an incarnation of its own, so the server never
+    takes a pooled one sent again for a duplicate."""
     rng = np.random.default_rng(0)
+    width = 2 * obs_dim + act_dim + 2
     pool = []
     for i in range(learners):
         msgs = []
         for t in range(per_learner):
+            if group:
+                rows = rng.standard_normal((group, width), dtype=np.float32)
+                rows[:, -1] = (np.arange(group) % 50 == 49)
+                msgs.append(Transitions(learner=i, t=t * group + 1, rows=rows, truncated=np.zeros(group, bool),
+                                        incarnation=f"bench-{t}").encode())
+                continue
             msgs.append(Transition(learner=i, t=t + 1, obs=rng.standard_normal(obs_dim, dtype=np.float32),
                                    action=rng.uniform(-1, 1, act_dim).astype(np.float32),
                                    reward=float(rng.standard_normal()),
@@ -160,7 +172,7 @@ def _set_when_matching(ev: threading.Event) -> Callable[[Any], None]:
     return on_status
 
 
-def inserter(session: zenoh.Session, keys: Keys, learners: int, obs_dim: int, act_dim: int) -> None:
+def inserter(session: zenoh.Session, keys: Keys, learners: int, obs_dim: int, act_dim: int, group: int = 0) -> None:
     pubs = [session.declare_publisher(keys.transitions(i), congestion_control=BLOCK) for i in range(learners)]
     # Puts sent before the route to the server's subscriber exists are lost (Zenoh drops them): wait
     # until every publisher matches it.
@@ -176,19 +188,19 @@ def inserter(session: zenoh.Session, keys: Keys, learners: int, obs_dim: int, ac
             raise SystemExit("the replay server's transition subscriber never matched")
     for li in listeners:
         li.undeclare()
-    pool = payload_pool(learners, obs_dim, act_dim)
+    pool = payload_pool(learners, obs_dim, act_dim, group=group)
     emit({"ready": True})
     for line in sys.stdin:
         cmd = json.loads(line)
         if cmd["cmd"] == "quit":
             return
-        n = int(cmd["count"])
+        n = int(cmd["count"]) // max(group, 1)  # messages
         per = len(pool[0])
         t_first = time.time()
         for k in range(n):
             i = k % learners
             pubs[i].put(pool[i][(k // learners) % per])
-        emit({"sent": n, "t_first": t_first, "t_last": time.time()})
+        emit({"sent": n * max(group, 1), "t_first": t_first, "t_last": time.time()})
 
 
 def floor_server(session: zenoh.Session, keys: Keys, obs_dim: int, act_dim: int) -> None:
@@ -201,12 +213,9 @@ def floor_server(session: zenoh.Session, keys: Keys, obs_dim: int, act_dim: int)
         if raw not in replies:
             req = SampleRequest.decode(raw)
             k, b = req.batches, req.batch_size
-            replies[raw] = SampleReply(
-                size=b, obs=rng.standard_normal((k, b, obs_dim), dtype=np.float32),
-                action=rng.standard_normal((k, b, act_dim), dtype=np.float32),
-                reward=rng.standard_normal((k, b), dtype=np.float32),
-                next_obs=rng.standard_normal((k, b, obs_dim), dtype=np.float32),
-                terminated=np.zeros((k, b), np.float32)).encode()
+            rows = rng.standard_normal((k, b, 2 * obs_dim + act_dim + 2), dtype=np.float32)
+            rows[..., -1] = 0.0
+            replies[raw] = SampleReply(size=b, obs_dim=obs_dim, rows=rows).encode()
         return replies[raw]
 
     def work() -> None:
@@ -233,25 +242,45 @@ def floor_server(session: zenoh.Session, keys: Keys, obs_dim: int, act_dim: int)
     worker.join(5.0)
 
 
+def bare_subscriber(session: zenoh.Session, keys: Keys) -> None:
+    """The floor for inserts: the transitions' subscriber with a callback that only counts."""
+    count = [0]
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        count[0] += 1
+
+    sub = session.declare_subscriber(keys.transitions("*"), on_sample)
+    emit({"ready": True})
+    for line in sys.stdin:
+        cmd = json.loads(line)
+        if cmd["cmd"] == "quit":
+            break
+        emit({"count": count[0]})
+    sub.undeclare()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--role", choices=("sample", "insert", "floor"), required=True)
+    ap.add_argument("--role", choices=("sample", "insert", "floor", "bare-sub"), required=True)
     ap.add_argument("--endpoint", required=True, help="the replay server's Zenoh endpoint (floor: to listen on)")
     ap.add_argument("--run", required=True)
     ap.add_argument("--id", type=int, default=0, help="learner id put in the sample requests")
     ap.add_argument("--learners", type=int, default=1, help="insert: publish on transitions/0..L-1")
     ap.add_argument("--obs-dim", type=int, default=11, help="insert, floor: the transitions' shapes")
     ap.add_argument("--act-dim", type=int, default=3)
+    ap.add_argument("--group", type=int, default=0, help="insert: Transitions messages of this many (0: Transition)")
     a = ap.parse_args()
     cfg = SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=a.endpoint)
-    hub = a.role == "floor"
+    hub = a.role in ("floor", "bare-sub")
     session = open_session(cfg, hub=hub, wait_s=0.0 if hub else READY_TIMEOUT_S)
     try:
         keys = Keys(a.run)
         if a.role == "sample":
             sampler(session, keys, a.id)
         elif a.role == "insert":
-            inserter(session, keys, a.learners, a.obs_dim, a.act_dim)
+            inserter(session, keys, a.learners, a.obs_dim, a.act_dim, a.group)
+        elif a.role == "bare-sub":
+            bare_subscriber(session, keys)
         else:
             floor_server(session, keys, a.obs_dim, a.act_dim)
     finally:

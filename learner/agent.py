@@ -102,7 +102,8 @@ def fork_children(cfg: LearnerConfig) -> Children:
 
 
 class ZenohStore:
-    """D for the core: each transition published once the replay server is there (Experience)."""
+    """D for the core: transitions gathered into groups, each published once the replay server is there
+    (Experience)."""
 
     def __init__(self, experience: Experience, peer_timeout: float, stop: threading.Event):
         self.experience, self.peer_timeout, self.stop = experience, peer_timeout, stop
@@ -113,17 +114,35 @@ class ZenohStore:
         return self.experience.env_steps
 
     def store(self, t: int, obs, action, next_obs, reward: float, terminated: bool, truncated: bool) -> bool:
-        try:
-            self.experience.ensure_server(t, self.peer_timeout, self.stop)
-        except Stopped:
-            self.kept(t, obs, action, next_obs, reward, terminated, truncated)
-            raise
-        return self.experience.store(t, obs, action, next_obs, reward, terminated, truncated)
+        xp = self.experience
+        if xp.pending and t != xp.first_pending + xp.pending:  # t moved on (a learner behind the run)
+            self.flush()
+        ended = xp.store(t, obs, action, next_obs, reward, terminated, truncated)
+        if xp.due:
+            self.flush()
+        return ended
 
     def kept(self, t: int, obs, action, next_obs, reward: float, terminated: bool, truncated: bool) -> None:
         """A stop came first (a whole run stopped: the server went first): t is taken, so its transition
         goes into the checkpoint unsent, and the resumed learner sends it."""
-        self.experience.store(t, obs, action, next_obs, reward, terminated, truncated, send=False)
+        xp = self.experience
+        if xp.pending and t != xp.first_pending + xp.pending:
+            xp.send_group(send=False)
+        xp.store(t, obs, action, next_obs, reward, terminated, truncated, send=False)
+        xp.send_group(send=False)
+
+    def flush(self) -> None:
+        """The group gathered so far into D. A stop that came first (a whole run stopped: the server went
+        first) leaves it in the checkpoint unsent: its steps are taken, and the resumed learner sends it."""
+        xp = self.experience
+        if not xp.pending:
+            return
+        try:
+            xp.ensure_server(xp.first_pending, self.peer_timeout, self.stop)
+        except Stopped:
+            xp.send_group(send=False)
+            raise
+        xp.send_group()
 
 
 class Learner:
@@ -156,13 +175,14 @@ class Learner:
                                         self.guides.exit_requested.is_set)
         method = METHODS[cfg.method](MethodContext(self.i, cfg, algo, self.shared, self.snapshot_policy))
         per_reply = max(cfg.n_updates if method.updates() else 0, MIN_REPLY_BATCHES)
+        self.d = ZenohStore(self.experience, cfg.peer_timeout, self.stop)
+        # While no sample comes (D empty), the group being gathered goes: it may be all D would hold.
         self.sampler = Sampler(session, self.keys, self.i, per_reply, cfg.batch_size, cfg.prefetch, timeout=10.0,
-                               stop=self.stop)
+                               stop=self.stop, on_wait=self.d.flush)
         batches = BatchStream(self.sampler, per_reply, device, parts.scale, cfg.peer_timeout)
         evals = parts.evaluations(cfg, method.evaluates(), self.links.evaluation, children.evaluator)
         if evals is None and children.evaluator is not None:
             children.evaluator.close()  # a DRL actor: nothing of it is evaluated
-        self.d = ZenohStore(self.experience, cfg.peer_timeout, self.stop)
         self.core = LearnerCore(cfg, parts, method, self.d, batches, evals, device, self.envproc,
                                 snapshot=self.snapshot_policy)
         self.algo, self.method, self.evals = algo, method, evals

@@ -7,14 +7,14 @@ import collections
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
 import torch
 import zenoh
 
 from learner.nets import Batch
-from learner.stops import PeerLost, Stopped
+from learner.stops import NoBatchYet, PeerLost, Stopped
 from proto import Keys, RejectCounter, SampleReply, SampleRequest
 from proto.waiting import until
 
@@ -31,7 +31,9 @@ class Sampler:
     """Keeps `depth` sample queries in flight so that an update never waits on the network."""
 
     def __init__(self, session: zenoh.Session, keys: Keys, learner: int, batches: int, batch_size: int,
-                 depth: int, timeout: float, stop: threading.Event):
+                 depth: int, timeout: float, stop: threading.Event, on_wait: Callable[[], None] | None = None):
+        """`on_wait`: called each time a request brings no batch (D empty, the server away)."""
+        self.on_wait = on_wait
         self.session = session
         self.key = keys.replay_sample
         self.request = SampleRequest(learner=learner, batches=batches, batch_size=batch_size).encode()
@@ -46,8 +48,9 @@ class Sampler:
     def _issue(self) -> None:
         self.pending.append(self.session.get(self.key, payload=self.request, timeout=self.timeout))
 
-    def next(self, give_up_at: float) -> SampleReply:
-        """The next reply; re-asks while the buffer is empty or a reply is lost."""
+    def next(self, give_up_at: float, patience: float | None = None) -> SampleReply:
+        """The next reply; re-asks while the buffer is empty or a reply is lost. `patience`: NoBatchYet
+        when none came within that many seconds (the wait goes on to `give_up_at` otherwise)."""
         def attempt() -> SampleReply | None:
             while len(self.pending) < self.depth:
                 self._issue()
@@ -57,6 +60,8 @@ class Sampler:
                 if reply.ok is not None:
                     return self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
                 break
+            if self.on_wait is not None:
+                self.on_wait()
             now = time.monotonic()
             if self._waiting_since is None:
                 self._waiting_since = now
@@ -67,7 +72,10 @@ class Sampler:
             return None
 
         # Paced at 10 ms while the buffer fills or the server restarts.
-        got = until(attempt, give_up_at - time.monotonic(), self.stop, every=0.01)
+        wait = give_up_at - time.monotonic()
+        got = until(attempt, wait if patience is None else min(wait, patience), self.stop, every=0.01)
+        if got is None and patience is not None and patience < wait and not self.stop.is_set():
+            raise NoBatchYet
         if got is None:
             raise Stopped if self.stop.is_set() else PeerLost("no sample reply from the replay server")
         if self._waiting_since is not None:
@@ -110,12 +118,12 @@ class BatchStream:
         self.queued: collections.deque[Batch] = collections.deque()
         self.to_batches = ToBatches(device, scale)
 
-    def _reply(self) -> SampleReply:
-        return self.sampler.next(time.monotonic() + self.peer_timeout)
+    def _reply(self, patience: float | None = None) -> SampleReply:
+        return self.sampler.next(time.monotonic() + self.peer_timeout, patience)
 
-    def next(self) -> Batch:
+    def next(self, patience: float | None = None) -> Batch:
         if not self.queued:
-            r = self._reply()
+            r = self._reply(patience)
             self.queued.extend(self.to_batches(r.obs, r.action, r.reward, r.next_obs, r.terminated))
         return self.queued.popleft()
 

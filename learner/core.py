@@ -25,6 +25,7 @@ from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
 from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
+from learner.stops import NoBatchYet
 from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
 from replay.buffer import RingBuffer
 
@@ -41,6 +42,9 @@ if TYPE_CHECKING:
     from proto import LearnerConfig
 
 log = logging.getLogger("learner")
+FIRST_BATCH_PATIENCE_S = 0.5
+"""With acting overlapped, how long a time step's first update waits for a mini-batch before its own
+transition goes into D first (act_overlapped)."""
 
 
 class Store(Protocol):
@@ -59,11 +63,17 @@ class Store(Protocol):
     @property
     def books(self) -> EpisodeBooks: ...
 
+    def flush(self) -> None:
+        """What `store` has gathered and not sent yet, into D now (the learner is about to wait)."""
+        ...
+
 
 class Batches(Protocol):
     """Mini-batches from D (lines 17-18) and states for the distance report (eq. 3)."""
 
-    def next(self) -> Batch: ...
+    def next(self, patience: float | None = None) -> Batch:
+        """The next mini-batch; `patience`: NoBatchYet (learner/stops.py) if none comes that soon."""
+        ...
 
     def states(self, batches: int) -> np.ndarray: ...
 
@@ -136,7 +146,7 @@ class LocalD:
         self.to_batches, self.batch_size, self.clock = ToBatches(device, parts.scale), cfg.batch_size, clock
         self._states: tuple[int, np.ndarray] | None = None
 
-    def next(self) -> Batch:
+    def next(self, patience: float | None = None) -> Batch:
         return next(self.to_batches(**self.buffer.sample(1, self.batch_size)))
 
     def states(self, batches: int) -> np.ndarray:
@@ -166,6 +176,9 @@ class LocalStore:
         if ended is not None:
             self.episode(self.books.i, ended)
         return ended is not None
+
+    def flush(self) -> None:
+        """Each insert is in D at once."""
 
 
 class UpdateStats:
@@ -244,9 +257,16 @@ class LearnerCore:
         t = self.t
         self.envproc.act(explore=t < self.cfg.t_initial, version=self.algo.policy_steps, t=t)
         try:
+            self.update(patience=FIRST_BATCH_PATIENCE_S)
+        except NoBatchYet:
+            # D has nothing to sample yet (with one learner, a restart that lost D): this time step's
+            # transition goes in first, then its updates, in Algorithm 1's order; none was done yet.
+            action, next_obs, reward, terminated, truncated, reset_obs = self.envproc.collect()
+            obs = self._stored(obs, action, next_obs, reward, terminated, truncated, reset_obs)
             self.update()
+            return obs
         except BaseException:
-            kept(t, *self.envproc.collect()[:5])
+            kept(t, obs, *self.envproc.collect()[:5])
             raise
         action, next_obs, reward, terminated, truncated, reset_obs = self.envproc.collect()
         return self._stored(obs, action, next_obs, reward, terminated, truncated, reset_obs)
@@ -256,16 +276,17 @@ class LearnerCore:
             return next_obs
         return reset_obs if reset_obs is not None else self.env.reset()[0]
 
-    def update(self) -> None:
-        """The time step's updates, each on its own mini-batch from D (lines 16-24)."""
+    def update(self, patience: float | None = None) -> None:
+        """The time step's updates, each on its own mini-batch from D (lines 16-24). `patience`: the
+        first mini-batch's, as Batches.next takes it (NoBatchYet before any update is done)."""
         t = self.t
         if t < self.cfg.t_initial or self.n_updates == 0:  # line 13: none in the random phase
             return
         guided = self.method.guided(self.best)
         if self.stats.first_at is None:
             self.stats.first_at = time.monotonic()
-        for _ in range(self.algo.updates_at(t, self.n_updates)):
-            batch = self.batches.next()
+        for k in range(self.algo.updates_at(t, self.n_updates)):
+            batch = self.batches.next(patience if k == 0 else None)
             t0 = time.perf_counter()
             out = self.algo.update(batch, self.beta, guided)
             self.stats.update_s += time.perf_counter() - t0
@@ -296,6 +317,7 @@ class LearnerCore:
         """t = kM: phi^i's snapshot (what the chief fetches if i is b); for the methods that exchange
         periods, from the first kM >= T_initial on (line 13: no period step in the random phase), the
         distance report of eq. (3) against the reference held during the period."""
+        self.d.flush()  # before the barrier: no transition waits there unsent
         self.snapshot()
         if not (self.method.exchanges_periods and k >= self.cfg.first_period):
             return None
@@ -334,6 +356,7 @@ class LearnerCore:
         """At t_stop: the curve's last point at the end of the budget, and every evaluation owed published
         (waiting at most `wait` s)."""
         cfg = self.cfg
+        self.d.flush()  # before "done": the chief's count of what D owes includes every step
         if self.evals is None:
             return
         if self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:

@@ -1,6 +1,12 @@
 """What a learner adds to the run's experience: each transition into the shared buffer D (Algorithm 1,
 line 11) and each episode's return to the chief (the best learner is chosen on them, section 3).
 
+Transitions go in groups (proto Transitions: one message, one decode and one insert for up to GROUP_MAX
+consecutive steps): a group goes once it is full, once its first transition is GROUP_S old (looked at
+each step), and whenever the learner is about to wait (a period end, its t_stop, a stop). So a
+transition reaches D at most GROUP_S and one time step later than it would alone, and never later than
+the period end; the server then spends its per-message cost once per group.
+
 Nothing sent is lost to a lapse or to a restart of the replay server: the learner keeps every
 transition it sent after the last one the server's snapshot holds (the server's status says which:
 ReplayStatus.durable), and after the server was gone it sends again those the server has not taken
@@ -16,18 +22,21 @@ from __future__ import annotations
 import collections
 import logging
 import threading
+import time
 
 import numpy as np
 import zenoh
 
 from learner.core import EpisodeBooks
 from learner.stops import PeerLost, Stopped
-from proto import Keys, RejectCounter, ReplayStatus, Transition
+from proto import Keys, RejectCounter, ReplayStatus, Transitions
 from proto.transport import BLOCK, PeerWatch
 from proto.waiting import condition_pause, until
 
 log = logging.getLogger("learner")
 
+GROUP_MAX = 64
+GROUP_S = 0.05
 KEEP_MAX = 1 << 18
 """Transitions kept for sending again (Hopper: ~300 B each, 80 MB at most; the server's snapshot every
 300 s acknowledges them long before that at this machine's speed)."""
@@ -46,10 +55,16 @@ class Experience:
         self.transitions_sent = 0
         self.resent = 0
         self.books = EpisodeBooks(i)
-        self.kept: collections.deque[tuple[int, bytes]] = collections.deque()  # (t, payload) not yet durable
+        # Groups sent and not yet durable: (their last t, the payload, how many transitions).
+        self.kept: collections.deque[tuple[int, bytes, int]] = collections.deque()
+        self.kept_transitions = 0
+        self._rows: list[np.ndarray] = []  # the group being gathered: D's rows of steps t0, t0 + 1, ...
+        self._truncated: list[bool] = []
+        self._t0 = 0
+        self._since = 0.0  # when its first transition came
         self.forgotten = 0  # kept ones dropped at KEEP_MAX: what a crash of the server could lose
-        # From the checkpoint this process went on from: (incarnation, [(t, payload)]) to send again.
-        self.inherited: list[tuple[str, list[tuple[int, bytes]]]] = []
+        # From the checkpoint this process went on from: (incarnation, [(last t, payload, transitions)]) to send again.
+        self.inherited: list[tuple[str, list[tuple[int, bytes, int]]]] = []
         self._resumed = False  # went on from a checkpoint, and has not asked the server what it holds yet
         # A resumed process: the incarnation of this learner whose transitions D held last, and the last t
         # of it there, as the server said before this process sent anything. The chief counts that one's
@@ -79,13 +94,17 @@ class Experience:
     def _trim(self) -> None:
         durable = self._acknowledged(self._status, "durable")
         while self.kept and self.kept[0][0] <= durable:
-            self.kept.popleft()
+            self.kept_transitions -= self.kept.popleft()[2]
 
-    def unsnapshotted(self) -> list[tuple[str, list[tuple[int, bytes]]]]:
-        """For the checkpoint: per incarnation, the transitions sent that no snapshot of D is known to
-        hold (this process's kept ones, and any inherited ones not sent again yet)."""
+    def unsnapshotted(self) -> list[tuple[str, list[tuple[int, bytes, int]]]]:
+        """For the checkpoint: per incarnation, (last t, payload, transitions) of the groups that no
+        snapshot of D is known to hold: this process's kept ones and the one being gathered, and any
+        inherited ones not sent again yet."""
         self._trim()
-        return [*self.inherited, (self.incarnation, list(self.kept))]
+        mine = list(self.kept)
+        if self._rows:
+            mine.append((self._t0 + len(self._rows) - 1, self._group(), len(self._rows)))
+        return [*self.inherited, (self.incarnation, mine)]
 
     def state_dict(self) -> dict:
         """For the checkpoint: the episode books and what no snapshot of D is known to hold."""
@@ -98,7 +117,9 @@ class Experience:
 
     def inherit(self, groups: list[tuple[str, list[tuple[int, bytes]]]]) -> None:
         """A resumed learner: what its predecessors kept, sent again before its first transition."""
-        self.inherited = [(inc, [(int(t), bytes(p)) for t, p in kept]) for inc, kept in groups if kept]
+        # (t, payload) pairs: a checkpoint of single transitions, from before learners sent groups.
+        self.inherited = [(inc, [(int(k[0]), bytes(k[1]), int(k[2]) if len(k) > 2 else 1) for k in kept])
+                          for inc, kept in groups if kept]
         self._resumed = True
 
     def ensure_server(self, t: int, timeout: float, stop: threading.Event) -> None:
@@ -137,7 +158,7 @@ class Experience:
         holds a later incarnation's (that one sent them again before its own, so D has them). Asked once,
         before this process's first transition, also with nothing to send: `predecessor` comes from it."""
         self._resumed = False
-        st = self._fresh_status(timeout, stop, sum(len(k) for _, k in self.inherited))
+        st = self._fresh_status(timeout, stop, sum(n for _, kept in self.inherited for _, _, n in kept))
         holds = st.incarnations.get(str(self.i)) if st is not None else None
         if st is not None and holds is not None and holds != self.incarnation:
             self.predecessor = (holds, st.received.get(str(self.i), -1))
@@ -145,51 +166,89 @@ class Experience:
         for inc, kept in self.inherited:
             if holds is not None and holds != inc:
                 log.info("not sending %d transitions of incarnation %s again: the server holds a later one's",
-                         len(kept), inc)
+                         sum(n for _, _, n in kept), inc)
                 continue
             received = self._acknowledged(st, "received", inc)  # -1 where it holds none of this learner's
-            again = [payload for t, payload in kept if t > received]
-            for payload in again:
-                self._transition.put(payload)
-            self.resent += len(again)
+            lacked = self._send_again(kept, received)
             log.info("sent again %d transitions of the checkpoint's incarnation %s the restored D lacks "
-                     "(after t = %d)", len(again), inc, received)
+                     "(after t = %d)", lacked, inc, received)
         self.inherited = []
 
     def resend(self, timeout: float, stop: threading.Event) -> None:
         """After the server was gone: wait for a status from it as it is now, then send again, in order,
         what it has not taken. Nothing new is sent before, so the server sees each learner's t rising."""
-        received = self._acknowledged(self._fresh_status(timeout, stop, len(self.kept)), "received")
-        again = [payload for t, payload in self.kept if t > received]
-        for payload in again:
-            self._transition.put(payload)
-        self.resent += len(again)
-        if again:
-            log.info("sent again %d transitions the replay server had not taken (after t = %d)", len(again),
-                     received)
+        received = self._acknowledged(self._fresh_status(timeout, stop, self.kept_transitions), "received")
+        lacked = self._send_again(self.kept, received)
+        if lacked:
+            log.info("sent again %d transitions the replay server had not taken (after t = %d)", lacked, received)
+
+    def _send_again(self, kept, received: int) -> int:
+        """The kept groups that end after t = `received`, in order; how many of their transitions the
+        server lacks (it drops the rest of a group it holds in part)."""
+        lacked = 0
+        for t, payload, n in kept:
+            if t > received:
+                self._transition.put(payload)
+                lacked += min(n, t - received)
+        self.resent += lacked
+        return lacked
 
     def store(self, t: int, obs: np.ndarray, env_action: np.ndarray, next_obs: np.ndarray, reward: float,
               terminated: bool, truncated: bool, send: bool = True) -> bool:
-        """Publish transition t and keep the episode's books; True when the episode ended. `send=False`:
-        kept only (a stop came first), for the checkpoint, sent by the resumed learner."""
-        # Both flags travel: the TD target bootstraps through a truncation (eq. 5).
-        payload = Transition(
-            learner=self.i, t=t, obs=np.asarray(obs, np.float32), action=np.asarray(env_action, np.float32),
-            reward=float(reward), next_obs=np.asarray(next_obs, np.float32), terminated=bool(terminated),
-            truncated=bool(truncated), incarnation=self.incarnation).encode()
-        if send:
-            self._transition.put(payload)
-        self._trim()
-        self.kept.append((t, payload))
-        if len(self.kept) > KEEP_MAX:
-            self.kept.popleft()
-            self.forgotten += 1
-        self.transitions_sent += 1
+        """Transition t into the group being gathered, and the episode's books; True when the episode
+        ended. The caller sends the group when `due` (ZenohStore). `send=False`: a stop came first, and
+        the episode's return is not published either."""
+        if self._rows and t != self._t0 + len(self._rows):
+            raise ValueError(f"transition {t} does not follow {self._t0 + len(self._rows) - 1}: send the group first")
+        if not self._rows:
+            self._t0, self._since = t, time.monotonic()
+        # D's row as the server stores it (replay/buffer.py); both flags travel: the TD target
+        # bootstraps through a truncation (eq. 5).
+        self._rows.append(np.concatenate([np.asarray(obs, np.float32).ravel(),
+                                          np.asarray(env_action, np.float32).ravel(), [reward],
+                                          np.asarray(next_obs, np.float32).ravel(), [float(terminated)]],
+                                         dtype=np.float32))
+        self._truncated.append(bool(truncated))
         self.env_steps += 1
         ended = self.books.add(t, reward, terminated or truncated)
         if ended is not None and send:
             self._episode.put(ended.encode())
         return ended is not None
+
+    @property
+    def due(self) -> bool:
+        """The group being gathered should go now: it is full, or its first transition is GROUP_S old."""
+        return len(self._rows) >= GROUP_MAX or (bool(self._rows) and time.monotonic() - self._since >= GROUP_S)
+
+    @property
+    def pending(self) -> int:
+        return len(self._rows)
+
+    @property
+    def first_pending(self) -> int:
+        return self._t0
+
+    def _group(self) -> bytes:
+        return Transitions(learner=self.i, t=self._t0, rows=np.stack(self._rows),
+                           truncated=np.array(self._truncated, bool), incarnation=self.incarnation).encode()
+
+    def send_group(self, send: bool = True) -> None:
+        """The group gathered so far, published (`send`) or, when a stop came first, only kept for the
+        checkpoint (the resumed learner sends it); in either case kept until the server calls it durable."""
+        if not self._rows:
+            return
+        payload, n = self._group(), len(self._rows)
+        if send:
+            self._transition.put(payload)
+            self.transitions_sent += n
+        self._trim()
+        self.kept.append((self._t0 + n - 1, payload, n))
+        self.kept_transitions += n
+        while self.kept_transitions > KEEP_MAX and len(self.kept) > 1:
+            gone = self.kept.popleft()[2]
+            self.kept_transitions -= gone
+            self.forgotten += gone
+        self._rows, self._truncated = [], []
 
     def close(self) -> None:
         self._sub.undeclare()

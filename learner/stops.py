@@ -7,3 +7,8 @@ class PeerLost(RuntimeError):
 
 class Stopped(Exception):
     """SIGINT or SIGTERM while the learner waited: it stops where it is."""
+
+
+class NoBatchYet(Exception):
+    """No mini-batch came within the patience asked for (D may be empty: the caller stores what it has
+    first, then asks again)."""

@@ -23,6 +23,7 @@ from proto.messages import (
     SampleRequest,
     TrainStats,
     Transition,
+    Transitions,
     layout_mismatch,
     params_digest,
 )
@@ -33,7 +34,8 @@ __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
     "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
-    "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "TrainStats", "Transition", "layout_mismatch",
+    "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "TrainStats", "Transition", "Transitions",
+    "layout_mismatch",
     "params_digest",
     "IS_IPE_PROTO", "policyfile",
 ]

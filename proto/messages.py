@@ -69,7 +69,9 @@ def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
         raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dtype}")
     # Zero-copy view on the received bytes (read-only); consumers copy only where they must.
     arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    if finite and dt.kind == "f" and arr.size and not (np.isfinite(arr).all() and np.abs(arr).max() <= FLOAT_MAX):
+    # A finite float32 is within the float32 range already: only wider floats need the second pass.
+    if finite and dt.kind == "f" and arr.size and not (np.isfinite(arr).all()
+                                                       and (dt.itemsize == 4 or np.abs(arr).max() <= FLOAT_MAX)):
         raise DecodeError(kind, f"field {name!r} holds non-finite numbers or numbers beyond float32")
     return arr
 
@@ -86,47 +88,82 @@ def union_member(tp: Any) -> tuple[Any, bool] | None:
     return next(a for a in args if a is not type(None)), type(None) in args
 
 
+Check = typing.Callable[[str, str, Any, bool], Any]
+_CHECKERS: dict[Any, Check] = {}
+
+
 def _check_scalar(kind: str, name: str, tp: Any, value: Any, finite: bool) -> Any:
+    """`value` as a field of type `tp` takes it, or DecodeError."""
+    return _checker(tp)(kind, name, value, finite)
+
+
+def _checker(tp: Any) -> Check:
+    """The check of type `tp`, worked out from the type hint once: decoding a message then costs a call
+    per field, not an inspection of its hint (the replay server decodes thousands a second)."""
+    c = _CHECKERS.get(tp)
+    if c is None:
+        c = _CHECKERS[tp] = _make_checker(tp)
+    return c
+
+
+def _make_checker(tp: Any) -> Check:
     union = union_member(tp)
     if union is not None:
         member, optional = union
-        return None if value is None and optional else _check_scalar(kind, name, member, value, finite)
+        inner = _checker(member)
+        if not optional:
+            return inner
+        return lambda kind, name, value, finite: None if value is None else inner(kind, name, value, finite)
     origin = typing.get_origin(tp)
     if tp is np.ndarray:
-        return _dec_array(kind, name, value, finite)
+        return lambda kind, name, value, finite: _dec_array(kind, name, value, finite)
     if tp is bool:
-        if not isinstance(value, bool):
-            raise DecodeError(kind, f"field {name!r} must be a bool")
-        return value
+        def check_bool(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, bool):
+                raise DecodeError(kind, f"field {name!r} must be a bool")
+            return value
+        return check_bool
     if tp is int:
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise DecodeError(kind, f"field {name!r} must be an int")
-        return value
+        def check_int(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise DecodeError(kind, f"field {name!r} must be an int")
+            return value
+        return check_int
     if tp is float:
-        if not isinstance(value, (int, float)) or isinstance(value, bool):
-            raise DecodeError(kind, f"field {name!r} must be a number")
-        value = float(value)
-        if finite and not math.isfinite(value):
-            raise DecodeError(kind, f"field {name!r} is not finite")
-        if finite and abs(value) > FLOAT_MAX:
-            raise DecodeError(kind, f"field {name!r} is beyond the float32 range")
-        return value
+        def check_float(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise DecodeError(kind, f"field {name!r} must be a number")
+            value = float(value)
+            if finite and not math.isfinite(value):
+                raise DecodeError(kind, f"field {name!r} is not finite")
+            if finite and abs(value) > FLOAT_MAX:
+                raise DecodeError(kind, f"field {name!r} is beyond the float32 range")
+            return value
+        return check_float
     if tp is str:
-        if not isinstance(value, str):
-            raise DecodeError(kind, f"field {name!r} must be a string")
-        return value
+        def check_str(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, str):
+                raise DecodeError(kind, f"field {name!r} must be a string")
+            return value
+        return check_str
     if origin is dict:
-        _, vt = typing.get_args(tp)
-        if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
-            raise DecodeError(kind, f"field {name!r} must be a map with string keys")
-        return {k: _check_scalar(kind, f"{name}.{k}", vt, v, finite) for k, v in value.items()}
+        vc = _checker(typing.get_args(tp)[1])
+
+        def check_dict(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+                raise DecodeError(kind, f"field {name!r} must be a map with string keys")
+            return {k: vc(kind, f"{name}.{k}", v, finite) for k, v in value.items()}
+        return check_dict
     if origin is list:
-        (vt,) = typing.get_args(tp)
-        if not isinstance(value, list):
-            raise DecodeError(kind, f"field {name!r} must be a list")
-        return [_check_scalar(kind, f"{name}[]", vt, v, finite) for v in value]
+        ec = _checker(typing.get_args(tp)[0])
+
+        def check_list(kind: str, name: str, value: Any, finite: bool) -> Any:
+            if not isinstance(value, list):
+                raise DecodeError(kind, f"field {name!r} must be a list")
+            return [ec(kind, f"{name}[]", v, finite) for v in value]
+        return check_list
     if tp is Any:
-        return value
+        return lambda kind, name, value, finite: value
     raise TypeError(f"unsupported field type {tp!r}")  # a bug in a message class, not bad input
 
 
@@ -170,37 +207,57 @@ class Message:
 
     @classmethod
     def _decode(cls: type[M], payload: bytes | bytearray) -> M:
+        return cls._from_body(_unpack(cls.KIND, payload))
+
+    @classmethod
+    def _from_body(cls: type[M], body: dict) -> M:
         kind = cls.KIND
-        if len(payload) > MAX_PAYLOAD:
-            raise DecodeError(kind, f"{len(payload)} bytes, over the limit of {MAX_PAYLOAD}")
-        try:
-            # Bounded containers: a payload of a million nils is refused before it is a million objects.
-            body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_array_len=_MAX_ITEMS,
-                                   max_map_len=_MAX_ITEMS, max_str_len=_MAX_STR, max_bin_len=MAX_PAYLOAD)
-        except Exception as exc:  # msgpack raises several types for garbage
-            raise DecodeError(kind, f"not msgpack ({type(exc).__name__})") from None
-        if not isinstance(body, dict):
-            raise DecodeError(kind, "not a map")
         v = body.get("v")
         if type(v) is not int or v != SCHEMA_VERSION:  # True == 1 and 1.0 == 1 in Python: check the type
             raise DecodeError(kind, f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
         if body.get("kind") != kind:
             raise DecodeError(kind, f"kind {body.get('kind')!r}, expected {kind!r}")
-        hints = _hints(cls)
         values = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in body:
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
-                    continue
-                raise DecodeError(kind, f"missing field {f.name!r}")
-            values[f.name] = _check_scalar(kind, f.name, hints[f.name], body[f.name],
-                                           finite=f.name not in cls.NONFINITE_OK)
+        for name, check, required, finite in _fields_of(cls):
+            if name not in body:
+                if required:
+                    raise DecodeError(kind, f"missing field {name!r}")
+                continue
+            values[name] = check(kind, name, body[name], finite)
         msg = cls(**values)
         msg.check()
         return msg
 
     def check(self) -> None:
         """Cross-field checks of a decoded message; raise DecodeError."""
+
+
+def _unpack(kind: str, payload: bytes | bytearray) -> dict:
+    """The msgpack map of a message, bounded; DecodeError (in the name of `kind`) for anything else."""
+    if len(payload) > MAX_PAYLOAD:
+        raise DecodeError(kind, f"{len(payload)} bytes, over the limit of {MAX_PAYLOAD}")
+    try:
+        # Bounded containers: a payload of a million nils is refused before it is a million objects.
+        body = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, max_array_len=_MAX_ITEMS,
+                               max_map_len=_MAX_ITEMS, max_str_len=_MAX_STR, max_bin_len=MAX_PAYLOAD)
+    except Exception as exc:  # msgpack raises several types for garbage
+        raise DecodeError(kind, f"not msgpack ({type(exc).__name__})") from None
+    if not isinstance(body, dict):
+        raise DecodeError(kind, "not a map")
+    return body
+
+
+def decode_one_of(classes: tuple[type[Message], ...], payload: bytes | bytearray) -> Message:
+    """The message of whichever of `classes` the payload's kind names, unpacked once; a payload that
+    names none of them is a rejection in the name of the first."""
+    body = _unpack(classes[0].KIND, payload)
+    cls = next((c for c in classes if c.KIND == body.get("kind")), classes[0])
+    try:
+        return cls._from_body(body)
+    except DecodeError:
+        raise
+    except Exception as exc:
+        raise DecodeError(cls.KIND, f"cannot decode ({type(exc).__name__}: {str(exc)[:80]})") from None
 
 
 _HINTS: dict[type, dict[str, Any]] = {}
@@ -210,6 +267,20 @@ def _hints(cls: type) -> dict[str, Any]:
     if cls not in _HINTS:
         _HINTS[cls] = typing.get_type_hints(cls)
     return _HINTS[cls]
+
+
+_FIELDS: dict[type, list[tuple[str, Check, bool, bool]]] = {}
+
+
+def _fields_of(cls: type) -> list[tuple[str, Check, bool, bool]]:
+    """Per field of message class `cls`: its name, its check, whether it is required, whether its floats
+    must be finite."""
+    if cls not in _FIELDS:
+        hints = _hints(cls)
+        _FIELDS[cls] = [(f.name, _checker(hints[f.name]),
+                         f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING,
+                         f.name not in getattr(cls, "NONFINITE_OK", frozenset())) for f in dataclasses.fields(cls)]
+    return _FIELDS[cls]
 
 
 def _vector(kind: str, name: str, a: np.ndarray) -> None:
@@ -243,6 +314,39 @@ class Transition(Message):
             raise DecodeError(self.KIND, "obs and next_obs differ in shape")
 
 
+MAX_GROUP = 1024
+"""Transitions one Transitions message may carry (a learner sends at most learner/experience.py's GROUP_MAX)."""
+
+
+@dataclass
+class Transitions(Message):
+    """Environment steps t, t + 1, ..., t + n - 1 of learner `learner`, one row each as D stores them:
+    [obs | action | reward | next_obs | terminated] (replay/buffer.py), plus each step's truncation flag.
+    What a learner sends: its steps in small groups, so that the server decodes, checks and inserts a
+    group at a time (learner/experience.py says when a group goes)."""
+
+    KIND: ClassVar[str] = "transitions"
+    learner: int
+    t: int
+    rows: np.ndarray
+    truncated: np.ndarray
+    incarnation: str = ""
+
+    @property
+    def t_last(self) -> int:
+        return self.t + len(self.rows) - 1
+
+    def check(self) -> None:
+        r = self.rows
+        if r.ndim != 2 or r.dtype != np.float32 or not 1 <= r.shape[0] <= MAX_GROUP or r.shape[1] < 5:
+            raise DecodeError(self.KIND, f"rows must be float32 [1..{MAX_GROUP}, width >= 5], got {r.dtype} {r.shape}")
+        if self.truncated.dtype != np.bool_ or self.truncated.shape != (r.shape[0],):
+            raise DecodeError(self.KIND, "truncated must be one bool per row")
+        done = r[:, -1]
+        if not ((done == 0.0) | (done == 1.0)).all():
+            raise DecodeError(self.KIND, "the terminated column must hold 0 or 1")
+
+
 @dataclass
 class SampleRequest(Message):
     """Ask the replay server for `batches` uniform mini-batches of `batch_size` transitions."""
@@ -261,23 +365,85 @@ class SampleRequest(Message):
 
 @dataclass
 class SampleReply(Message):
-    """k mini-batches of B transitions: obs/next_obs [k,B,obs_dim], action [k,B,act_dim], reward, terminated [k,B]."""
+    """k mini-batches of B transitions as D stores them: rows [k, B, width], each row
+    [obs | action | reward | next_obs | terminated] with obs of `obs_dim` (replay/buffer.py). One array,
+    so that the server gathers the rows straight into the reply's bytes (`sample_reply_buffer`); the
+    fields are views of it."""
 
     KIND: ClassVar[str] = "sample_reply"
     size: int
-    obs: np.ndarray
-    action: np.ndarray
-    reward: np.ndarray
-    next_obs: np.ndarray
-    terminated: np.ndarray
+    obs_dim: int
+    rows: np.ndarray
+
+    @property
+    def act_dim(self) -> int:
+        return self.rows.shape[-1] - 2 * self.obs_dim - 2
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.rows[..., :self.obs_dim]
+
+    @property
+    def action(self) -> np.ndarray:
+        return self.rows[..., self.obs_dim:self.obs_dim + self.act_dim]
+
+    @property
+    def reward(self) -> np.ndarray:
+        return self.rows[..., self.obs_dim + self.act_dim]
+
+    @property
+    def next_obs(self) -> np.ndarray:
+        return self.rows[..., self.obs_dim + self.act_dim + 1:-1]
+
+    @property
+    def terminated(self) -> np.ndarray:
+        return self.rows[..., -1]
 
     def check(self) -> None:
-        k, b = self.reward.shape[:2] if self.reward.ndim == 2 else (-1, -1)
-        if any(a.dtype != np.float32 for a in (self.obs, self.action, self.reward, self.next_obs, self.terminated)):
-            raise DecodeError(self.KIND, "arrays must be float32")
-        if k < 0 or self.obs.ndim != 3 or self.obs.shape[:2] != (k, b) or self.next_obs.shape != self.obs.shape \
-                or self.action.ndim != 3 or self.action.shape[:2] != (k, b) or self.terminated.shape != (k, b):
-            raise DecodeError(self.KIND, "inconsistent batch shapes")
+        if self.rows.dtype != np.float32 or self.rows.ndim != 3:
+            raise DecodeError(self.KIND, f"rows must be float32 [k, B, width], got {self.rows.dtype} {self.rows.shape}")
+        if self.obs_dim < 1 or self.act_dim < 1:
+            raise DecodeError(self.KIND, f"rows of width {self.rows.shape[-1]} cannot hold obs of {self.obs_dim}, "
+                              "an action, a reward and next_obs")
+
+
+_REPLY_HEADS: dict[tuple[int, int, int, int], tuple[bytes, int]] = {}
+
+
+def _uint(x: int, width: int) -> bytes:
+    """msgpack's encoding of 0 <= x < 128 in `width` bytes (all decode as the same int)."""
+    return {1: bytes([x]), 2: b"\xcc" + x.to_bytes(1, "big"), 3: b"\xcd" + x.to_bytes(2, "big"),
+            5: b"\xce" + x.to_bytes(4, "big")}[width]
+
+
+def sample_reply_buffer(size: int, obs_dim: int, batches: int, batch_size: int, width: int
+                        ) -> tuple[bytearray, np.ndarray]:
+    """An encoded SampleReply whose rows are still to be written: its bytes, and a writable float32 view
+    [batches * batch_size, width] of the rows inside them. The replay server gathers a sample into the
+    view (one copy from D, none to encode); the bytes then decode as `SampleReply(size, obs_dim, rows)`."""
+    n = batches * batch_size * width * 4
+    shape = (obs_dim, batches, batch_size, width)
+    if shape not in _REPLY_HEADS:
+        pk = msgpack.Packer(use_bin_type=True)
+        # `v` and `obs_dim` in whichever of msgpack's widths puts the rows at a multiple of 4 bytes:
+        # numpy gathers into an unaligned view through a copy of its own.
+        for wv, wo in ((a, b) for a in (1, 2, 3, 5) for b in (1, 2, 3, 5)):
+            head = pk.pack_map_header(5) + pk.pack("v") + _uint(SCHEMA_VERSION, wv) + b"".join(
+                pk.pack(x) for x in ("kind", SampleReply.KIND, "size"))
+            at = len(head) + 1
+            # `size` as a uint32 always, so the head is the same for every size: made once per shape,
+            # its size patched in. The array's map last, its data last in it: bin32's header, then the rows.
+            head += b"\xce\0\0\0\0" + pk.pack("obs_dim") + _uint(obs_dim, wo) + pk.pack("rows")
+            head += pk.pack_map_header(3) + b"".join(pk.pack(x) for x in (
+                "dtype", "<f4", "shape", [batches, batch_size, width], "data")) + b"\xc6" + n.to_bytes(4, "big")
+            if len(head) % 4 == 0:
+                break
+        _REPLY_HEADS[shape] = head, at
+    head, at = _REPLY_HEADS[shape]
+    buf = bytearray(len(head) + n)
+    buf[:len(head)] = head
+    buf[at:at + 4] = size.to_bytes(4, "big")
+    return buf, np.frombuffer(buf, np.float32, offset=len(head)).reshape(batches * batch_size, width)
 
 
 # --- learner -> chief ----------------------------------------------------------------------------
@@ -565,4 +731,12 @@ class RejectCounter:
             return cls.decode(payload)
         except DecodeError as exc:
             self.reject(cls.KIND, exc.reason, key)
+            return None
+
+    def decode_one_of(self, classes: tuple[type[Message], ...], payload: bytes | bytearray,
+                      key: str = "") -> Message | None:
+        try:
+            return decode_one_of(classes, payload)
+        except DecodeError as exc:
+            self.reject(exc.kind, exc.reason, key)
             return None

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+POOL = 1 << 16  # uniform draws made at a time for sample_into
+
 
 class RingBuffer:
     """FIFO ring of capacity C; dimensions fixed at the first insert (or given up front)."""
@@ -19,6 +21,8 @@ class RingBuffer:
         self.size = 0
         self.pos = 0
         self.inserts = 0
+        self._pool = np.zeros(0)
+        self._pool_at = 0
         self.obs_dim: int | None = None
         self.act_dim: int | None = None
         if obs_dim is not None and act_dim is not None:
@@ -68,6 +72,22 @@ class RingBuffer:
             self.size = min(self.size + m, self.capacity)
             i += m
         self.inserts += n
+
+    def sample_into(self, out: np.ndarray) -> None:
+        """len(out) transitions drawn uniformly with replacement from D as it is now, gathered into
+        out [n, width] (the replay server's replies: replay/server.py)."""
+        if self.size == 0:
+            raise LookupError("the buffer is empty")
+        n = len(out)
+        if self._pool_at + n > len(self._pool):  # uniforms drawn ahead in bulk: one call per 64k draws
+            self._pool = self.rng.random(max(POOL, n))
+            self._pool_at = 0
+        idx = (self._pool[self._pool_at:self._pool_at + n] * self.size).astype(np.intp)
+        self._pool_at += n
+        np.minimum(idx, self.size - 1, out=idx)  # u * size may round up to size itself
+        # mode="clip": take() with the default mode="raise" gathers into a buffer of its own and copies
+        # that into `out`; the indices are in range already.
+        np.take(self.rows, idx, axis=0, out=out, mode="clip")
 
     def sample(self, batches: int, batch_size: int) -> dict[str, np.ndarray]:
         """`batches` mini-batches of `batch_size`, drawn uniformly with replacement from D."""

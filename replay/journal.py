@@ -8,9 +8,11 @@ The log is a series of numbered segments, `checkpoints/replay-log/<n>.log`. A sn
 the snapshot records that segment's number, and once it is complete every older segment is deleted.
 A restarted server loads the last snapshot and then every segment from the one it names, in order.
 
-A record is `crc32 | learner | t | incarnation | the buffer's row` (little-endian, 32 bytes and the
-row's float32s); the crc covers what follows it. A record cut short by a crash, or one whose crc does
-not match, is dropped and counted, with everything after it in its segment, never loaded.
+A record is one insert of the server, a group of n consecutive steps of one learner (a learner sends
+its transitions in groups: learner/experience.py): `crc32 | learner | t | n | incarnation | n rows`,
+little-endian, 36 bytes of head and the rows' float32s as D stores them, t the group's first step. The
+crc covers what follows it. A record cut short by a crash, or one whose crc does not match, is dropped
+and counted, with everything after it in its segment, never loaded.
 """
 
 from __future__ import annotations
@@ -26,8 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from proto.messages import MAX_GROUP
+
 log = logging.getLogger("replay")
-BODY = struct.Struct("<iq16s")  # learner, t, incarnation; the crc32 before it, the row after it
+BODY = struct.Struct("<iqi16s")  # learner, first t, n, incarnation; the crc32 before it, the rows after it
+HEAD = 4 + BODY.size
 SYNC_S = 1.0
 
 
@@ -35,8 +40,9 @@ def folder_of(cfg) -> Path:
     return cfg.run_path() / "checkpoints" / "replay-log"
 
 
-def record_size(width: int) -> int:
-    return 4 + BODY.size + 4 * width
+def record_size(width: int, n: int = 1) -> int:
+    """Bytes of a record of n rows of `width` float32s."""
+    return HEAD + 4 * width * n
 
 
 def check_meta(folder: Path, meta: dict) -> None:
@@ -66,7 +72,7 @@ def _segments(folder: Path) -> list[tuple[int, Path]]:
 
 @dataclass
 class Recovered:
-    """What a restart read back from the log."""
+    """What a restart read back from the log: the rows in order, and per row its learner, t and incarnation."""
 
     rows: np.ndarray
     learners: np.ndarray
@@ -75,33 +81,62 @@ class Recovered:
     dropped: int = 0  # records cut short or corrupt (and those after them in their segment)
     segments: list[int] = field(default_factory=list)
 
+    def last(self) -> dict[int, tuple[str, int]]:
+        """Per learner, the incarnation and t of its last transition here."""
+        out: dict[int, tuple[str, int]] = {}
+        for k in range(len(self.ts) - 1, -1, -1):
+            i = int(self.learners[k])
+            if i not in out:
+                out[i] = (self.incarnations[k], int(self.ts[k]))
+        return out
+
+
+def _records(raw: bytes, width: int) -> tuple[list[tuple[int, int, int, str, int]], bool]:
+    """The intact records of one segment, in order, as (learner, t, n, incarnation, offset of the rows),
+    and whether anything after them was cut short or corrupt (the first bad record ends the segment:
+    what follows it is not trusted)."""
+    out: list[tuple[int, int, int, str, int]] = []
+    pos, view = 0, memoryview(raw)
+    while pos < len(raw):
+        if pos + HEAD > len(raw):
+            return out, True
+        learner, t, n, inc = BODY.unpack_from(raw, pos + 4)
+        end = pos + HEAD + 4 * width * n
+        if not 1 <= n <= MAX_GROUP or end > len(raw) or zlib.crc32(view[pos + 4:end]) != int.from_bytes(
+                raw[pos:pos + 4], "little"):
+            return out, True
+        out.append((learner, t, n, inc.rstrip(b"\0").decode(errors="replace"), pos + HEAD))
+        pos = end
+    return out, False
+
 
 def read(folder: Path, width: int, first_segment: int = 0, meta: dict | None = None) -> Recovered:
     """Every intact record of the segments numbered `first_segment` or above, in order; `meta`: what
     the log's meta.json must say (Journal)."""
     if meta is not None:
         check_meta(folder, meta)
-    size = record_size(width)
-    dtype = np.dtype([("crc", "<u4"), ("learner", "<i4"), ("t", "<i8"), ("inc", "S16"), ("row", "<f4", (width,))])
-    assert dtype.itemsize == size
-    parts, dropped, used = [], 0, []
-    for n, path in _segments(folder):
-        if n < first_segment:
+    parts: list[np.ndarray] = []
+    learners: list[np.ndarray] = []
+    ts: list[np.ndarray] = []
+    incs: list[str] = []
+    dropped, used = 0, []
+    for number, path in _segments(folder):
+        if number < first_segment:
             continue
         raw = path.read_bytes()
-        whole = len(raw) // size
-        good = whole
-        for k in range(whole):  # the first bad record ends the segment: what follows it is not trusted
-            start = k * size
-            if zlib.crc32(raw[start + 4:start + size]) != int.from_bytes(raw[start:start + 4], "little"):
-                good = k
-                break
-        dropped += whole - good + (1 if len(raw) % size else 0)
-        parts.append(np.frombuffer(raw, dtype=dtype, count=good))
-        used.append(n)
-    recs = np.concatenate(parts) if parts else np.zeros(0, dtype)
-    return Recovered(rows=recs["row"], learners=recs["learner"], ts=recs["t"],
-                     incarnations=[b.decode() for b in recs["inc"]], dropped=dropped, segments=used)
+        recs, torn = _records(raw, width)
+        if torn:  # the rest of the segment, counted as records of one row (its heads are not trusted)
+            rest = len(raw) - (recs[-1][4] + 4 * width * recs[-1][2] if recs else 0)
+            dropped += max(1, -(-rest // record_size(width)))
+        for learner, t, n, inc, offset in recs:
+            parts.append(np.frombuffer(raw, np.float32, count=n * width, offset=offset).reshape(n, width))
+            learners.append(np.full(n, learner, np.int32))
+            ts.append(np.arange(t, t + n, dtype=np.int64))
+            incs.extend([inc] * n)
+        used.append(number)
+    cat = lambda xs, dtype, shape: np.concatenate(xs) if xs else np.zeros(shape, dtype)  # noqa: E731
+    return Recovered(rows=cat(parts, np.float32, (0, width)), learners=cat(learners, np.int32, 0),
+                     ts=cat(ts, np.int64, 0), incarnations=incs, dropped=dropped, segments=used)
 
 
 class Journal:
@@ -127,10 +162,16 @@ class Journal:
     def _path(self, n: int) -> Path:
         return self.folder / f"{n:08d}.log"
 
-    def append(self, learner: int, t: int, incarnation: str, row: np.ndarray) -> None:
-        body = BODY.pack(learner, t, incarnation.encode()[:16]) + row.tobytes()
-        self._f.write(zlib.crc32(body).to_bytes(4, "little") + body)
-        self.bytes += 4 + len(body)
+    def append(self, learner: int, t: int, incarnation: str, rows: np.ndarray) -> None:
+        """One insert: rows [n, width] (or one row [width]) of learner's steps t, t + 1, ..., t + n - 1."""
+        n = 1 if rows.ndim == 1 else len(rows)
+        head = BODY.pack(learner, t, n, incarnation.encode()[:16])
+        # The crc runs over the head and then the rows where they lie: no joined copy of the rows.
+        data = memoryview(np.ascontiguousarray(rows)).cast("B")  # type: ignore[arg-type]  # a view, no copy
+        crc = zlib.crc32(data, zlib.crc32(head))
+        self._f.write(crc.to_bytes(4, "little") + head)
+        self._f.write(data)
+        self.bytes += HEAD + rows.nbytes
         self._dirty = True
 
     def maybe_sync(self, now: float) -> bool:

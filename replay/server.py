@@ -14,10 +14,12 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
 import zenoh
 
-from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transition
+from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transition, Transitions
 from proto.envspec import dims_of
+from proto.messages import sample_reply_buffer
 from proto.runtime import EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
 from replay.buffer import RingBuffer
@@ -29,6 +31,7 @@ from replay.snapshot import Snapshots, restore
 log = logging.getLogger("replay")
 MAX_CACHED_REQUESTS = 1024  # distinct (learner, batches, batch_size) requests remembered decoded
 INBOX_MAX = 1 << 16  # messages waiting for the worker thread
+DRAIN_MAX = 256  # messages handled between two rounds of housekeeping (a drain takes milliseconds)
 # glibc malloc parameters (mallopt(3)): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -68,7 +71,7 @@ class ReplayServer:
             log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
                      self.buffer.inserts)
         self.journal: Journal | None = None
-        self._log_meta = {"digest": cfg.digest(), "width": self.buffer.width}
+        self._log_meta = {"digest": cfg.digest(), "width": self.buffer.width, "records": "groups"}
         if cfg.journal:
             if cfg.resume:
                 self._replay_log(segment or 0)
@@ -99,14 +102,7 @@ class ReplayServer:
         t0 = time.monotonic()
         rec = read_log(journal_folder(self.cfg), self.buffer.width, first_segment, self._log_meta)
         self.buffer.add_rows(rec.rows)
-        seen: set[int] = set()
-        for k in reversed(range(len(rec.ts))):  # each learner's last transition the log holds
-            i = int(rec.learners[k])
-            if i not in seen:
-                seen.add(i)
-                self.last[i] = (rec.incarnations[k], int(rec.ts[k]))
-                if len(seen) == self.cfg.learners:
-                    break
+        self.last.update(rec.last())
         if len(rec.ts) or rec.dropped:
             log.info("resumed %d transitions from the insert log (segments %s) in %.2f s%s", len(rec.ts),
                      rec.segments, time.monotonic() - t0,
@@ -115,24 +111,42 @@ class ReplayServer:
     # --- handlers, all on the worker thread ------------------------------------------------------
     def _on_transition(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        msg = self.rejects.decode(Transition, sample.payload.to_bytes(), key)
+        msg = self.rejects.decode_one_of((Transition, Transitions), sample.payload.to_bytes(), key)
         if msg is None:
             return
+        assert isinstance(msg, (Transition, Transitions))
         if not 0 <= msg.learner < self.cfg.learners or Keys.last_chunk_int(key, 1) != msg.learner:
-            self.rejects.reject(Transition.KIND, f"learner id {msg.learner} outside the run or not its key", key)
+            self.rejects.reject(msg.KIND, f"learner id {msg.learner} outside the run or not its key", key)
+            return
+        if isinstance(msg, Transitions):
+            if msg.rows.shape[1] != self.buffer.width:
+                self.rejects.reject(msg.KIND, f"rows of width {msg.rows.shape[1]}, the buffer's are "
+                                    f"{self.buffer.width}", key)
+                return
+            self._insert(msg.learner, msg.incarnation, msg.t, msg.rows)
             return
         if not self.buffer.accepts(msg.obs.shape[0], msg.action.shape[0]):
             self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
                                 f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
             return
-        last = self.last.get(msg.learner)
-        if last is not None and last[0] == msg.incarnation and msg.t <= last[1]:
-            self.duplicates += 1  # sent again after a lapse, and already here
-            return
-        self.buffer.add(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)
-        self.last[msg.learner] = (msg.incarnation, msg.t)
+        row = np.concatenate([msg.obs, msg.action, [msg.reward], msg.next_obs, [float(msg.terminated)]],
+                             dtype=np.float32)
+        self._insert(msg.learner, msg.incarnation, msg.t, row[None])
+
+    def _insert(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> None:
+        """Learner's steps t, t + 1, ... into D, but those it holds already (the same incarnation, a t not
+        above the last taken: sent again after a lapse); in the log too, as one record."""
+        last = self.last.get(learner)
+        skip = max(0, last[1] - t + 1) if last is not None and last[0] == incarnation else 0
+        if skip:
+            self.duplicates += min(skip, len(rows))
+            if skip >= len(rows):
+                return
+            rows, t = rows[skip:], t + skip
+        self.buffer.add_rows(rows)
+        self.last[learner] = (incarnation, t + len(rows) - 1)
         if self.journal is not None:
-            self.journal.append(msg.learner, msg.t, msg.incarnation, self.buffer.rows[self.buffer.pos - 1])
+            self.journal.append(learner, t, incarnation, rows)
 
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
@@ -150,8 +164,10 @@ class ReplayServer:
             if self.buffer.size == 0:
                 query.reply_err(b"empty")
                 return
-            b = self.buffer.sample(req.batches, req.batch_size)
-            query.reply(self.keys.replay_sample, SampleReply(size=self.buffer.size, **b).encode())
+            reply, rows = sample_reply_buffer(self.buffer.size, self.buffer.obs_dim or 0, req.batches,
+                                              req.batch_size, self.buffer.width)
+            self.buffer.sample_into(rows)  # gathered straight into the reply's bytes
+            query.reply(self.keys.replay_sample, reply)
             self.sample_requests += 1
             self.batches_served += req.batches
 
@@ -199,6 +215,16 @@ class ReplayServer:
         except Exception:  # a message never kills the server
             log.exception("error while handling a %s message", kind)
 
+    def _drain(self) -> None:
+        """What is waiting (up to DRAIN_MAX messages), so that the loop's housekeeping (the log's fsync,
+        snapshots, the chief's presence, the status) runs once per drain instead of once per message."""
+        try:
+            self._handle(self.inbox.get(timeout=0.05))
+            for _ in range(DRAIN_MAX - 1):
+                self._handle(self.inbox.get_nowait())
+        except queue.Empty:
+            pass
+
     def _chief_gone_too_long(self, now: float) -> bool:
         """The chief has been gone for --peer-timeout (asked again: AliveSet.refresh)."""
         if self.chief.snapshot():
@@ -214,10 +240,7 @@ class ReplayServer:
         next_status = 0.0
         drain_deadline = None
         while not stop.is_set():
-            try:
-                self._handle(self.inbox.get(timeout=0.05))
-            except queue.Empty:
-                pass
+            self._drain()
             now = time.monotonic()
             self._sync(now)
             self.snapshots.maybe()

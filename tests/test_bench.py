@@ -61,3 +61,8 @@ def test_quick_benchmark_writes_every_row(tmp_path):
     assert set(res["floor"]["cases"]) == {"td3", "sac-v1", "sac-v2", "dqn"}
     assert all(positive(c["summary"]["cpu"]["ratio"]) for c in res["floor"]["cases"].values())
     assert "## 6. The update against its floor" in md and (tmp_path / "FLOOR.md").is_file()
+    rows = res["cost"]["rows"]
+    assert {(r["kind"], r["code"], r["group"]) for r in rows} == {(k, c, g) for c in ("after", "bare")
+                                                                   for k, g in (("insert", 64), ("sample", 1))}
+    assert all(positive(r["cpu_us_per_message"]) for r in rows if r["code"] == "after")
+    assert "## 7. Replay server: CPU per message" in md

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 from conftest import finish
 
-from proto import Transition, params_digest
+from proto import Transition, Transitions, params_digest
+from proto.envspec import dims_of
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
@@ -40,12 +41,19 @@ def test_the_start_and_the_random_phase_match_the_recording(observed_run):
 
     p, obs = observed_run(run, n, 400, "--t-initial", str(T_INITIAL), "--seed", "3")
 
+    o = dims_of("InvertedPendulum-v5").obs_dim
+
     def on_transition(sample) -> None:
-        m = obs.rejects.decode(Transition, sample.payload.to_bytes())
-        if m is not None and m.t < T_INITIAL:
-            with obs.lock:
-                got[m.learner].append(m)
-                obs.changed.notify_all()
+        g = obs.rejects.decode(Transitions, sample.payload.to_bytes())
+        if g is None:
+            return
+        # A learner sends its steps in groups, as D stores them: each row back into the transition it was.
+        ms = [Transition(learner=g.learner, t=g.t + j, obs=r[:o], action=r[o:-o - 2], reward=float(r[-o - 2]),
+                         next_obs=r[-o - 1:-1], terminated=bool(r[-1]), truncated=bool(g.truncated[j]))
+              for j, r in enumerate(g.rows)]
+        with obs.lock:
+            got[g.learner].extend(m for m in ms if m.t < T_INITIAL)
+            obs.changed.notify_all()
 
     obs.decls.append(obs.session.declare_subscriber(obs.keys.transitions("*"), on_transition))
     obs.wait(lambda: all(len(got[i]) == T_INITIAL - 1 for i in range(n)) and 0 in obs.guides, 300,

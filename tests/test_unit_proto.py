@@ -32,6 +32,9 @@ from proto.messages import (
     SampleRequest,
     TrainStats,
     Transition,
+    Transitions,
+    decode_one_of,
+    sample_reply_buffer,
 )
 
 F4 = np.float32
@@ -48,6 +51,12 @@ def row(learner: int) -> dict:
                 episodes=3, updates_per_s=120.5, last_eval=None, phase="run")
 
 
+def group(n: int = 5) -> Transitions:
+    rows = np.random.default_rng(n).standard_normal((n, 11)).astype(F4)
+    rows[:, -1] = [1.0 if j == n - 1 else 0.0 for j in range(n)]
+    return Transitions(learner=2, t=40, rows=rows, truncated=np.zeros(n, bool), incarnation="ab12")
+
+
 def samples() -> list[Message]:
     rng = np.random.default_rng(1)
     k, b = 2, 3
@@ -55,10 +64,9 @@ def samples() -> list[Message]:
         Transition(learner=1, t=5, obs=np.array([0.1, 0.2, 0.3], F4), action=np.array([0.5, -0.5], F4),
                    reward=1.25, next_obs=np.array([0.4, 0.5, 0.6], F4), terminated=True, truncated=False),
         SampleRequest(learner=2, batches=4, batch_size=100),
-        SampleReply(size=1000, obs=rng.standard_normal((k, b, 4)).astype(F4),
-                    action=rng.uniform(-1, 1, (k, b, 2)).astype(F4), reward=rng.standard_normal((k, b)).astype(F4),
-                    next_obs=rng.standard_normal((k, b, 4)).astype(F4),
-                    terminated=np.array([[0, 1, 0], [0, 0, 1]], F4)),
+        SampleReply(size=1000, obs_dim=4, rows=np.concatenate([
+            rng.standard_normal((k, b, 4)), rng.uniform(-1, 1, (k, b, 2)), rng.standard_normal((k, b, 1)),
+            rng.standard_normal((k, b, 4)), np.array([[0, 1, 0], [0, 0, 1]])[..., None]], axis=-1).astype(F4)),
         EpisodeReward(learner=0, t=100, episode=3, reward=-12.5, length=77),
         DistanceReport(learner=3, period=2, t=500, ref_period=1, distance=0.0123, env_steps=2000, updates=1000),
         EvalResult(learner=1, index=2, t=4000, env_steps=16000, mean_return=100.5, returns=[99.0, 102.0]),
@@ -80,6 +88,7 @@ def samples() -> list[Message]:
         TrainStats(learner=1, t=500, updates=2000, updates_per_s=150.5,
                    means={"loss/critic": 0.25, "loss/policy": -3.5, "q": 3.25, "ipe/distance": 0.04},
                    incarnation="abc"),
+        group(),
     ]
 
 
@@ -110,7 +119,7 @@ def test_samples_cover_every_message_class():
 
     in_module = {c for c in all_subclasses(Message) if c.__module__ == pm.__name__}
     assert {type(m) for m in samples()} == in_module
-    assert len(in_module) == 14
+    assert len(in_module) == 15
 
 
 @pytest.mark.parametrize("msg", samples(), ids=lambda m: type(m).__name__)
@@ -315,9 +324,12 @@ def test_reject_array_holding_non_finite(bad):
     rejects(Transition, transition(obs=np.array([0.1, bad, 0.3], F4)).encode(), "non-finite")
     rejects(Transition, transition(next_obs=np.array([0.1, 0.2, bad], F4)).encode(), "non-finite")
     reply = samples()[2]
-    r = reply.reward.copy()
-    r[1, 2] = bad
-    rejects(SampleReply, dataclasses.replace(reply, reward=r).encode(), "non-finite")
+    r = reply.rows.copy()
+    r[1, 2, 6] = bad  # a reward
+    rejects(SampleReply, dataclasses.replace(reply, rows=r).encode(), "non-finite")
+    rows = group().rows.copy()
+    rows[3, 1] = bad
+    rejects(Transitions, dataclasses.replace(group(), rows=rows).encode(), "non-finite")
     p = params()
     p["net.2.bias"] = np.array([0.0, bad], F4)
     rejects(PolicyReply, PolicyReply(learner=0, t=1, period=0, params=p).encode(), "non-finite")
@@ -328,20 +340,54 @@ def test_reject_array_holding_non_finite(bad):
     rejects(Transition, pack(body), "non-finite")
 
 
-@pytest.mark.parametrize("field_name,shape", [
-    ("obs", (2, 4, 4)),  # B differs from reward's
-    ("obs", (2, 3)),  # not 3-D
-    ("next_obs", (2, 3, 5)),  # differs from obs
-    ("action", (3, 3, 2)),  # k differs
-    ("action", (2, 3)),  # not 3-D
-    ("terminated", (2, 2)),
-    ("terminated", (6,)),
-    ("reward", (6,)),  # not 2-D
-    ("reward", (2, 3, 1)),
+@pytest.mark.parametrize("rows, obs_dim, why", [
+    (np.zeros((2, 3), F4), 4, "float32 [k, B, width]"),  # not 3-D
+    (np.zeros((2, 3, 11), np.float64), 4, "float32 [k, B, width]"),
+    (np.zeros((2, 3, 10), F4), 4, "cannot hold"),  # no room for an action
+    (np.zeros((2, 3, 11), F4), 0, "cannot hold"),
 ])
-def test_reject_inconsistent_sample_reply(field_name, shape):
-    reply = dataclasses.replace(samples()[2], **{field_name: np.zeros(shape, F4)})
-    rejects(SampleReply, reply.encode(), "inconsistent batch shapes")
+def test_reject_inconsistent_sample_reply(rows, obs_dim, why):
+    rejects(SampleReply, SampleReply(size=1, obs_dim=obs_dim, rows=rows).encode(), why)
+
+
+def test_a_reply_gathered_in_place_decodes_as_its_fields():
+    for k, b in ((2, 3), (4, 256)):  # bin8/bin16 and bin32 when encoded the plain way
+        rows = np.random.default_rng(k).standard_normal((k * b, 12)).astype(F4)
+        rows[:, -1] = 0.0
+        buf, view = sample_reply_buffer(size=77, obs_dim=4, batches=k, batch_size=b, width=12)
+        view[:] = rows
+        got = SampleReply.decode(bytes(buf))
+        assert (got.size, got.obs_dim, got.act_dim, got.rows.shape) == (77, 4, 2, (k, b, 12))
+        assert got.rows.tobytes() == rows.tobytes()
+        assert np.array_equal(got.obs, rows.reshape(k, b, 12)[..., :4]) and np.array_equal(got.reward,
+                                                                                        rows.reshape(k, b, 12)[..., 6])
+        assert np.array_equal(got.next_obs, rows.reshape(k, b, 12)[..., 7:11])
+
+
+@pytest.mark.parametrize("change, why", [
+    (dict(rows=np.zeros((5, 11), np.float64)), "float32"),
+    (dict(rows=np.zeros((0, 11), F4), truncated=np.zeros(0, bool)), "float32 [1.."),
+    (dict(rows=np.zeros((1025, 11), F4), truncated=np.zeros(1025, bool)), "float32 [1.."),
+    (dict(truncated=np.zeros(4, bool)), "one bool per row"),
+    (dict(truncated=np.zeros(5, np.float32)), "one bool per row"),
+    (dict(rows=np.full((5, 11), 0.5, F4)), "terminated column"),
+])
+def test_reject_bad_groups_of_transitions(change, why):
+    rejects(Transitions, dataclasses.replace(group(), **change).encode(), why)
+
+
+def test_one_of_several_kinds_is_decoded_by_its_kind_and_rejected_in_the_first_ones_name():
+    g, one = group(), samples()[0]
+    got = decode_one_of((Transition, Transitions), g.encode())
+    assert isinstance(got, Transitions) and got.t_last == 44 and got.rows.tobytes() == g.rows.tobytes()
+    assert isinstance(decode_one_of((Transition, Transitions), one.encode()), Transition)
+    with pytest.raises(DecodeError) as e:
+        decode_one_of((Transition, Transitions), EpisodeReward(learner=0, t=1, episode=1, reward=1.0,
+                                                                length=1).encode())
+    assert e.value.kind == "transition"
+    with pytest.raises(DecodeError) as e:
+        decode_one_of((Transition, Transitions), dataclasses.replace(g, truncated=np.zeros(2, bool)).encode())
+    assert e.value.kind == "transitions"
 
 
 def test_reject_transition_obs_shapes():

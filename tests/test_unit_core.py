@@ -1,0 +1,77 @@
+"""learner/core.py's time step with acting overlapped: when D has nothing to sample (one learner whose
+restarted replay server lost D), the step's own transition goes into D first and its updates follow,
+instead of the update waiting for a mini-batch that only that transition could give."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+
+from learner.core import LearnerCore, LocalD, Parts
+from learner.methods import METHODS
+from learner.methods.base import MethodContext
+from learner.shared import SharedPolicy
+from learner.stops import NoBatchYet
+from proto import LearnerConfig, RunConfig
+
+
+class EnvInLine:
+    """What the core uses of an EnvProcess, stepping the core's own env copy when collected."""
+
+    def __init__(self, core_env, scale):
+        self.env, self.scale, self.pending = core_env, scale, None
+
+    def reset(self, seed: int) -> np.ndarray:
+        return self.env.reset(seed=seed)[0]
+
+    def act(self, explore: bool, version=None, t: int = 0) -> None:
+        self.pending = self.env.action_space.sample()
+
+    def collect(self):
+        a = np.asarray(self.pending, np.float32)
+        next_obs, r, term, trunc, _ = self.env.step(a)
+        return a, next_obs, float(r), bool(term), bool(trunc), (self.env.reset()[0] if term or trunc else None)
+
+
+class Patient:
+    """D's mini-batches as the replay server gives them: none while D is empty, NoBatchYet after the
+    patience asked for; the size of D at each request recorded."""
+
+    def __init__(self, d: LocalD):
+        self.d, self.sizes = d, []
+
+    def next(self, patience=None):
+        self.sizes.append(self.d.buffer.size)
+        if self.d.buffer.size == 0:
+            if patience is None:
+                raise AssertionError("waiting for a mini-batch from an empty D with nothing to put in it")
+            raise NoBatchYet
+        return self.d.next()
+
+    def states(self, batches):
+        return self.d.states(batches)
+
+
+def test_an_overlapped_step_with_an_empty_d_stores_its_transition_first():
+    cfg = RunConfig(learners=1, env="InvertedPendulum-v5", hidden=(16, 16), t_initial=1, batch_size=4,
+                    eval_every=0, period=1000)
+    lcfg = LearnerConfig(**dataclasses.asdict(cfg), id=0)
+    parts = Parts.build(lcfg, torch.device("cpu"))
+    core_ref: list[LearnerCore] = []
+    d = LocalD(lcfg, parts, torch.device("cpu"), clock=lambda: core_ref[0].t)
+    batches = Patient(d)
+    method = METHODS[cfg.method](MethodContext(0, lcfg, parts.algo, SharedPolicy(), lambda: None))
+    envproc = EnvInLine(parts.env, parts.scale)
+    core = LearnerCore(lcfg, parts, method, d.store_of(0, lambda i, m: None), batches, None, torch.device("cpu"),
+                       envproc, snapshot=lambda: None)
+    core_ref.append(core)
+    core.t = 5  # resumed past T_initial, D lost
+    obs = core.reset()
+    kept: list = []
+    core.time_step(obs, kept=lambda *a: kept.append(a))
+    # The first request found D empty and gave up; the transition went in; the update then sampled it.
+    assert batches.sizes == [0, 1] and d.buffer.size == 1 and parts.algo.updates == 1 and kept == []
+    core.time_step(obs, kept=lambda *a: kept.append(a))
+    assert batches.sizes == [0, 1, 1] and d.buffer.size == 2 and parts.algo.updates == 2  # overlapped again

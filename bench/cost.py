@@ -30,6 +30,7 @@ from pathlib import Path
 
 from bench.journal import host_speed
 from bench.replay import ROOT, SHAPES, START_TIMEOUT_S, Client, Floor, Server, cpu_seconds, stop_process
+from proto.waiting import until
 
 ENV = "Hopper-v5"
 BATCH = 100
@@ -41,17 +42,6 @@ def commit(root: Path) -> str:
     dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
                            text=True).stdout.strip()
     return rev + ("+changes" if dirty else "")
-
-
-def _wait(pred, timeout: float, what: str, every: float = 0.01):
-    deadline = time.monotonic() + timeout
-    while True:
-        got = pred()
-        if got:
-            return got
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
-        time.sleep(every)  # polling a count another process reports, with a deadline
 
 
 def insert_cost(procs, logdir: Path, root: Path, messages: int, group: int, bare: bool, tag: str) -> dict:
@@ -86,7 +76,8 @@ def insert_cost(procs, logdir: Path, root: Path, messages: int, group: int, bare
         t0 = time.monotonic()
         inserter.send({"cmd": "insert", "count": messages * per})
         inserter.recv(timeout=600.0)
-        _wait(lambda: counted() >= messages, 120.0, f"{messages} messages counted")
+        if not until(lambda: counted() >= messages, 120.0, every=0.01):
+            raise RuntimeError(f"timed out after 120 s waiting for {messages} messages counted")
         wall = time.monotonic() - t0
         cpu = cpu_seconds(pid) - c0
     finally:

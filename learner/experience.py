@@ -32,6 +32,7 @@ from learner.stops import PeerLost, Stopped
 from proto import Keys, RejectCounter, ReplayStatus, Transitions
 from proto.transport import BLOCK, PeerWatch
 from proto.waiting import condition_pause, until
+from replay.buffer import row_of
 
 log = logging.getLogger("learner")
 
@@ -204,10 +205,7 @@ class Experience:
             self._t0, self._since = t, time.monotonic()
         # D's row as the server stores it (replay/buffer.py); both flags travel: the TD target
         # bootstraps through a truncation (eq. 5).
-        self._rows.append(np.concatenate([np.asarray(obs, np.float32).ravel(),
-                                          np.asarray(env_action, np.float32).ravel(), [reward],
-                                          np.asarray(next_obs, np.float32).ravel(), [float(terminated)]],
-                                         dtype=np.float32))
+        self._rows.append(row_of(obs, env_action, reward, next_obs, terminated))
         self._truncated.append(bool(truncated))
         self.env_steps += 1
         ended = self.books.add(t, reward, terminated or truncated)

@@ -7,6 +7,12 @@ import numpy as np
 POOL = 1 << 16  # uniform draws made at a time for sample_into
 
 
+def row_of(obs, action, reward: float, next_obs, terminated: bool) -> np.ndarray:
+    """One transition as D stores it: [obs | action | reward | next_obs | terminated], float32."""
+    return np.concatenate([np.asarray(obs, np.float32).ravel(), np.asarray(action, np.float32).ravel(), [reward],
+                           np.asarray(next_obs, np.float32).ravel(), [float(terminated)]], dtype=np.float32)
+
+
 class RingBuffer:
     """FIFO ring of capacity C; dimensions fixed at the first insert (or given up front)."""
 

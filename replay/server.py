@@ -22,7 +22,7 @@ from proto.envspec import dims_of
 from proto.messages import sample_reply_buffer
 from proto.runtime import EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
-from replay.buffer import RingBuffer
+from replay.buffer import RingBuffer, row_of
 from replay.journal import Journal
 from replay.journal import folder_of as journal_folder
 from replay.journal import read as read_log
@@ -129,9 +129,8 @@ class ReplayServer:
             self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
                                 f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
             return
-        row = np.concatenate([msg.obs, msg.action, [msg.reward], msg.next_obs, [float(msg.terminated)]],
-                             dtype=np.float32)
-        self._insert(msg.learner, msg.incarnation, msg.t, row[None])
+        self._insert(msg.learner, msg.incarnation, msg.t,
+                     row_of(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)[None])
 
     def _insert(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> None:
         """Learner's steps t, t + 1, ... into D, but those it holds already (the same incarnation, a t not

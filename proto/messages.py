@@ -53,27 +53,39 @@ def _enc_array(a: np.ndarray) -> dict:
     return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
 
 
+_ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
+_DTYPES = {s: np.dtype(s) for s in _ALLOWED_DTYPES}
+
+
 def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
-    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+    # Every message the replay server takes passes here: each check is one C-level call where it can be.
+    if not isinstance(obj, dict) or obj.keys() != _ARRAY_KEYS:
         raise DecodeError(kind, f"field {name!r} is not an array")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if not isinstance(dtype, str) or dtype not in _ALLOWED_DTYPES:
+    dt = _DTYPES.get(dtype) if isinstance(dtype, str) else None
+    if dt is None:
         raise DecodeError(kind, f"field {name!r} has unsupported dtype {dtype!r}")
+    # type() is int: a bool is not a dimension (isinstance(True, int) holds).
     if (not isinstance(shape, list) or len(shape) > _MAX_DIMS
-            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+            or not all(type(d) is int and d >= 0 for d in shape)):
         raise DecodeError(kind, f"field {name!r} has a bad shape {shape!r}")
     if not isinstance(data, bytes):
         raise DecodeError(kind, f"field {name!r} data is not bytes")
-    dt = np.dtype(dtype)
     if len(data) != dt.itemsize * math.prod(shape):
         raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dtype}")
     # Zero-copy view on the received bytes (read-only); consumers copy only where they must.
-    arr = np.frombuffer(data, dtype=dt).reshape(shape)
-    # A finite float32 is within the float32 range already: only wider floats need the second pass.
-    if finite and dt.kind == "f" and arr.size and not (np.isfinite(arr).all()
-                                                       and (dt.itemsize == 4 or np.abs(arr).max() <= FLOAT_MAX)):
-        raise DecodeError(kind, f"field {name!r} holds non-finite numbers or numbers beyond float32")
+    arr: np.ndarray = np.ndarray(shape, dt, buffer=data)
+    if finite:
+        check_finite(kind, name, arr)
     return arr
+
+
+def check_finite(kind: str, name: str, arr: np.ndarray) -> None:
+    """DecodeError unless every float of `arr` is finite and within the float32 range."""
+    # A finite float32 is within the float32 range already: only wider floats need the second pass.
+    if arr.dtype.kind == "f" and arr.size and not (np.isfinite(arr).all()
+                                                   and (arr.dtype.itemsize == 4 or np.abs(arr).max() <= FLOAT_MAX)):
+        raise DecodeError(kind, f"field {name!r} holds non-finite numbers or numbers beyond float32")
 
 
 # --- the generic codec ---------------------------------------------------------------------------
@@ -210,26 +222,33 @@ class Message:
         return cls._from_body(_unpack(cls.KIND, payload))
 
     @classmethod
-    def _from_body(cls: type[M], body: dict) -> M:
+    def _from_body(cls: type[M], body: dict, values: bool = True) -> M:
+        """`values`: False leaves the value checks (finiteness, check_values) to the caller, who runs them
+        on many messages at once (the replay server: Transitions.check_rows)."""
         kind = cls.KIND
         v = body.get("v")
         if type(v) is not int or v != SCHEMA_VERSION:  # True == 1 and 1.0 == 1 in Python: check the type
             raise DecodeError(kind, f"schema version {body.get('v')!r}, expected {SCHEMA_VERSION}")
         if body.get("kind") != kind:
             raise DecodeError(kind, f"kind {body.get('kind')!r}, expected {kind!r}")
-        values = {}
+        fields = {}
         for name, check, required, finite in _fields_of(cls):
             if name not in body:
                 if required:
                     raise DecodeError(kind, f"missing field {name!r}")
                 continue
-            values[name] = check(kind, name, body[name], finite)
-        msg = cls(**values)
+            fields[name] = check(kind, name, body[name], finite and values)
+        msg = cls(**fields)
         msg.check()
+        if values:
+            msg.check_values()
         return msg
 
     def check(self) -> None:
-        """Cross-field checks of a decoded message; raise DecodeError."""
+        """Cross-field checks of a decoded message's types and shapes; raise DecodeError."""
+
+    def check_values(self) -> None:
+        """Checks of the values beyond their finiteness (checked as the fields were decoded); DecodeError."""
 
 
 def _unpack(kind: str, payload: bytes | bytearray) -> dict:
@@ -247,13 +266,20 @@ def _unpack(kind: str, payload: bytes | bytearray) -> dict:
     return body
 
 
-def decode_one_of(classes: tuple[type[Message], ...], payload: bytes | bytearray) -> Message:
+def decode_one_of(classes: tuple[type[Message], ...], payload: bytes | bytearray,
+                  defer: tuple[type[Message], ...] = ()) -> Message:
     """The message of whichever of `classes` the payload's kind names, unpacked once; a payload that
-    names none of them is a rejection in the name of the first."""
+    names none of them is a rejection in the name of the first. A class in `defer` comes back with its
+    value checks not run: the caller runs them (Message._from_body)."""
     body = _unpack(classes[0].KIND, payload)
-    cls = next((c for c in classes if c.KIND == body.get("kind")), classes[0])
+    kind = body.get("kind")
+    cls = classes[0]
+    for c in classes:
+        if c.KIND == kind:
+            cls = c
+            break
     try:
-        return cls._from_body(body)
+        return cls._from_body(body, cls not in defer)
     except DecodeError:
         raise
     except Exception as exc:
@@ -342,9 +368,20 @@ class Transitions(Message):
             raise DecodeError(self.KIND, f"rows must be float32 [1..{MAX_GROUP}, width >= 5], got {r.dtype} {r.shape}")
         if self.truncated.dtype != np.bool_ or self.truncated.shape != (r.shape[0],):
             raise DecodeError(self.KIND, "truncated must be one bool per row")
-        done = r[:, -1]
-        if not ((done == 0.0) | (done == 1.0)).all():
-            raise DecodeError(self.KIND, "the terminated column must hold 0 or 1")
+
+    def check_values(self) -> None:
+        self.check_rows(self.rows, finite=False)  # finite: checked as the rows were decoded
+
+    @classmethod
+    def check_rows(cls, rows: np.ndarray, finite: bool = True) -> None:
+        """The value checks of rows [n, width]: finite numbers within float32 and a terminated column of 0
+        or 1. Any number of groups' rows at once: the replay server checks a drain's groups together."""
+        if finite:
+            check_finite(cls.KIND, "rows", rows)
+        done = rows[:, -1]
+        # Every non-zero is a one: NaN is non-zero and not one.
+        if np.count_nonzero(done) != np.count_nonzero(done == 1.0):
+            raise DecodeError(cls.KIND, "the terminated column must hold 0 or 1")
 
 
 @dataclass
@@ -734,9 +771,9 @@ class RejectCounter:
             return None
 
     def decode_one_of(self, classes: tuple[type[Message], ...], payload: bytes | bytearray,
-                      key: str = "") -> Message | None:
+                      key: str = "", defer: tuple[type[Message], ...] = ()) -> Message | None:
         try:
-            return decode_one_of(classes, payload)
+            return decode_one_of(classes, payload, defer)
         except DecodeError as exc:
             self.reject(exc.kind, exc.reason, key)
             return None

@@ -164,14 +164,19 @@ class Journal:
 
     def append(self, learner: int, t: int, incarnation: str, rows: np.ndarray) -> None:
         """One insert: rows [n, width] (or one row [width]) of learner's steps t, t + 1, ..., t + n - 1."""
-        n = 1 if rows.ndim == 1 else len(rows)
-        head = BODY.pack(learner, t, n, incarnation.encode()[:16])
-        # The crc runs over the head and then the rows where they lie: no joined copy of the rows.
-        data = memoryview(np.ascontiguousarray(rows)).cast("B")  # type: ignore[arg-type]  # a view, no copy
-        crc = zlib.crc32(data, zlib.crc32(head))
-        self._f.write(crc.to_bytes(4, "little") + head)
-        self._f.write(data)
-        self.bytes += HEAD + rows.nbytes
+        self.append_many([(learner, t, incarnation, rows.reshape(1, -1) if rows.ndim == 1 else rows)])
+
+    def append_many(self, records: list[tuple[int, int, str, np.ndarray]]) -> None:
+        """Inserts (learner, first t, incarnation, rows [n, width]) in their order, one record each, in
+        one call: the replay server appends what one drain of its inbox took."""
+        parts: list[bytes | memoryview] = []
+        for learner, t, incarnation, rows in records:
+            head = BODY.pack(learner, t, len(rows), incarnation.encode()[:16])
+            # The crc runs over the head and then the rows where they lie: no copy of the rows for it.
+            data = memoryview(np.ascontiguousarray(rows)).cast("B")  # type: ignore[arg-type]  # a view
+            parts += (zlib.crc32(data, zlib.crc32(head)).to_bytes(4, "little"), head, data)
+            self.bytes += HEAD + rows.nbytes
+        self._f.writelines(parts)  # each part into the file's buffer: no joined copy of the rows
         self._dirty = True
 
     def maybe_sync(self, now: float) -> bool:

@@ -1,17 +1,20 @@
 """The replay-buffer server: ingests every learner's transitions, answers sample queries.
 
 Zenoh callbacks only enqueue (a slow callback stalls the whole Zenoh session); one worker
-thread owns the buffer, so inserts and samples need no lock and keep their arrival order.
+thread owns the buffer, so inserts and samples need no lock and keep their arrival order. The worker
+takes what waits in bulk: the groups of transitions of one drain are checked, inserted and logged
+together, so that what a message costs beyond its decoding is paid once per drain.
 """
 
 from __future__ import annotations
 
 import ctypes
 import logging
-import queue
 import shutil
 import sys
+import threading
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -19,7 +22,7 @@ import zenoh
 
 from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transition, Transitions
 from proto.envspec import dims_of
-from proto.messages import sample_reply_buffer
+from proto.messages import DecodeError, sample_reply_buffer
 from proto.runtime import EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
 from replay.buffer import RingBuffer, row_of
@@ -32,6 +35,9 @@ log = logging.getLogger("replay")
 MAX_CACHED_REQUESTS = 1024  # distinct (learner, batches, batch_size) requests remembered decoded
 INBOX_MAX = 1 << 16  # messages waiting for the worker thread
 DRAIN_MAX = 256  # messages handled between two rounds of housekeeping (a drain takes milliseconds)
+MAX_CACHED_KEYS = 4096  # transitions keys remembered with the learner id they name
+# What a transitions message brings: learner, incarnation, first t, rows [n, width] in D's layout, its key.
+Pending = tuple[int, str, int, np.ndarray, str]
 # glibc malloc parameters (mallopt(3)): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -49,6 +55,57 @@ def keep_freed_memory(trim: int = 64 << 20, mmap: int = 32 << 20) -> bool:
         return False
 
 
+class Inbox:
+    """What Zenoh's callback threads hand the worker: a deque (one C-level append a message, no lock of
+    ours on the way) and a wake-up only while the worker sleeps. Bounded: with `limit` waiting, a callback
+    waits for room, which holds back Zenoh's delivery and so the publishers (congestion control BLOCK)
+    instead of growing the server's memory without end."""
+
+    def __init__(self, limit: int):
+        self.items: deque = deque()
+        self.limit = limit
+        self._wake = threading.Event()
+        self._idle = False  # the worker is (about to be) asleep on _wake
+        self._room = threading.Condition()
+        self._waiting = 0  # callbacks waiting for room
+        self.closed = False
+
+    def put(self, item: tuple) -> None:
+        items = self.items
+        if len(items) >= self.limit:
+            with self._room:
+                self._waiting += 1
+                while len(items) >= self.limit and not self.closed:
+                    self._room.wait(0.1)
+                self._waiting -= 1
+        items.append(item)
+        if self._idle:  # set after the worker found the deque empty: it re-checks before it sleeps
+            self._wake.set()
+
+    def take(self, most: int, timeout: float) -> list[tuple]:
+        """Up to `most` items in their order, waiting up to `timeout` s for a first one."""
+        items = self.items
+        if not items:
+            self._wake.clear()
+            self._idle = True
+            if not items:
+                self._wake.wait(timeout)
+            self._idle = False
+        taken = [items.popleft() for _ in range(min(len(items), most))]
+        if self._waiting:
+            with self._room:
+                self._room.notify_all()
+        return taken
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def close(self) -> None:
+        with self._room:
+            self.closed = True
+            self._room.notify_all()
+
+
 class ReplayServer:
     def __init__(self, cfg: RunConfig, session: zenoh.Session):
         if not keep_freed_memory():
@@ -62,7 +119,8 @@ class ReplayServer:
         self.rejects = RejectCounter(log)
         # Bounded: a flood makes the Zenoh callbacks wait (back-pressure to the publishers) instead of
         # growing the server's memory without end.
-        self.inbox: queue.Queue = queue.Queue(maxsize=INBOX_MAX)
+        self.inbox = Inbox(INBOX_MAX)
+        self._learner_of_key: dict[str, int | None] = {}
         # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
         self.last: dict[int, tuple[str, int]] = {}
         self.duplicates = 0
@@ -90,10 +148,11 @@ class ReplayServer:
         self.insert_rate = 0.0
         self.sample_rate = 0.0
         self.status_pub = session.declare_publisher(self.keys.replay_status, congestion_control=BLOCK)
+        put = self.inbox.put
         self.decls: list[Any] = [
-            session.declare_subscriber(self.keys.transitions("*"), lambda s: self.inbox.put(("t", s))),
-            session.declare_subscriber(self.keys.control, lambda s: self.inbox.put(("c", s))),
-            session.declare_queryable(self.keys.replay_sample, lambda q: self.inbox.put(("q", q))),
+            session.declare_subscriber(self.keys.transitions("*"), lambda s: put(("t", s))),
+            session.declare_subscriber(self.keys.control, lambda s: put(("c", s))),
+            session.declare_queryable(self.keys.replay_sample, lambda q: put(("q", q))),
         ]
         self.token = session.liveliness().declare_token(self.keys.alive("replay", 0))
 
@@ -109,43 +168,85 @@ class ReplayServer:
                      f"; dropped {rec.dropped} cut short or corrupt" if rec.dropped else "")
 
     # --- handlers, all on the worker thread ------------------------------------------------------
-    def _on_transition(self, sample: zenoh.Sample) -> None:
+    def _learner_of(self, key: str) -> int | None:
+        learner = self._learner_of_key.get(key, -1)
+        if learner == -1:
+            learner = Keys.last_chunk_int(key, 1)
+            if len(self._learner_of_key) < MAX_CACHED_KEYS:
+                self._learner_of_key[key] = learner
+        return learner
+
+    def _on_transition(self, sample: zenoh.Sample) -> Pending | None:
+        """The steps a transitions message brings, in D's row layout, checked but for the values of a
+        group (_insert_groups checks a drain's groups together)."""
         key = str(sample.key_expr)
-        msg = self.rejects.decode_one_of((Transition, Transitions), sample.payload.to_bytes(), key)
+        msg = self.rejects.decode_one_of((Transition, Transitions), sample.payload.to_bytes(), key,
+                                         defer=(Transitions,))
         if msg is None:
-            return
+            return None
         assert isinstance(msg, (Transition, Transitions))
-        if not 0 <= msg.learner < self.cfg.learners or Keys.last_chunk_int(key, 1) != msg.learner:
+        if not 0 <= msg.learner < self.cfg.learners or self._learner_of(key) != msg.learner:
             self.rejects.reject(msg.KIND, f"learner id {msg.learner} outside the run or not its key", key)
-            return
+            return None
         if isinstance(msg, Transitions):
             if msg.rows.shape[1] != self.buffer.width:
                 self.rejects.reject(msg.KIND, f"rows of width {msg.rows.shape[1]}, the buffer's are "
                                     f"{self.buffer.width}", key)
-                return
-            self._insert(msg.learner, msg.incarnation, msg.t, msg.rows)
-            return
+                return None
+            return msg.learner, msg.incarnation, msg.t, msg.rows, key
         if not self.buffer.accepts(msg.obs.shape[0], msg.action.shape[0]):
             self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
                                 f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
-            return
-        self._insert(msg.learner, msg.incarnation, msg.t,
-                     row_of(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)[None])
+            return None
+        return (msg.learner, msg.incarnation, msg.t,
+                row_of(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)[None], key)
 
-    def _insert(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> None:
-        """Learner's steps t, t + 1, ... into D, but those it holds already (the same incarnation, a t not
-        above the last taken: sent again after a lapse); in the log too, as one record."""
+    def _fresh(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> tuple[int, np.ndarray] | None:
+        """Of learner's steps t, t + 1, ... those D does not hold yet (a step of the same incarnation at or
+        below the last taken was sent again after a lapse), with the first one's t; taken as D's now."""
         last = self.last.get(learner)
         skip = max(0, last[1] - t + 1) if last is not None and last[0] == incarnation else 0
         if skip:
             self.duplicates += min(skip, len(rows))
             if skip >= len(rows):
-                return
+                return None
             rows, t = rows[skip:], t + skip
-        self.buffer.add_rows(rows)
         self.last[learner] = (incarnation, t + len(rows) - 1)
-        if self.journal is not None:
-            self.journal.append(learner, t, incarnation, rows)
+        return t, rows
+
+    def _insert_groups(self, groups: list[Pending]) -> None:
+        """A drain's steps into D and the log in their order: the value checks run once on all their rows
+        (each message's again only when that fails, to reject the bad ones alone), D takes the rows in one
+        copy and the log in one write, one record a message."""
+        if not groups:
+            return
+        whole = groups[0][3] if len(groups) == 1 else np.concatenate([g[3] for g in groups])
+        rows: np.ndarray | None = whole
+        try:
+            Transitions.check_rows(whole)
+        except DecodeError:
+            good = []
+            for g in groups:
+                try:
+                    Transitions.check_rows(g[3])
+                    good.append(g)
+                except DecodeError as exc:
+                    self.rejects.reject(exc.kind, exc.reason, g[4])
+            groups, rows = good, None
+        records = []
+        for learner, incarnation, t, group_rows, _ in groups:
+            fresh = self._fresh(learner, incarnation, t, group_rows)
+            if fresh is None or len(fresh[1]) != len(group_rows):
+                rows = None  # some were sent again: D takes each message's fresh rows instead
+            if fresh is not None:
+                records.append((learner, fresh[0], incarnation, fresh[1]))
+        if rows is not None:
+            self.buffer.add_rows(rows)
+        else:
+            for rec in records:
+                self.buffer.add_rows(rec[3])
+        if self.journal is not None and records:
+            self.journal.append_many(records)
 
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
@@ -202,12 +303,9 @@ class ReplayServer:
         if self.journal is not None and self.journal.maybe_sync(now):
             self.synced = dict(self.last)
 
-    def _handle(self, item: tuple) -> None:
-        kind, obj = item
+    def _handle(self, kind: str, obj: Any) -> None:
         try:
-            if kind == "t":
-                self._on_transition(obj)
-            elif kind == "q":
+            if kind == "q":
                 self._on_query(obj)
             else:
                 self._on_control(obj)
@@ -216,13 +314,30 @@ class ReplayServer:
 
     def _drain(self) -> None:
         """What is waiting (up to DRAIN_MAX messages), so that the loop's housekeeping (the log's fsync,
-        snapshots, the chief's presence, the status) runs once per drain instead of once per message."""
+        snapshots, the chief's presence, the status) runs once per drain instead of once per message, and
+        the drain's transitions go into D together. A query or a control message sees D with every
+        transition that arrived before it."""
+        groups: list[Pending] = []
+        for kind, obj in self.inbox.take(DRAIN_MAX, 0.05):
+            if kind == "t":
+                try:
+                    group = self._on_transition(obj)
+                except Exception:  # a message never kills the server
+                    log.exception("error while handling a transitions message")
+                    continue
+                if group is not None:
+                    groups.append(group)
+                continue
+            self._insert(groups)
+            groups = []
+            self._handle(kind, obj)
+        self._insert(groups)
+
+    def _insert(self, groups: list[Pending]) -> None:
         try:
-            self._handle(self.inbox.get(timeout=0.05))
-            for _ in range(DRAIN_MAX - 1):
-                self._handle(self.inbox.get_nowait())
-        except queue.Empty:
-            pass
+            self._insert_groups(groups)
+        except Exception:
+            log.exception("error while inserting %d messages of transitions", len(groups))
 
     def _chief_gone_too_long(self, now: float) -> bool:
         """The chief has been gone for --peer-timeout (asked again: AliveSet.refresh)."""
@@ -252,7 +367,7 @@ class ReplayServer:
                 drain_deadline = now + 10.0
                 log.info("exit requested (%s); expecting %d transitions, have %d", self.exit_msg.reason,
                          self.exit_msg.expected_transitions, self.buffer.inserts)
-            if (self.exit_msg is not None and drain_deadline is not None and self.inbox.empty()
+            if (self.exit_msg is not None and drain_deadline is not None and not self.inbox
                     and (self.buffer.inserts >= self.exit_msg.expected_transitions or now > drain_deadline)):
                 break
             if now >= next_status:
@@ -269,6 +384,7 @@ class ReplayServer:
         return 0
 
     def close(self) -> None:
+        self.inbox.close()
         if self.journal is not None:
             self.journal.close()
         self.chief.undeclare()

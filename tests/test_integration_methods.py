@@ -198,15 +198,14 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
         victim = learner_pid(run, endpoint, 1)
         held = child_pid(victim, "ipe-env")
         if method == "eso":
-            # eso's learners never wait for each other: learner 1 is held back, to be surely behind
-            # learner 0 near the end.
-            held_at = last(0).t
-            os.kill(held, signal.SIGSTOP)
-            obs.wait(lambda: at_least(0, held_at + 300), 120, "learner 0 300 steps ahead")
-            os.kill(held, signal.SIGCONT)
-        # ipe: past the last guide before t_stop (guide 5, t = 2500); eso, drl: 150 steps before t_stop.
-        near = 2500 + 1 if method == "ipe" else t_stop - 150
-        obs.wait(lambda: at_least(0, near), 300, f"learner 0 at t = {near}")
+            # eso's learners never wait for each other, so either may lead: learner 1 is frozen 600 steps
+            # short of its t_stop, however the two are scheduled, and learner 0 goes on to its own.
+            obs.wait(lambda: at_least(1, t_stop - 600), 300, f"learner 1 at t = {t_stop - 600}")
+        else:
+            # ipe: past the last guide before t_stop (guide 5, t = 2500); drl: learner 1 acts a step behind
+            # learner 0's policy, 150 steps before t_stop.
+            near = 2500 + 1 if method == "ipe" else t_stop - 150
+            obs.wait(lambda: at_least(0, near), 300, f"learner 0 at t = {near}")
         os.kill(held, signal.SIGSTOP)  # learner 1 frozen short of its t_stop, its session alive
         obs.wait(lambda: last(0).phase == "done", 120, "learner 0 at its t_stop")
         assert last(0).t == t_stop and last(1).t < t_stop and last(1).phase != "done"

@@ -1,10 +1,12 @@
 """The replay server's insert and sample paths do no work per row in Python and make no copy they should
 not: handling a message of many rows runs exactly the Python lines and the calls one of a single row
-does, and allocates at most the bytes the message itself must hold (counted, not timed)."""
+does, and allocates at most the bytes the message itself must hold (counted, not timed). A drain of many
+messages checks, inserts and logs them together, and still rejects a bad one alone."""
 
 from __future__ import annotations
 
 import sys
+import threading
 import tracemalloc
 from types import SimpleNamespace
 
@@ -14,7 +16,9 @@ from conftest import free_port
 
 from proto import Keys, RunConfig, SampleReply, SampleRequest, Transitions
 from proto.transport import close_session, open_session
-from replay.server import ReplayServer
+from replay.journal import folder_of as journal_folder
+from replay.journal import read as read_log
+from replay.server import Inbox, ReplayServer
 
 RUN = "costs"
 
@@ -56,10 +60,23 @@ class Query:
         raise AssertionError(payload)
 
 
-def _group(srv: ReplayServer, n: int, t: int, incarnation: str) -> bytes:
+def _rows(srv: ReplayServer, n: int, t: int) -> np.ndarray:
     rows = np.random.default_rng(t).standard_normal((n, srv.buffer.width), dtype=np.float32)
     rows[:, -1] = 0.0
-    return Transitions(learner=0, t=t, rows=rows, truncated=np.zeros(n, bool), incarnation=incarnation).encode()
+    return rows
+
+
+def _group(srv: ReplayServer, n: int, t: int, incarnation: str, learner: int = 0,
+           rows: np.ndarray | None = None) -> bytes:
+    rows = _rows(srv, n, t) if rows is None else rows
+    return Transitions(learner=learner, t=t, rows=rows, truncated=np.zeros(len(rows), bool),
+                       incarnation=incarnation).encode()
+
+
+def _handled(srv: ReplayServer, kind: str, obj) -> None:
+    """One message through the worker's path: into the inbox as a Zenoh callback puts it, then a drain."""
+    srv.inbox.put((kind, obj))
+    srv._drain()
 
 
 def _counted(fn) -> tuple[int, int, int]:
@@ -93,10 +110,10 @@ def _counted(fn) -> tuple[int, int, int]:
 
 def test_an_insert_of_many_rows_costs_what_one_row_does_but_its_bytes(server):
     srv = server
-    srv._handle(("t", _sample(_group(srv, 3, 1, "warm"))))  # first use: the decoder's checks made once
+    _handled(srv, "t", _sample(_group(srv, 3, 1, "warm")))  # first use: the decoder's checks made once
     one, many = _group(srv, 1, 10, "a"), _group(srv, 256, 20, "b")
-    c1 = _counted(lambda: srv._handle(("t", _sample(one))))
-    c256 = _counted(lambda: srv._handle(("t", _sample(many))))
+    c1 = _counted(lambda: _handled(srv, "t", _sample(one)))
+    c256 = _counted(lambda: _handled(srv, "t", _sample(many)))
     assert srv.buffer.inserts == 3 + 1 + 256 and srv.rejects.counts == {}
     assert c256[:2] == c1[:2], (f"per-row work in the insert path: (lines, calls) {c1[:2]}"
                                 f" for 1 row, {c256[:2]} for 256")
@@ -111,12 +128,12 @@ def test_a_reply_of_many_rows_costs_what_one_row_does_but_its_bytes(server):
     srv.buffer.add_rows(np.random.default_rng(0).standard_normal((5000, srv.buffer.width), dtype=np.float32))
     requests = {b: SampleRequest(learner=0, batches=1, batch_size=b).encode() for b in (1, 512)}
     for b in requests:  # first use: the request decoded and the reply's head made once per shape
-        srv._handle(("q", Query(requests[b])))
+        _handled(srv, "q", Query(requests[b]))
     got = {}
     for b, req in requests.items():
         srv.buffer._pool_at = 0  # the bulk draw of uniforms refills at the same moment for both
         q = Query(req)
-        got[b] = _counted(lambda q=q: srv._handle(("q", q)))
+        got[b] = _counted(lambda q=q: _handled(srv, "q", q))
         reply = SampleReply.decode(bytes(q.out))
         assert reply.rows.shape == (1, b, srv.buffer.width) and reply.size == 5000
     assert got[512][:2] == got[1][:2], (f"per-row work in the sample path: {got[1][:2]}"
@@ -124,3 +141,74 @@ def test_a_reply_of_many_rows_costs_what_one_row_does_but_its_bytes(server):
     reply_bytes = 512 * srv.buffer.width * 4
     # The reply's buffer, and 16 bytes a row of drawn indices: no copy of the rows besides the gather.
     assert got[512][2] < reply_bytes + 16 * 512 + 16_384, f"{got[512][2]} bytes allocated, {reply_bytes} replied"
+
+
+def test_a_drain_inserts_its_groups_in_order_and_rejects_a_bad_one_alone(server):
+    """Six messages in one drain: two learners' groups, one group sent again in part, one with a NaN and
+    one whose terminated column holds a 2. D and the log take the good steps once each, in arrival order;
+    the two bad groups are rejected with the reason a message decoded alone gets."""
+    srv = server
+    a0, a1, b0 = _rows(srv, 4, 0), _rows(srv, 3, 4), _rows(srv, 5, 100)
+    nan, two = _rows(srv, 2, 7), _rows(srv, 2, 9)
+    nan[1, 3] = np.nan
+    two[0, -1] = 2.0
+    for payload, learner in ((_group(srv, 4, 0, "a", rows=a0), 0), (_group(srv, 5, 0, "b", 1, rows=b0), 1),
+                             (_group(srv, 2, 7, "a", rows=nan), 0),
+                             # steps 2..6 of learner 0: 2 and 3 it has, 4, 5, 6 are new
+                             (_group(srv, 5, 2, "a", rows=np.concatenate([a0[2:], a1])), 0),
+                             (_group(srv, 2, 9, "b", 1, rows=two), 1)):
+        srv.inbox.put(("t", _sample(payload, learner)))
+    assert len(srv.inbox) == 5
+    srv._drain()
+    assert len(srv.inbox) == 0
+    assert srv.rejects.counts == {"transitions": 2}
+    assert srv.buffer.inserts == 4 + 5 + 3 and srv.duplicates == 2
+    assert srv.last == {0: ("a", 6), 1: ("b", 4)}
+    want = np.concatenate([a0, b0, a1])
+    assert srv.buffer.rows[:12].tobytes() == want.tobytes()
+    srv.journal.sync()
+    rec = read_log(journal_folder(srv.cfg), srv.buffer.width)
+    assert rec.rows.tobytes() == want.tobytes()
+    assert rec.learners.tolist() == [0] * 4 + [1] * 5 + [0] * 3
+    assert rec.ts.tolist() == [0, 1, 2, 3, 0, 1, 2, 3, 4, 4, 5, 6]
+
+
+def test_a_query_sees_every_transition_that_arrived_before_it(server):
+    """Groups, a query, then more groups in one drain: the reply is drawn from D with the first groups in,
+    and none of the later ones."""
+    srv = server
+    srv.inbox.put(("t", _sample(_group(srv, 7, 0, "a"))))
+    q = Query(SampleRequest(learner=0, batches=1, batch_size=16).encode())
+    srv.inbox.put(("q", q))
+    srv.inbox.put(("t", _sample(_group(srv, 9, 7, "a"))))
+    srv._drain()
+    assert SampleReply.decode(bytes(q.out)).size == 7 and srv.buffer.size == 16
+
+
+def test_a_full_inbox_holds_its_callbacks_until_the_worker_takes():
+    """Back-pressure: at its limit a put waits (so Zenoh holds back delivery) until a take makes room."""
+    box = Inbox(limit=2)
+    box.put(("t", 0))
+    box.put(("t", 1))
+    done = threading.Event()
+
+    def third():
+        box.put(("t", 2))
+        done.set()
+
+    th = threading.Thread(target=third, daemon=True)
+    th.start()
+    assert not done.wait(0.2), "a put into a full inbox went through"
+    assert box.take(1, 0.0) == [("t", 0)]
+    assert done.wait(10.0), "a put stayed blocked after a take made room"
+    assert box.take(10, 0.0) == [("t", 1), ("t", 2)]
+
+
+def test_an_empty_inbox_wakes_its_worker_at_the_first_put():
+    box = Inbox(limit=8)
+    got: list = []
+    th = threading.Thread(target=lambda: got.extend(box.take(8, 60.0)), daemon=True)
+    th.start()
+    box.put(("q", 1))
+    th.join(10.0)  # the take returns at the put, long before its 60 s
+    assert not th.is_alive() and got == [("q", 1)]

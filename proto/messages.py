@@ -8,6 +8,10 @@ Arrays travel as ``{"dtype": "<f4", "shape": [..], "data": <bytes>}``; a dict of
 parameters) as a map of such. Decoding checks the version, the kind, every field's type, array
 dtype/shape/byte length, and that floats and float arrays are finite. Anything else raises
 :class:`DecodeError`; receivers drop the message and count it (see :class:`RejectCounter`).
+
+The replay server's bulk message, :class:`Transitions`, is first tried with a msgspec decoder whose
+types make the same structural checks in C; what it refuses (or anything it is unsure of) goes the
+general way, which accepts or gives the reason, so that both ways accept exactly the same messages.
 """
 
 from __future__ import annotations
@@ -18,9 +22,10 @@ import math
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, TypeVar
+from typing import Annotated, Any, ClassVar, Literal, TypeVar
 
 import msgpack
+import msgspec
 import numpy as np
 
 SCHEMA_VERSION = 1
@@ -219,7 +224,14 @@ class Message:
 
     @classmethod
     def _decode(cls: type[M], payload: bytes | bytearray) -> M:
-        return cls._from_body(_unpack(cls.KIND, payload))
+        fast = cls._fast(payload, True)
+        return fast if fast is not None else cls._from_body(_unpack(cls.KIND, payload))
+
+    @classmethod
+    def _fast(cls: type[M], payload: bytes | bytearray, values: bool) -> M | None:
+        """The message, by a quicker way that accepts only what _from_body accepts; None where that way
+        does not decide (the general way then does). None for every class but the ones that have one."""
+        return None
 
     @classmethod
     def _from_body(cls: type[M], body: dict, values: bool = True) -> M:
@@ -271,6 +283,10 @@ def decode_one_of(classes: tuple[type[Message], ...], payload: bytes | bytearray
     """The message of whichever of `classes` the payload's kind names, unpacked once; a payload that
     names none of them is a rejection in the name of the first. A class in `defer` comes back with its
     value checks not run: the caller runs them (Message._from_body)."""
+    for c in classes:
+        fast = c._fast(payload, c not in defer)
+        if fast is not None:
+            return fast
     body = _unpack(classes[0].KIND, payload)
     kind = body.get("kind")
     cls = classes[0]
@@ -341,6 +357,40 @@ class Transition(Message):
 
 
 MAX_GROUP = 1024
+
+
+class _WireArray(msgspec.Struct, forbid_unknown_fields=True):
+    """An array as it travels (_enc_array), with the structural checks of _dec_array that types can make."""
+
+    dtype: str
+    shape: Annotated[list[Annotated[int, msgspec.Meta(ge=0)]], msgspec.Meta(max_length=_MAX_DIMS)]
+    data: bytes
+
+    def view(self, kind: str, name: str, finite: bool) -> np.ndarray:
+        dt = _DTYPES.get(self.dtype)
+        if dt is None or len(self.data) != dt.itemsize * math.prod(self.shape):
+            raise DecodeError(kind, f"field {name!r}: a bad dtype or byte length")  # the general way says which
+        arr: np.ndarray = np.ndarray(self.shape, dt, buffer=self.data)
+        if finite:
+            check_finite(kind, name, arr)
+        return arr
+
+
+class _WireTransitions(msgspec.Struct, forbid_unknown_fields=True):
+    """A Transitions message's map. msgspec refuses a bool or a float for an int, a key that is not a
+    string, a field it does not know (the general way ignores one, within msgpack's bounds), trailing
+    bytes; duplicate keys: the last one wins, as in msgpack."""
+
+    v: int
+    kind: Literal["transitions"]
+    learner: int
+    t: int
+    rows: _WireArray
+    truncated: _WireArray
+    incarnation: Annotated[str, msgspec.Meta(max_length=_MAX_STR)] = ""
+
+
+_TRANSITIONS_WIRE = msgspec.msgpack.Decoder(_WireTransitions)
 """Transitions one Transitions message may carry (a learner sends at most learner/experience.py's GROUP_MAX)."""
 
 
@@ -361,6 +411,24 @@ class Transitions(Message):
     @property
     def t_last(self) -> int:
         return self.t + len(self.rows) - 1
+
+    @classmethod
+    def _fast(cls, payload: bytes | bytearray, values: bool) -> Transitions | None:
+        # The replay server decodes thousands of these a second: the map's structure is checked in C.
+        if len(payload) > MAX_PAYLOAD:
+            return None
+        try:
+            w = _TRANSITIONS_WIRE.decode(payload)
+            if w.v != SCHEMA_VERSION:
+                return None
+            msg = cls(learner=w.learner, t=w.t, rows=w.rows.view(cls.KIND, "rows", values),
+                      truncated=w.truncated.view(cls.KIND, "truncated", values), incarnation=w.incarnation)
+            msg.check()
+            if values:
+                msg.check_values()
+        except (msgspec.MsgspecError, DecodeError):
+            return None  # the general way gives the reason
+        return msg
 
     def check(self) -> None:
         r = self.rows

@@ -31,6 +31,7 @@ import numpy as np
 from proto.messages import MAX_GROUP
 
 log = logging.getLogger("replay")
+WRITE_BUFFER = 1 << 20
 BODY = struct.Struct("<iqi16s")  # learner, first t, n, incarnation; the crc32 before it, the rows after it
 HEAD = 4 + BODY.size
 SYNC_S = 1.0
@@ -152,7 +153,7 @@ class Journal:
             (folder / "meta.json").write_text(json.dumps(meta))
         existing = _segments(folder)
         self.segment = existing[-1][0] + 1 if existing else 0
-        self._f = open(self._path(self.segment), "ab")
+        self._f = self._open(self.segment)
         self._dirty = False
         self._synced_at = time.monotonic()
         self.bytes = 0
@@ -161,6 +162,11 @@ class Journal:
 
     def _path(self, n: int) -> Path:
         return self.folder / f"{n:08d}.log"
+
+    def _open(self, n: int):
+        # A buffer of many records: a drain's records go to the kernel in a few writes, not one a record
+        # (what is buffered is as far from the disk as what is written and not yet fsynced).
+        return open(self._path(n), "ab", buffering=WRITE_BUFFER)
 
     def append(self, learner: int, t: int, incarnation: str, rows: np.ndarray) -> None:
         """One insert: rows [n, width] (or one row [width]) of learner's steps t, t + 1, ..., t + n - 1."""
@@ -201,7 +207,7 @@ class Journal:
         self.sync()
         self._f.close()
         self.segment += 1
-        self._f = open(self._path(self.segment), "ab")
+        self._f = self._open(self.segment)
         return self.segment
 
     def compact(self, first_kept: int) -> int:

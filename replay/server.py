@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import queue
 import shutil
 import sys
 import threading
 import time
-from collections import deque
 from typing import Any
 
 import numpy as np
@@ -56,49 +56,42 @@ def keep_freed_memory(trim: int = 64 << 20, mmap: int = 32 << 20) -> bool:
 
 
 class Inbox:
-    """What Zenoh's callback threads hand the worker: a deque (one C-level append a message, no lock of
-    ours on the way) and a wake-up only while the worker sleeps. Bounded: with `limit` waiting, a callback
-    waits for room, which holds back Zenoh's delivery and so the publishers (congestion control BLOCK)
-    instead of growing the server's memory without end."""
+    """What Zenoh's callback threads hand the worker: a queue.SimpleQueue (C-level puts, takes and wake-up,
+    no lock of ours on the way). Bounded: with `limit` waiting, a callback waits for room, which holds back
+    Zenoh's delivery and so the publishers (congestion control BLOCK) instead of growing the server's
+    memory without end."""
 
     def __init__(self, limit: int):
-        self.items: deque = deque()
+        self._q: queue.SimpleQueue = queue.SimpleQueue()
         self.limit = limit
-        self._wake = threading.Event()
-        self._idle = False  # the worker is (about to be) asleep on _wake
         self._room = threading.Condition()
         self._waiting = 0  # callbacks waiting for room
         self.closed = False
 
     def put(self, item: tuple) -> None:
-        items = self.items
-        if len(items) >= self.limit:
+        if self._q.qsize() >= self.limit:
             with self._room:
                 self._waiting += 1
-                while len(items) >= self.limit and not self.closed:
+                while self._q.qsize() >= self.limit and not self.closed:
                     self._room.wait(0.1)
                 self._waiting -= 1
-        items.append(item)
-        if self._idle:  # set after the worker found the deque empty: it re-checks before it sleeps
-            self._wake.set()
+        self._q.put(item)
 
     def take(self, most: int, timeout: float) -> list[tuple]:
-        """Up to `most` items in their order, waiting up to `timeout` s for a first one."""
-        items = self.items
-        if not items:
-            self._wake.clear()
-            self._idle = True
-            if not items:
-                self._wake.wait(timeout)
-            self._idle = False
-        taken = [items.popleft() for _ in range(min(len(items), most))]
+        """Up to `most` items in their order, waiting up to `timeout` s for a first one (one taker)."""
+        q = self._q
+        try:
+            taken = [q.get(timeout=timeout)]
+        except queue.Empty:
+            return []
+        taken += [q.get_nowait() for _ in range(min(q.qsize(), most - 1))]
         if self._waiting:
             with self._room:
                 self._room.notify_all()
         return taken
 
     def __len__(self) -> int:
-        return len(self.items)
+        return self._q.qsize()
 
     def close(self) -> None:
         with self._room:

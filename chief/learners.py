@@ -57,11 +57,15 @@ class LearnerView:
         before = [inc for inc in self.starts if inc != incarnation]
         if not before:
             return
-        self._took_up_to(max(before, key=lambda inc: self.starts[inc] + self.steps[inc]), at)
+        writer = max(before, key=lambda inc: self.starts[inc] + self.steps[inc])  # the checkpoint's
+        self._took_up_to(writer, at)
         for inc in before:
-            # D owes none of its steps from `at` on, and none it never took: an incarnation that died
-            # before the checkpoint's own began (killed before its first checkpoint) owes what it took.
-            cap = max(0, min(at - self.starts[inc], self.steps[inc]))
+            # D owes none of its steps from `at` on. The checkpoint's incarnation owes those before it
+            # (what it had not sent is in the checkpoint, which the successor sends); one that died before
+            # that one began (killed before its first checkpoint) owes what it sent, not what it took:
+            # the steps of its group being gathered died with it.
+            owed = self.steps[inc] if inc == writer else min(self.steps[inc], self.sent.get(inc, 0))
+            cap = max(0, min(at - self.starts[inc], owed))
             self.caps[inc] = min(self.caps.get(inc, cap), cap)
 
     def _took_up_to(self, incarnation: str, t: int) -> None:

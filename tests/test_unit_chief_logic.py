@@ -312,23 +312,30 @@ def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_c
     assert w.caps == {"A": 350, "B": 0} and w.promised() == 350
 
 
-def test_an_incarnation_killed_before_any_checkpoint_owes_only_what_it_took():
-    # A took 336 steps and died before its first checkpoint; B started again from t = 0 (the run was
-    # still at guide 0), checkpointed at 2000 and died at 3670; C went on from B's checkpoint. D owes
-    # A's 336 (it sent them), B's up to 2000, and C's own: not 2000 of A's (seen in a chaos run).
+@pytest.mark.parametrize("a_took, a_sent, b_took, b_held, c_took", [
+    # A took 336 steps and died before its first checkpoint; B started again from t = 0 (the run was still
+    # at guide 0), checkpointed at 2000 and died at 3670; C went on from B's checkpoint. D owes A's 336
+    # (it sent them), B's up to 3670, and C's own: not 2000 of A's (seen in a chaos run).
+    (336, 336, 3600, 3670, 1000),
+    # Another chaos run: A had sent 314 of its 322 steps when it was killed, the last 8 in the group it was
+    # gathering (sent every 50 ms). D owes A's 314, not the 8 that no process sent (B took those time
+    # steps again).
+    (322, 314, 3102, 3102, 12526),
+])
+def test_an_incarnation_killed_before_any_checkpoint_owes_what_it_sent(a_took, a_sent, b_took, b_held, c_took):
     import collections
 
     from chief.learners import LearnerView
 
     v = LearnerView(recent=collections.deque(maxlen=10))
-    v.count("A", 336, 336)
-    v.sent["A"] = 336
-    v.count("B", 3600, 3600)
-    v.sent["B"] = 3600
+    v.count("A", a_took, a_took)
+    v.sent["A"] = a_sent
+    v.count("B", b_took, b_took)
+    v.sent["B"] = b_took - 5
     v.count("C", 0, 2000)
     v.resumed("C", 2000)
-    v.held("B", 3670)
-    assert v.caps == {"A": 336, "B": 3670} and v.steps == {"A": 336, "B": 3670, "C": 0}
-    v.count("C", 1000, 3000)
-    v.sent["C"] = 1000
-    assert v.promised() == 336 + 3670 + 1000
+    v.held("B", b_held)
+    assert v.caps == {"A": a_sent, "B": b_held} and v.steps == {"A": a_took, "B": b_held, "C": 0}
+    v.count("C", c_took, 2000 + c_took)
+    v.sent["C"] = c_took
+    assert v.promised() == a_sent + b_held + c_took

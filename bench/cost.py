@@ -215,7 +215,30 @@ def markdown(res: dict) -> str:
         out.append(f"| {r['kind']} | {r['code']} ({r['commit']}) | {what} | {r['cpu_us_per_message']:.1f} "
                    f"{r['all_us']} | {per_t} | {'' if r['code'] == 'bare' or ratio is None else f'{ratio:.2f}'} "
                    f"| {rate} |")
-    return "\n".join(out) + "\n"
+    return "\n".join(out) + "\n" + verdicts(s, bare)
+
+
+TARGETS = {"insert": 2.0, "sample": 1.5}  # server CPU a message at most this many times the bare endpoint's
+MIN_INSERTS_S = 50_000  # transitions a second from one client
+
+
+def verdicts(s: list[dict], bare: dict) -> str:
+    """Each target, met or missed by how much, from the medians of `summary`."""
+    out = []
+    for r in sorted(s, key=lambda r: (r["kind"], r["group"])):
+        b = bare.get((r["kind"], r["group"]))
+        if r["code"] != "after" or not b or (r["kind"] == "insert" and not r["group"]):
+            continue
+        ratio, target = r["cpu_us_per_message"] / b, TARGETS[r["kind"]]
+        what = (f"an insert message of {r['group']} transitions" if r["kind"] == "insert"
+                else f"a request of {r['group']} mini-batch{'es' if r['group'] > 1 else ''} of {BATCH}")
+        out.append(f"- {what}: {ratio:.2f}x the bare endpoint's, target at most {target:g}x: "
+                   + ("met" if ratio <= target else f"**missed**, by {ratio / target:.1f}x"))
+    rates = [r["transitions_per_s"] for r in s if r["kind"] == "insert" and r["code"] == "after"]
+    if rates:
+        out.append(f"- inserts from one client: {max(rates):,.0f} transitions/s at most, target at least "
+                   f"{MIN_INSERTS_S:,}: {'met' if max(rates) >= MIN_INSERTS_S else '**missed**'}")
+    return ("\nAgainst the targets:\n" + "\n".join(out) + "\n") if out else ""
 
 
 def main() -> None:

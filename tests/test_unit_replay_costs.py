@@ -212,3 +212,18 @@ def test_an_empty_inbox_wakes_its_worker_at_the_first_put():
     box.put(("q", 1))
     th.join(10.0)  # the take returns at the put, long before its 60 s
     assert not th.is_alive() and got == [("q", 1)]
+
+
+def test_the_cost_table_says_which_target_each_row_meets_and_by_how_much_it_misses():
+    from bench.cost import verdicts
+
+    rows = [{"kind": "insert", "code": "after", "group": 16, "cpu_us_per_message": 35.0, "transitions_per_s": 4.11e5},
+            {"kind": "insert", "code": "after", "group": 0, "cpu_us_per_message": 144.5, "transitions_per_s": 6.7e3},
+            {"kind": "sample", "code": "after", "group": 1, "cpu_us_per_message": 360.0},
+            {"kind": "sample", "code": "before", "group": 1, "cpu_us_per_message": 510.0}]
+    bare = {("insert", 16): 5.0, ("insert", 0): 3.5, ("sample", 1): 240.0}
+    assert verdicts(rows, bare).splitlines() == [
+        "", "Against the targets:",
+        "- an insert message of 16 transitions: 7.00x the bare endpoint's, target at most 2x: **missed**, by 3.5x",
+        "- a request of 1 mini-batch of 100: 1.50x the bare endpoint's, target at most 1.5x: met",
+        "- inserts from one client: 411,000 transitions/s at most, target at least 50,000: met"]

@@ -13,6 +13,7 @@ import pytest
 from conftest import ROOT, children, evaluator_pid, finish, learner_pid, pids_of, wait_gone
 
 from chief.logic import update_beta
+from learner.experience import GROUP_MAX
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
@@ -166,7 +167,14 @@ def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
     for s in statuses + obs.learners[0]:
         sent[(s.learner, s.incarnation)] = max(sent.get((s.learner, s.incarnation), 0), s.transitions_sent)
     assert last.env_steps >= budget
-    assert final.inserts == final.size >= max(sum(sent.values()), budget)
+    assert final.inserts == final.size >= sum(sent.values())
+    # Every step the chief counted is in D but the group the killed process was gathering, as its last
+    # status had it: the new process joined from a guide and does not take those steps again (README,
+    # "Faults one after another": a learner's steps not sent yet, at most a group).
+    killed = [s for s in statuses if s.incarnation == first][-1]
+    unsent = killed.env_steps - killed.transitions_sent
+    assert 0 <= unsent < GROUP_MAX
+    assert final.size >= last.env_steps - unsent
 
 
 def test_asynchronous_mode_runs_to_its_budget(observed_run):

@@ -76,8 +76,13 @@ def _dec_array(kind: str, name: str, obj: Any, finite: bool) -> np.ndarray:
         raise DecodeError(kind, f"field {name!r} has a bad shape {shape!r}")
     if not isinstance(data, bytes):
         raise DecodeError(kind, f"field {name!r} data is not bytes")
+    return _view(kind, name, dt, shape, data, finite)
+
+
+def _view(kind: str, name: str, dt: np.dtype, shape: list[int], data: bytes, finite: bool) -> np.ndarray:
+    """The array of `data`, once its type checks are made: its byte length, and its finiteness (`finite`)."""
     if len(data) != dt.itemsize * math.prod(shape):
-        raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dtype}")
+        raise DecodeError(kind, f"field {name!r}: {len(data)} bytes do not fill shape {shape} of {dt.str}")
     # Zero-copy view on the received bytes (read-only); consumers copy only where they must.
     arr: np.ndarray = np.ndarray(shape, dt, buffer=data)
     if finite:
@@ -357,6 +362,7 @@ class Transition(Message):
 
 
 MAX_GROUP = 1024
+"""Transitions one Transitions message may carry (a learner sends at most learner/experience.py's GROUP_MAX)."""
 
 
 class _WireArray(msgspec.Struct, forbid_unknown_fields=True):
@@ -368,12 +374,9 @@ class _WireArray(msgspec.Struct, forbid_unknown_fields=True):
 
     def view(self, kind: str, name: str, finite: bool) -> np.ndarray:
         dt = _DTYPES.get(self.dtype)
-        if dt is None or len(self.data) != dt.itemsize * math.prod(self.shape):
-            raise DecodeError(kind, f"field {name!r}: a bad dtype or byte length")  # the general way says which
-        arr: np.ndarray = np.ndarray(self.shape, dt, buffer=self.data)
-        if finite:
-            check_finite(kind, name, arr)
-        return arr
+        if dt is None:
+            raise DecodeError(kind, f"field {name!r} has unsupported dtype {self.dtype!r}")
+        return _view(kind, name, dt, self.shape, self.data, finite)
 
 
 class _WireTransitions(msgspec.Struct, forbid_unknown_fields=True):
@@ -391,7 +394,6 @@ class _WireTransitions(msgspec.Struct, forbid_unknown_fields=True):
 
 
 _TRANSITIONS_WIRE = msgspec.msgpack.Decoder(_WireTransitions)
-"""Transitions one Transitions message may carry (a learner sends at most learner/experience.py's GROUP_MAX)."""
 
 
 @dataclass

@@ -39,23 +39,40 @@ class Curve:
             return self._resumed_best
         return max(e.mean_return for e in self.evals[max(self.evals)].values())
 
+    def _got(self, i: int) -> set[int]:
+        """The indices whose result from learner i this chief can still write or has written: the rows it
+        wrote (a restored chief's too) and the results it holds."""
+        return self.written | {idx for idx, ev in self.evals.items() if i in ev}
+
+    def _owed_by(self, i: int) -> int:
+        """Results of learner i its status announces (every index up to its newest published one, from the
+        first the chief heard of) that this chief does not hold."""
+        v = self.learners.view[i]
+        last = v.status.eval_index if v.status is not None else 0
+        got = self._got(i)
+        if last <= 0 or last in got:
+            return 0
+        first = min([k for k in v.evals if k <= last] or [last])
+        return last - first + 1 - sum(1 for k in got if first <= k <= last)
+
     def owed(self) -> int:
-        """Evaluations the learners' statuses say they published that have not arrived yet."""
-        owed = 0
-        for i, v in self.learners.view.items():
-            if v.status is not None:
-                got = sum(1 for idx in self.evals if i in self.evals[idx])
-                owed += max(0, v.status.evals - got)
-        return owed
+        """Evaluation results the learners' statuses say they published that have not arrived yet.
+
+        Indices, not counts: a restored learner sends its last results again and counts only what it
+        evaluates itself, and a restored chief holds only what came after its restart."""
+        return sum(self._owed_by(i) for i in self.learners.view)
 
     def _row_ready(self, idx: int, live: set[int]) -> bool:
         """Every evaluating learner has published evaluation idx, gone past it, or cannot publish it:
-        gone, or done with every evaluation its status promised delivered."""
+        gone, or done with every evaluation its status announced delivered."""
         for i in self.evaluators:
-            v = self.learners.view[i]
-            if i not in live or (v.evals and max(v.evals) >= idx):
+            if i in self.evals[idx] or i not in live:
                 continue
-            if not v.done or v.status is None or len(v.evals) < v.status.evals:
+            got = {k for k, ev in self.evals.items() if i in ev}
+            if got and max(got) > idx:  # results go out in index order: idx will not come from i
+                continue
+            v = self.learners.view[i]
+            if not v.done or self._owed_by(i):
                 return False
         return True
 

@@ -375,6 +375,7 @@ class LearnerCore:
                              updates=self.algo.updates, last_reward=self.d.books.last_reward,
                              guide_period=self.guide.period if self.guide is not None else -1,
                              last_eval=evals.last if evals else None, evals=evals.published if evals else 0,
+                             eval_index=evals.published_index if evals else 0,
                              update_s=self.stats.update_s, phase=phase, incarnation=incarnation,
                              **{"updates_per_s": 0.0, "steps_per_s": 0.0, "transitions_sent": self.d.env_steps, **more})
 

@@ -168,6 +168,7 @@ class Evaluations:
         self.publisher = publisher  # learner/<i>/eval
         self.index = 0
         self.published = 0
+        self.published_index = 0  # the newest index published, by this process or a predecessor it resumed
         self.last: float | None = None  # the last published mean return
         self._jobs: dict[int, EvalJob] = {}  # evaluations in flight: their phi travels with the result
         # The last results sent: published again when the chief comes back (what it missed while it was
@@ -188,6 +189,7 @@ class Evaluations:
         self._recent.append(payload)
         self.last = mean
         self.published += 1
+        self.published_index = max(self.published_index, done.index)
         log.info("evaluation %d at t = %d: mean return %.1f over %d episodes", done.index, done.t, mean,
                  len(done.returns))
 
@@ -204,11 +206,17 @@ class Evaluations:
         (the chief may have stopped before it wrote their row)."""
         return {"index": self.index, "last": self.last, "in_flight": [dataclasses.asdict(j) for j in
                                                                         self._jobs.values()],
-                "recent": list(self._recent)}
+                "recent": list(self._recent), "published_index": self.published_index}
 
     def load_state_dict(self, state: dict) -> None:
+        from proto import EvalResult
+
         self.index, self.last = state["index"], state["last"]
-        self._restored = ([EvalJob(**j) for j in state.get("in_flight", [])], list(state.get("recent", [])))
+        recent = list(state.get("recent", []))
+        self._restored = ([EvalJob(**j) for j in state.get("in_flight", [])], recent)
+        # A checkpoint written before the field: the newest of the results it kept.
+        newest = max((EvalResult.decode(p).index for p in recent), default=0)
+        self.published_index = state.get("published_index", newest)
 
     def resume(self) -> None:
         """A restored learner, once its chief is there: the last results again and the evaluations that
@@ -238,6 +246,7 @@ class Evaluations:
         if self.process is not None and self.process.alive:
             self.process.submit(job)
         else:
+            self.collect()  # what a dead process still owed goes out first: results in index order
             self._inline(job)
 
     def _inline(self, job: EvalJob) -> None:

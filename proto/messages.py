@@ -623,7 +623,11 @@ class LearnerStatus(Message):
     rejected: dict[str, int] = field(default_factory=dict)
     """Malformed messages this learner dropped, per kind."""
     evals: int = 0
-    """Evaluation results this process has published: the chief waits for them before it writes the curve."""
+    """Evaluation results this process has published (results sent again not counted)."""
+    eval_index: int = 0
+    """The index of the newest evaluation result this learner has published (0: none), kept across its
+    restarts. Results go out in index order: a chief that holds this one holds every one it announces, and
+    waits for it before it writes the curve's last rows."""
     update_s: float = 0.0
     """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
     resumed_at: int = -1

@@ -187,8 +187,15 @@ def test_a_checkpoint_keeps_the_evaluation_in_flight_and_the_last_results():
         for p in actor.parameters():
             p.add_(1.0)
     restored, resent = _evaluations(None, actor)
-    restored.load_state_dict(torch.load(io.BytesIO(buf.getvalue()), weights_only=False))
+    state = torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
+    restored.load_state_dict(state)
     assert resent.payloads == []  # nothing before resume() (the learner's chief is not heard yet)
+    # Its status announces its predecessor's newest result (the chief waits for what is announced);
+    # a checkpoint from before the field gives the newest of the results it kept.
+    assert restored.published_index == 1
+    legacy, _ = _evaluations(None, actor)
+    legacy.load_state_dict({k: v for k, v in state.items() if k != "published_index"})
+    assert legacy.published_index == 1
     restored.resume()
     got = [EvalResult.decode(p) for p in resent.payloads]
     assert [(r.index, r.t) for r in got] == [(1, 200), (2, 400)]
@@ -196,4 +203,5 @@ def test_a_checkpoint_keeps_the_evaluation_in_flight_and_the_last_results():
     frozen = _policy(12)
     assert got[1].returns == _inline(frozen, 50 + 1000 * 2)  # phi of t = 400, not the one restored
     assert (restored.index, restored.last) == (2, got[1].mean_return)
+    assert (restored.published, restored.published_index) == (1, 2)  # sent again: not counted as published
 

@@ -1,0 +1,123 @@
+"""The chief's curve (chief/curve.py): which evaluations it waits for before it writes a row, by index.
+
+Each Zenoh subscription calls back on a thread of its own, so a learner's final status can reach the
+chief before the evaluation result it published just before; and a restored learner sends its last
+results again, which its count of results published leaves out."""
+
+from __future__ import annotations
+
+from chief.curve import Curve
+from chief.learners import Learners
+from chief.records import RunRecords
+from proto import EvalResult, LearnerStatus
+
+
+class _Alive:
+    """The live ids, as the chief's AliveSet gives them (a fake: this tests one class)."""
+
+    def __init__(self, ids: set[int]):
+        self.ids = ids
+
+    def snapshot(self) -> set[int]:
+        return set(self.ids)
+
+    def refresh(self) -> None:
+        pass
+
+    def undeclare(self) -> None:
+        pass
+
+
+def _curve(tmp_path, n: int = 1) -> tuple[Curve, Learners, RunRecords]:
+    learners = Learners(n, 10, _Alive(set(range(n))))
+    records = RunRecords(tmp_path, n)
+    return Curve(learners, set(range(n)), records), learners, records
+
+
+def _status(i: int, t: int, phase: str, evals: int, eval_index: int) -> LearnerStatus:
+    return LearnerStatus(learner=i, t=t, env_steps=t, episodes=0, updates=0, updates_per_s=0.0, steps_per_s=0.0,
+                         transitions_sent=t, guide_period=-1, phase=phase, incarnation="a", evals=evals,
+                         eval_index=eval_index)
+
+
+def _eval(i: int, index: int, mean: float) -> EvalResult:
+    return EvalResult(learner=i, index=index, t=300 * index, env_steps=300 * index, mean_return=mean,
+                      returns=[mean])
+
+
+def _rows(tmp_path) -> list[list[str]]:
+    return [line.split(",") for line in (tmp_path / "curve.csv").read_text().splitlines()[1:]]
+
+
+def test_a_final_status_ahead_of_its_evaluation_holds_the_last_row(tmp_path):
+    curve, learners, records = _curve(tmp_path)
+    for k in (1, 2, 3):
+        curve.add(0, _eval(0, k, 10.0 * k))
+    # "done" with evaluation 4 published, its result not here yet: the chief waits for it.
+    learners.status(0, _status(0, 1200, "done", evals=4, eval_index=4))
+    curve.write()
+    assert [r[0] for r in _rows(tmp_path)] == ["1", "2", "3"]
+    assert curve.owed() == 1
+    curve.add(0, _eval(0, 4, 60.5))
+    assert curve.owed() == 0
+    curve.write()
+    records.close()
+    assert [(r[0], r[2]) for r in _rows(tmp_path)] == [("1", "10.0"), ("2", "20.0"), ("3", "30.0"), ("4", "60.5")]
+
+
+def test_a_restored_learners_results_sent_again_do_not_stand_for_a_new_one(tmp_path):
+    # Restored after evaluation 1: it sends 1 again, then publishes 2, 3 and 4 (evals counts these 3).
+    curve, learners, records = _curve(tmp_path)
+    for k in (1, 2, 3):
+        curve.add(0, _eval(0, k, 10.0 * k))
+    learners.status(0, _status(0, 1200, "done", evals=3, eval_index=4))
+    assert curve.owed() == 1  # a count would say 3 of 3 are here
+    curve.write()
+    assert len(_rows(tmp_path)) == 3
+    curve.add(0, _eval(0, 4, 40.0))
+    curve.write()
+    records.close()
+    assert [r[0] for r in _rows(tmp_path)] == ["1", "2", "3", "4"]
+
+
+def test_a_restored_chief_counts_the_rows_it_wrote_as_held(tmp_path):
+    # Rows 1-3 were written before the chief's restart; the learner sends 3 again and then 4.
+    curve, learners, records = _curve(tmp_path)
+    curve.resume([["1", "300", "10.0", "10.0"], ["2", "600", "20.0", "20.0"], ["3", "900", "30.0", "30.0"]])
+    learners.view[0].evals = {1: 10.0, 2: 20.0, 3: 30.0}  # as its checkpoint restored them
+    learners.status(0, _status(0, 1200, "done", evals=1, eval_index=4))
+    assert curve.owed() == 1
+    curve.add(0, _eval(0, 3, 30.0))
+    curve.write()
+    assert _rows(tmp_path) == []  # 3 was written by its predecessor; 4 is still on its way
+    curve.add(0, _eval(0, 4, 40.0))
+    assert curve.owed() == 0
+    curve.write()
+    records.close()
+    assert [r[0] for r in _rows(tmp_path)] == ["4"]
+
+
+def test_a_row_waits_for_every_live_learner_and_not_for_one_past_it(tmp_path):
+    curve, learners, records = _curve(tmp_path, n=2)
+    curve.add(0, _eval(0, 1, 5.0))
+    learners.status(1, _status(1, 200, "run", evals=0, eval_index=0))
+    curve.write()
+    assert _rows(tmp_path) == []  # learner 1 is alive and short of evaluation 1
+    curve.add(1, _eval(1, 2, 7.0))  # learner 1 went past 1 (it joined late): row 1 goes without it
+    curve.write()
+    assert [r[0] for r in _rows(tmp_path)] == ["1"]
+    assert _rows(tmp_path)[0][3:] == ["5.0", ""]
+    # Row 2 waits for learner 0, alive and running; once it is gone, row 2 goes without it.
+    learners.alive.ids = {1}
+    curve.write()
+    records.close()
+    assert [r[0] for r in _rows(tmp_path)] == ["1", "2"]
+
+
+def test_a_hostile_index_in_a_status_costs_nothing(tmp_path):
+    curve, learners, _ = _curve(tmp_path)
+    curve.add(0, _eval(0, 1, 5.0))
+    learners.status(0, _status(0, 300, "done", evals=1, eval_index=10**18))
+    assert curve.owed() == 10**18 - 1  # counted, not enumerated
+    learners.status(0, _status(0, 300, "done", evals=1, eval_index=-7))
+    assert curve.owed() == 0

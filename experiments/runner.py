@@ -61,8 +61,17 @@ def commit_of(root: Path = ROOT) -> str:
 
 def _die_with_parent() -> None:
     """In the child before exec: SIGINT when the runner dies, so that local.sh stops its run
-    (PR_SET_PDEATHSIG survives exec; local.sh traps INT and stops every process it started)."""
+    (PR_SET_PDEATHSIG survives exec; local.sh traps INT and stops every process it started).
+
+    Its new session takes the runner's nice value: with Linux's autogroup scheduling a session is a
+    scheduling group of its own, which competes with the others at its group's nice (0 when new), so
+    `nice -n 19` on the runner alone would leave its runs level with everything else on the machine."""
     os.setsid()
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(os.nice(0)))
+    except OSError:  # no autogroup in this kernel (or not Linux): nice alone is what counts there
+        pass
     try:
         ctypes.CDLL(None).prctl(1, signal.SIGINT)  # PR_SET_PDEATHSIG = 1
     except (OSError, AttributeError):

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
 import textwrap
 from pathlib import Path
 
@@ -217,3 +220,18 @@ def test_the_committed_report_is_what_its_files_rebuild(tmp_path):
                                          "Hopper-v5-improvement.png"}
     for p in written:
         assert p.read_bytes() == (src / p.name).read_bytes(), f"{p.name} differs from the committed one"
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="a kernel without autogroup scheduling")
+def test_a_runs_session_keeps_the_runners_nice_value():
+    """`nice -n 19 python -m experiments run`: each run starts a session of its own, which with autogroup
+    scheduling is a scheduling group of its own; it takes the runner's nice, not the new group's 0."""
+    code = ("import os, subprocess\n"
+            "from experiments.runner import _die_with_parent\n"
+            "os.nice(7)\n"
+            "print(subprocess.run(['cat', '/proc/self/autogroup'], preexec_fn=_die_with_parent,\n"
+            "                     capture_output=True, text=True, check=True).stdout.strip())\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-2:] == ["nice", "7"], out.stdout

@@ -160,7 +160,8 @@ class Chief:
                 core.learners.alive.refresh()
                 next_refresh = time.monotonic() + REFRESH_S
             if core.phase == "start":
-                core.start()
+                if core.start():
+                    self.save()  # a chief killed before its first period step goes on from here, curve kept
             elif core.phase == "run":
                 rows = core.period_steps()
                 for row in rows:

@@ -79,6 +79,31 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     assert "promised transitions arrived" not in replay_log
 
 
+def test_a_chief_killed_before_its_first_period_step_goes_on_from_the_start(tmp_path, endpoint, observed_run):
+    # The chief checkpoints when guide 0 is out, not only at period steps: one killed before the first
+    # (here at t = 2000 of 3000) is restored, and keeps the curve rows it wrote; a fresh one would
+    # write curve.csv anew and count its learners' steps from 0.
+    run, n, budget = "it-early-chief", 2, 6000
+    p, obs = observed_run(run, n, budget, *CHECKPOINTS, "--period", "2000", "--eval-every", "500")
+    folder = tmp_path / run
+    curve = folder / "curve.csv"
+    obs.wait(lambda: curve.exists() and len(curve.read_text().splitlines()) >= 3, 240, "two curve rows")
+    marker = json.loads((folder / "checkpoints" / "chief" / "complete.json").read_text())
+    before = curve.read_text().splitlines()
+    assert marker["period"] == 0 and not (folder / "periods.jsonl").read_text().strip()
+    pid = _one(pids_of(run, endpoint, "-m chief"))
+    os.kill(pid, signal.SIGKILL)
+    wait_gone(pid, 10)
+    code, out = finish(p, timeout=600)
+    assert code == 0, out[-4000:]
+    assert "chief exited with -9; starting it again from its checkpoint" in out, out[-4000:]
+    assert "resumed run it-early-chief from its checkpoint at period 0" in (folder / "chief.log").read_text()
+    done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+    assert budget <= done < budget + n, out[-2000:]
+    curve_is_continuous(folder, done)
+    assert curve.read_text().splitlines()[:len(before)] == before
+
+
 def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_twice(tmp_path, endpoint,
                                                                                      observed_run, procs,
                                                                                      observer_factory, capsys):

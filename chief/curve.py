@@ -64,7 +64,11 @@ class Curve:
 
     def _row_ready(self, idx: int, live: set[int]) -> bool:
         """Every evaluating learner has published evaluation idx, gone past it, or cannot publish it:
-        gone, or done with every evaluation its status announced delivered."""
+        gone, or done with every evaluation its status announced delivered; and every live learner has
+        said how far it is (a chief restored from the run's start knows none yet: a row's environment
+        steps would count from 0)."""
+        if any(self.learners.view[i].status is None for i in live if i in self.learners.view):
+            return False
         for i in self.evaluators:
             if i in self.evals[idx] or i not in live:
                 continue

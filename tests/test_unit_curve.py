@@ -100,6 +100,7 @@ def test_a_restored_chief_counts_the_rows_it_wrote_as_held(tmp_path):
 def test_a_row_waits_for_every_live_learner_and_not_for_one_past_it(tmp_path):
     curve, learners, records = _curve(tmp_path, n=2)
     curve.add(0, _eval(0, 1, 5.0))
+    learners.status(0, _status(0, 300, "run", evals=1, eval_index=1))
     learners.status(1, _status(1, 200, "run", evals=0, eval_index=0))
     curve.write()
     assert _rows(tmp_path) == []  # learner 1 is alive and short of evaluation 1
@@ -121,3 +122,20 @@ def test_a_hostile_index_in_a_status_costs_nothing(tmp_path):
     assert curve.owed() == 10**18 - 1  # counted, not enumerated
     learners.status(0, _status(0, 300, "done", evals=1, eval_index=-7))
     assert curve.owed() == 0
+
+
+def test_a_row_waits_until_every_live_learner_has_said_how_far_it_is(tmp_path):
+    # A chief restored from its checkpoint at the run's start knows no learner's incarnation yet: an
+    # evaluation result that comes before the learners' statuses must not make a row of 0 env steps.
+    curve, learners, records = _curve(tmp_path, n=2)
+    curve.add(0, _eval(0, 1, 5.0))
+    curve.add(1, _eval(1, 1, 6.0))
+    curve.write()
+    assert _rows(tmp_path) == []
+    learners.status(0, _status(0, 400, "run", evals=1, eval_index=1))
+    curve.write()
+    assert _rows(tmp_path) == []  # learner 1 not heard yet
+    learners.status(1, _status(1, 400, "run", evals=1, eval_index=1))
+    curve.write()
+    records.close()
+    assert _rows(tmp_path) == [["1", "600", "6.0", "5.0", "6.0"]]  # both at t = 300 of their counts

@@ -282,10 +282,16 @@ class ReplayServer:
                             insert_rate=self.insert_rate, sample_rate=self.sample_rate,
                             rejected=dict(self.rejects.counts), obs_dim=self.buffer.obs_dim or 0,
                             received={str(i): t for i, (_, t) in self.last.items()},
-                            durable={str(i): t for i, (_, t) in self.durable().items()},
+                            durable=self._durable_of_current(),
                             incarnations={str(i): inc for i, (inc, _) in self.last.items()},
                             duplicates=self.duplicates,
                             act_dim=self.buffer.act_dim or 0, phase=phase)
+
+    def _durable_of_current(self) -> dict[str, int]:
+        """`durable` as the status says it: per learner, of the incarnation `incarnations` names (the last
+        received). A new incarnation's first steps are not durable just because its predecessor's t
+        was: until the next sync there is nothing of it on disk, and its learner must keep them."""
+        return {str(i): t for i, (inc, t) in self.durable().items() if self.last.get(i, ("", -1))[0] == inc}
 
     def durable(self) -> dict[int, tuple[str, int]]:
         """Per learner, the last transition a crash of the server cannot lose: on disk in the log, or in

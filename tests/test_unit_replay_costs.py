@@ -173,6 +173,25 @@ def test_a_drain_inserts_its_groups_in_order_and_rejects_a_bad_one_alone(server)
     assert rec.ts.tolist() == [0, 1, 2, 3, 0, 1, 2, 3, 4, 4, 5, 6]
 
 
+def test_durable_names_only_the_incarnation_the_status_names(server):
+    """A learner's new incarnation (started from t = 0, its predecessor had reached t = 299) sends its
+    first steps; until the log's next sync none of them is on disk. The status must not call them
+    durable on the strength of the predecessor's t: the learner would drop them, and a crash of the
+    server before the sync would lose them (the chaos test's "D lost 32")."""
+    srv = server
+    srv.inbox.put(("t", _sample(_group(srv, 64, 236, "old"), 0)))
+    srv._drain()
+    srv._sync(float("inf"))
+    assert srv.status().durable == {"0": 299} and srv.status().incarnations == {"0": "old"}
+    srv.inbox.put(("t", _sample(_group(srv, 32, 1, "new"), 0)))
+    srv._drain()
+    st = srv.status()
+    assert st.incarnations == {"0": "new"} and st.received == {"0": 32}
+    assert st.durable == {}  # nothing of "new" is on disk yet
+    srv._sync(float("inf"))
+    assert srv.status().durable == {"0": 32}
+
+
 def test_a_query_sees_every_transition_that_arrived_before_it(server):
     """Groups, a query, then more groups in one drain: the reply is drawn from D with the first groups in,
     and none of the later ones."""

@@ -39,10 +39,14 @@ class Curve:
             return self._resumed_best
         return max(e.mean_return for e in self.evals[max(self.evals)].values())
 
+    def _held(self, i: int) -> set[int]:
+        """The indices whose result from learner i this chief holds (since its start)."""
+        return {idx for idx, ev in self.evals.items() if i in ev}
+
     def _got(self, i: int) -> set[int]:
         """The indices whose result from learner i this chief can still write or has written: the rows it
         wrote (a restored chief's too) and the results it holds."""
-        return self.written | {idx for idx, ev in self.evals.items() if i in ev}
+        return self.written | self._held(i)
 
     def _owed_by(self, i: int) -> int:
         """Results of learner i its status announces (every index up to its newest published one, from the
@@ -72,7 +76,7 @@ class Curve:
         for i in self.evaluators:
             if i in self.evals[idx] or i not in live:
                 continue
-            got = {k for k, ev in self.evals.items() if i in ev}
+            got = self._held(i)
             if got and max(got) > idx:  # results go out in index order: idx will not come from i
                 continue
             v = self.learners.view[i]

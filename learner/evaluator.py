@@ -214,9 +214,9 @@ class Evaluations:
         self.index, self.last = state["index"], state["last"]
         recent = list(state.get("recent", []))
         self._restored = ([EvalJob(**j) for j in state.get("in_flight", [])], recent)
-        # A checkpoint written before the field: the newest of the results it kept.
-        newest = max((EvalResult.decode(p).index for p in recent), default=0)
-        self.published_index = state.get("published_index", newest)
+        self.published_index = state.get("published_index", -1)
+        if self.published_index < 0:  # a checkpoint written before the field: the newest result it kept
+            self.published_index = max((EvalResult.decode(p).index for p in recent), default=0)
 
     def resume(self) -> None:
         """A restored learner, once its chief is there: the last results again and the evaluations that

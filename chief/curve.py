@@ -4,6 +4,7 @@ soon as each evaluation instant is complete."""
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 
 from chief.exports import Exports
 from chief.learners import Learners
@@ -84,17 +85,24 @@ class Curve:
                 return False
         return True
 
-    def write(self, final: bool = False) -> None:
+    def write(self, final: bool = False, before: Callable[[], None] | None = None) -> None:
         """Append the rows that are complete (all rows when `final`), in index order.
 
         A row's environment steps are those the run had actually taken at the evaluation's time step:
         the sum over learners and their incarnations (Learners.steps_at), so after a learner dies or
         joins late the x-axis still counts real interactions, not N t.
+
+        `before`: called once before the first row goes out (the chief saves its checkpoint there), so
+        that a chief restored later knows every incarnation these rows counted and its next row cannot
+        count fewer steps than they do.
         """
         live = self.learners.live()
         for idx in sorted(set(self.evals) - self.written):
             if not final and not self._row_ready(idx, live):
                 return
+            if before is not None:
+                before()
+                before = None
             ev = self.evals[idx]
             steps = self.learners.steps_at(max(e.t for e in ev.values()))
             self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})

@@ -144,9 +144,18 @@ class Chief:
         """`stopping`: the save of a chief stopped by a signal. Its learners are stopping at the same
         time, so who runs now is not who the resumed run must wait for: the last save's set stands."""
         if not stopping:
-            self.core.running_at_save = self.core.learners.running()
+            # Those a restored chief still waits for stay awaited by the next one (a save between period
+            # steps can come while they are on their way back).
+            self.core.running_at_save = self.core.learners.running() | self.core.periods.expected_back
         chief_checkpoint.save(self.cfg, self.core)
         self._saved_at = time.monotonic()
+
+    def _save_before_rows(self) -> None:
+        """A checkpoint before curve rows go out: a restored chief then knows every incarnation that they
+        counted, also one that died since the last period step (its steps would be missing from the next
+        row, which would then count fewer steps than the row before it)."""
+        if self.core.phase == "run":
+            self.save()
 
     def serve(self, stop: threading.Event) -> int:
         self.stop = self.fetch_policy.stop = stop
@@ -155,7 +164,7 @@ class Chief:
         last_running = time.monotonic()
         while not stop.is_set():
             self.drain(0.02)
-            core.curve.write()
+            core.curve.write(before=self._save_before_rows)
             if time.monotonic() >= next_refresh:  # liveliness asked again (AliveSet.refresh)
                 core.learners.alive.refresh()
                 next_refresh = time.monotonic() + REFRESH_S

@@ -355,8 +355,9 @@ CHAOS_SEED = int(os.environ.get("IPE_CHAOS_SEED", "20261218"))
 def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run):
     """SIGKILLs one after another, by a seeded schedule (IPE_CHAOS_SEED): learner 2 after it has sent
     transitions but before its first checkpoint, the replay server twice before any snapshot, then a
-    role drawn at random every 15-30 s. The run spends its budget once, its curve has no gap and no
-    duplicate, no log holds a traceback, and D holds every promised transition."""
+    role drawn at random, each kill 2000-4000 of the run's environment steps after the one before. The
+    run spends its budget once, its curve has no gap and no duplicate, no log holds a traceback, and D
+    holds every promised transition."""
     rng = random.Random(CHAOS_SEED)
     run, n, budget = "it-chaos", 3, 45000
     # The first period step (the first checkpoint) at t = 2000; no snapshot of D before the end.
@@ -367,14 +368,24 @@ def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run)
               "replay": lambda: _one(pids_of(run, endpoint, "-m replay")),
               **{f"learner{i}": (lambda i=i: learner_pid(run, endpoint, i)) for i in range(n)}}
     plan = ["learner2", "replay", "replay", *(rng.choice(sorted(pid_of)) for _ in range(3))]
-    gaps = [rng.uniform(15, 30) for _ in plan[1:]]
+    # Paced by the run's environment steps, not by the clock (15-30 s apart at this machine's usual
+    # pace): on a faster host a clock's schedule outlasted the run and its last kills never came.
+    gaps = [rng.randint(2000, 4000) for _ in plan[1:]]
     schedule: list[str] = []
+
+    def steps_at_least(target: int) -> bool:
+        assert p.poll() is None, "the run ended before the schedule did"
+        with obs.lock:
+            return max((c.env_steps for c in obs.chief), default=0) >= target
+
     try:
         obs.wait(lambda: any(s.t >= 300 for s in obs.learners.get(2, [])), 240, "learner 2 past t = 300")
         assert not (folder / "checkpoints" / "learner2" / "complete.json").exists()
         for k, victim in enumerate(plan):
             if k:
-                time.sleep(gaps[k - 1])  # the schedule's own pace, not a wait for something
+                with obs.lock:
+                    target = max((c.env_steps for c in obs.chief), default=0) + gaps[k - 1]
+                poll_until(lambda target=target: steps_at_least(target), 300, f"the run at {target} env steps")
             pid = _wait_for_pid(pid_of[victim], p)
             os.kill(pid, signal.SIGKILL)
             wait_gone(pid, 10)

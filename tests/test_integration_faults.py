@@ -373,18 +373,21 @@ def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run)
     gaps = [rng.randint(2000, 4000) for _ in plan[1:]]
     schedule: list[str] = []
 
+    def run_steps() -> int:
+        """The chief's count of the run's env steps, the most it has said (a restored chief says less)."""
+        with obs.lock:
+            return max((c.env_steps for c in obs.chief), default=0)
+
     def steps_at_least(target: int) -> bool:
         assert p.poll() is None, "the run ended before the schedule did"
-        with obs.lock:
-            return max((c.env_steps for c in obs.chief), default=0) >= target
+        return run_steps() >= target
 
     try:
         obs.wait(lambda: any(s.t >= 300 for s in obs.learners.get(2, [])), 240, "learner 2 past t = 300")
         assert not (folder / "checkpoints" / "learner2" / "complete.json").exists()
         for k, victim in enumerate(plan):
             if k:
-                with obs.lock:
-                    target = max((c.env_steps for c in obs.chief), default=0) + gaps[k - 1]
+                target = run_steps() + gaps[k - 1]
                 poll_until(lambda target=target: steps_at_least(target), 300, f"the run at {target} env steps")
             pid = _wait_for_pid(pid_of[victim], p)
             os.kill(pid, signal.SIGKILL)

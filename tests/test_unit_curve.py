@@ -36,15 +36,18 @@ def _curve(tmp_path, n: int = 1) -> tuple[Curve, Learners, RunRecords]:
     return Curve(learners, set(range(n)), records), learners, records
 
 
-def _status(i: int, t: int, phase: str, evals: int, eval_index: int) -> LearnerStatus:
-    return LearnerStatus(learner=i, t=t, env_steps=t, episodes=0, updates=0, updates_per_s=0.0, steps_per_s=0.0,
-                         transitions_sent=t, guide_period=-1, phase=phase, incarnation="a", evals=evals,
-                         eval_index=eval_index)
+def _status(i: int, t: int, phase: str, evals: int, eval_index: int, inc: str = "a",
+            env_steps: int | None = None) -> LearnerStatus:
+    """`env_steps`: the incarnation's own steps (t when it began at t = 0)."""
+    steps = t if env_steps is None else env_steps
+    return LearnerStatus(learner=i, t=t, env_steps=steps, episodes=0, updates=0, updates_per_s=0.0,
+                         steps_per_s=0.0, transitions_sent=steps, guide_period=-1, phase=phase, incarnation=inc,
+                         evals=evals, eval_index=eval_index)
 
 
-def _eval(i: int, index: int, mean: float) -> EvalResult:
-    return EvalResult(learner=i, index=index, t=300 * index, env_steps=300 * index, mean_return=mean,
-                      returns=[mean])
+def _eval(i: int, index: int, mean: float, t: int | None = None) -> EvalResult:
+    t = 300 * index if t is None else t
+    return EvalResult(learner=i, index=index, t=t, env_steps=t, mean_return=mean, returns=[mean])
 
 
 def _rows(tmp_path) -> list[list[str]]:
@@ -143,27 +146,21 @@ def test_a_row_waits_until_every_live_learner_has_said_how_far_it_is(tmp_path):
     assert _rows(tmp_path) == [["1", "600", "6.0", "5.0", "6.0"]]  # both at t = 300 of their counts
 
 
-def _status_of(i: int, inc: str, t: int, env_steps: int, eval_index: int) -> LearnerStatus:
-    return LearnerStatus(learner=i, t=t, env_steps=env_steps, episodes=0, updates=0, updates_per_s=0.0,
-                         steps_per_s=0.0, transitions_sent=env_steps, guide_period=-1, phase="run",
-                         incarnation=inc, evals=eval_index, eval_index=eval_index)
-
-
 def test_a_chief_restored_from_the_save_before_its_rows_counts_no_fewer_steps_than_they_did(tmp_path):
     # Learner 1's incarnation "c0" takes 500 steps and dies between two of the chief's period steps; row 1
     # counts them. A chief killed then and restored from a checkpoint older than row 1 would not know c0
     # and write row 2 with fewer steps than row 1 (seen in the seeded chaos test: 3425, then 3334).
     curve, learners, records = _curve(tmp_path, n=2)
-    learners.status(0, _status_of(0, "a", 0, 0, 0))
-    learners.status(1, _status_of(1, "c0", 0, 0, 0))
+    learners.status(0, _status(0, 0, "run", 0, 0))
+    learners.status(1, _status(1, 0, "run", 0, 0, inc="c0"))
     at_start = json.loads(json.dumps(learners.state_dict()))  # as the checkpoint writes it
-    learners.status(1, _status_of(1, "c0", 500, 500, 0))
+    learners.status(1, _status(1, 500, "run", 0, 0, inc="c0"))
     learners.alive.ids = {0}
-    learners.status(0, _status_of(0, "a", 600, 600, 1))
+    learners.status(0, _status(0, 600, "run", 1, 1))
     saved: list[dict] = []
     curve.write(before=lambda: saved.append(json.loads(json.dumps(learners.state_dict()))))
     assert saved == [] and _rows(tmp_path) == []  # no row ready: no save
-    curve.add(0, EvalResult(learner=0, index=1, t=600, env_steps=600, mean_return=5.0, returns=[5.0]))
+    curve.add(0, _eval(0, 1, 5.0, t=600))
     curve.write(before=lambda: saved.append(json.loads(json.dumps(learners.state_dict()))))
     records.close()
     assert len(saved) == 1 and [r[:2] for r in _rows(tmp_path)] == [["1", "1100"]]
@@ -175,8 +172,8 @@ def test_a_chief_restored_from_the_save_before_its_rows_counts_no_fewer_steps_th
         recs = RunRecords(tmp_path, 2, resume_at=0)
         c = Curve(again, {0, 1}, recs)
         c.resume([["1", "1100", "5.0", "5.0", ""]])
-        again.status(0, _status_of(0, "a", 667, 667, 2))
-        c.add(0, EvalResult(learner=0, index=2, t=667, env_steps=667, mean_return=6.0, returns=[6.0]))
+        again.status(0, _status(0, 667, "run", 2, 2))
+        c.add(0, _eval(0, 2, 6.0, t=667))
         c.write()
         recs.close()
         row = _rows(tmp_path)[-1]

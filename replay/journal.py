@@ -13,10 +13,16 @@ its transitions in groups: learner/experience.py): `crc32 | learner | t | n | in
 little-endian, 36 bytes of head and the rows' float32s as D stores them, t the group's first step. The
 crc covers what follows it. A record cut short by a crash, or one whose crc does not match, is dropped
 and counted, with everything after it in its segment, never loaded.
+
+A write or an fsync that fails (a full disk, an I/O error) raises JournalError, and the server stops on
+it (replay/server.py): after a failed fsync what the kernel holds of the file is unknown, so it is not
+retried (PostgreSQL panics on it for the same reason). A restart rebuilds D from what is on disk, and
+since nothing after the last good fsync was ever called durable, the learners still hold the rest.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -35,6 +41,10 @@ WRITE_BUFFER = 1 << 20
 BODY = struct.Struct("<iqi16s")  # learner, first t, n, incarnation; the crc32 before it, the rows after it
 HEAD = 4 + BODY.size
 SYNC_S = 1.0
+
+
+class JournalError(OSError):
+    """The log could not be written or synced: what it holds past its last good fsync is unknown."""
 
 
 def folder_of(cfg) -> Path:
@@ -154,6 +164,7 @@ class Journal:
         existing = _segments(folder)
         self.segment = existing[-1][0] + 1 if existing else 0
         self._f = self._open(self.segment)
+        self.failed: OSError | None = None  # the error that broke the log; nothing is written after it
         self._dirty = False
         self._synced_at = time.monotonic()
         self.bytes = 0
@@ -182,7 +193,8 @@ class Journal:
             data = memoryview(np.ascontiguousarray(rows)).cast("B")  # type: ignore[arg-type]  # a view
             parts += (zlib.crc32(data, zlib.crc32(head)).to_bytes(4, "little"), head, data)
             self.bytes += HEAD + rows.nbytes
-        self._f.writelines(parts)  # each part into the file's buffer: no joined copy of the rows
+        with self._failing("write"):
+            self._f.writelines(parts)  # each part into the file's buffer: no joined copy of the rows
         self._dirty = True
 
     def maybe_sync(self, now: float) -> bool:
@@ -194,12 +206,24 @@ class Journal:
 
     def sync(self) -> None:
         t0 = time.perf_counter()
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        with self._failing("sync"):
+            self._f.flush()
+            os.fsync(self._f.fileno())
         self.sync_s_total += time.perf_counter() - t0
         self.syncs += 1
         self._dirty = False
         self._synced_at = time.monotonic()
+
+    @contextlib.contextmanager
+    def _failing(self, what: str):
+        """An OSError inside is the log's end: raised again as JournalError, and every later call too."""
+        if self.failed is not None:
+            raise JournalError(f"the insert log failed earlier: {self.failed}")
+        try:
+            yield
+        except OSError as exc:
+            self.failed = exc
+            raise JournalError(f"cannot {what} the insert log {self._path(self.segment)}: {exc}") from exc
 
     def rotate(self) -> int:
         """Everything so far on disk, and the next segment begun: its number (what a snapshot taken now
@@ -220,6 +244,9 @@ class Journal:
         return gone
 
     def close(self) -> None:
-        if not self._f.closed:
+        if self._f.closed:
+            return
+        if self.failed is None:
             self.sync()
+        with contextlib.suppress(OSError):  # a failed log: no sync, and its file is closed even if the flush fails
             self._f.close()

@@ -23,10 +23,10 @@ import zenoh
 from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transition, Transitions
 from proto.envspec import dims_of
 from proto.messages import DecodeError, sample_reply_buffer
-from proto.runtime import EXIT_LOST, EXIT_PEER_MISSING
+from proto.runtime import EXIT_FAILED, EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
 from replay.buffer import RingBuffer, row_of
-from replay.journal import Journal
+from replay.journal import Journal, JournalError
 from replay.journal import folder_of as journal_folder
 from replay.journal import read as read_log
 from replay.snapshot import Snapshots, restore
@@ -335,6 +335,8 @@ class ReplayServer:
     def _insert(self, groups: list[Pending]) -> None:
         try:
             self._insert_groups(groups)
+        except JournalError:
+            raise  # the server stops on it (serve): the disk, not a message, failed
         except Exception:
             log.exception("error while inserting %d messages of transitions", len(groups))
 
@@ -348,6 +350,17 @@ class ReplayServer:
         return not self.chief.refresh()
 
     def serve(self, stop) -> int:
+        """Until the run's exit message (or a signal, or the chief gone): its exit code."""
+        try:
+            return self._serve(stop)
+        except JournalError as exc:
+            # Nothing past the log's last good fsync was called durable, so the learners hold all of it:
+            # a restart rebuilds D from the disk and takes it again (replay/journal.py).
+            log.error("%s: stopping; a restart rebuilds D from what is on disk, and the learners send "
+                      "again what was not yet durable", exc)
+            return EXIT_FAILED
+
+    def _serve(self, stop) -> int:
         log.info("replay server for run %s: capacity %d, sampling on %s", self.cfg.run, self.cfg.capacity,
                  self.keys.replay_sample)
         next_status = 0.0

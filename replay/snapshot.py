@@ -142,6 +142,9 @@ class Snapshots:
         if self.child is not None:
             os.waitpid(self.child[0], 0)
             self.child = None
+        if self.journal is not None and self.journal.failed is not None:
+            log.error("no final snapshot of D: its insert log failed (%s)", self.journal.failed)
+            return
         t0 = time.monotonic()
         segment = self.journal.rotate() if self.journal is not None else 0
         write(self.cfg, self.buffer, self.taken, segment)

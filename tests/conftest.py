@@ -37,6 +37,21 @@ def free_port() -> int:
 
 
 @pytest.fixture
+def small_disk(tmp_path) -> Path:
+    """A real filesystem of 256 KiB, a tmpfs mounted for the test: a write past it fails with ENOSPC."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    got = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256k", "tmpfs", str(where)], capture_output=True,
+                         text=True)
+    if got.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {got.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+@pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 

@@ -1,5 +1,6 @@
 """The replay server's insert log (replay/journal.py): a snapshot and the log rebuild D bit for bit; a
-record cut short by a crash, or corrupt, is dropped and counted, never loaded; a snapshot compacts."""
+record cut short by a crash, or corrupt, is dropped and counted, never loaded; a snapshot compacts; a
+full disk ends the log with one error, and what it holds is an intact prefix of what was appended."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 from proto import RunConfig
 from replay import snapshot
 from replay.buffer import RingBuffer
-from replay.journal import Journal, folder_of, read, record_size
+from replay.journal import Journal, JournalError, folder_of, read, record_size
 
 OBS, ACT = 3, 2
 WIDTH = 2 * OBS + ACT + 2
@@ -93,3 +94,30 @@ def test_another_runs_log_is_refused(tmp_path):
             read(folder, WIDTH, meta=other)
         with pytest.raises(CheckpointError):
             Journal(folder, meta=other)
+
+
+def test_a_full_disk_ends_the_log_and_leaves_an_intact_prefix(small_disk):
+    """Records of 64 rows into a 256 KiB filesystem, synced after each: the first sync that cannot write
+    raises JournalError naming ENOSPC, and so does every call after it (the log is not retried). What is
+    on disk reads back as the first records appended, bit for bit, at least up to the last good sync."""
+    folder = small_disk / "log"
+    journal = Journal(folder)
+    rng = np.random.default_rng(4)
+    sent, synced = [], 0
+    with pytest.raises(JournalError, match="No space left on device") as err:
+        for k in range(1000):
+            rows = rng.normal(size=(64, WIDTH)).astype(np.float32)
+            journal.append_many([(0, 64 * k, "inc0", rows)])
+            sent.append(rows)
+            journal.sync()
+            synced = len(sent)
+    assert 0 < synced < len(sent) and journal.failed is err.value.__cause__
+    with pytest.raises(JournalError, match="failed earlier"):
+        journal.append(0, 64 * len(sent), "inc0", sent[0])
+    with pytest.raises(JournalError, match="failed earlier"):
+        journal.rotate()
+    journal.close()  # no raise: the broken file is closed all the same
+    rec = read(folder, WIDTH)
+    n = len(rec.ts)
+    assert 64 * synced <= n <= 64 * len(sent) and rec.ts.tolist() == list(range(n))
+    assert rec.rows.tobytes() == np.concatenate(sent)[:n].tobytes()

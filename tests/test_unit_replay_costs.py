@@ -1,10 +1,13 @@
 """The replay server's insert and sample paths do no work per row in Python and make no copy they should
 not: handling a message of many rows runs exactly the Python lines and the calls one of a single row
 does, and allocates at most the bytes the message itself must hold (counted, not timed). A drain of many
-messages checks, inserts and logs them together, and still rejects a bad one alone."""
+messages checks, inserts and logs them together, and still rejects a bad one alone. A log that cannot be
+written stops the server without a traceback, and nothing it called durable is lost."""
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import sys
 import threading
 import tracemalloc
@@ -15,6 +18,7 @@ import pytest
 from conftest import free_port
 
 from proto import Keys, RunConfig, SampleReply, SampleRequest, Transitions
+from proto.runtime import EXIT_FAILED
 from proto.transport import close_session, open_session
 from replay.journal import folder_of as journal_folder
 from replay.journal import read as read_log
@@ -23,15 +27,23 @@ from replay.server import Inbox, ReplayServer
 RUN = "costs"
 
 
-@pytest.fixture
-def server(tmp_path):
-    cfg = RunConfig(run=RUN, learners=2, env="Hopper-v5", capacity=100_000, run_dir=str(tmp_path),
-                    endpoint=f"tcp/127.0.0.1:{free_port()}", peer_timeout=86400)
+@contextlib.contextmanager
+def _serving(run_dir, resume: bool = False):
+    cfg = RunConfig(run=RUN, learners=2, env="Hopper-v5", capacity=100_000, run_dir=str(run_dir),
+                    endpoint=f"tcp/127.0.0.1:{free_port()}", peer_timeout=86400, resume=resume)
     session = open_session(cfg, hub=True)
     srv = ReplayServer(cfg, session)
-    yield srv
-    srv.close()
-    close_session(session)
+    try:
+        yield srv
+    finally:
+        srv.close()
+        close_session(session)
+
+
+@pytest.fixture
+def server(tmp_path):
+    with _serving(tmp_path) as srv:
+        yield srv
 
 
 def _sample(payload: bytes, learner: int = 0) -> SimpleNamespace:
@@ -190,6 +202,34 @@ def test_durable_names_only_the_incarnation_the_status_names(server):
     assert st.durable == {}  # nothing of "new" is on disk yet
     srv._sync(float("inf"))
     assert srv.status().durable == {"0": 32}
+
+
+def test_a_full_disk_stops_the_server_and_loses_nothing_it_called_durable(small_disk, caplog):
+    """A run folder on a 256 KiB filesystem. Ten groups go in and are synced: durable. Then groups until
+    the disk is full: the server's next sync fails, and serve() returns EXIT_FAILED with one error and no
+    traceback, durable unmoved. A server restarted on the folder holds at least what was durable, the
+    first steps sent, bit for bit."""
+    sent = []
+    with _serving(small_disk) as srv:
+        for k in range(10):
+            sent.append(_rows(srv, 64, 64 * k))
+            _handled(srv, "t", _sample(_group(srv, 64, 64 * k, "a", rows=sent[-1])))
+        srv._sync(float("inf"))
+        assert srv.status().durable == {"0": 639}
+        for k in range(10, 100):  # 90 more groups of 6948 bytes a record: past the 256 KiB
+            sent.append(_rows(srv, 64, 64 * k))
+            srv.inbox.put(("t", _sample(_group(srv, 64, 64 * k, "a", rows=sent[-1]))))
+        with caplog.at_level(logging.INFO, logger="replay"):
+            code = srv.serve(threading.Event())  # drains, then its sync a second on fails
+        assert code == EXIT_FAILED and srv.buffer.inserts == 6400
+        errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+        assert len(errors) == 1 and "No space left on device" in errors[0].getMessage()
+        assert "stopping" in errors[0].getMessage() and errors[0].exc_info is None
+        assert srv.status().durable == {"0": 639} and srv.status().received == {"0": 6399}
+    with _serving(small_disk, resume=True) as back:
+        n = back.buffer.inserts
+        assert 640 <= n < 6400 and n % 64 == 0 and back.status().received == {"0": n - 1}
+        assert back.buffer.rows[:n].tobytes() == np.concatenate(sent)[:n].tobytes()
 
 
 def test_a_query_sees_every_transition_that_arrived_before_it(server):

@@ -22,7 +22,15 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from proto import RunConfig  # noqa: E402
-from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_LOST, EXIT_TRANSPORT, fail, parse  # noqa: E402
+from proto.runtime import (  # noqa: E402
+    EXIT_BAD_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_LOST,
+    EXIT_TRANSPORT,
+    STACKS_SIGNAL,
+    fail,
+    parse,
+)
 from proto.waiting import until  # noqa: E402
 
 DESCRIPTION = """Run a whole IPE job on this machine: the replay server, the chief and N learners.
@@ -127,7 +135,10 @@ class Run:
             p = role.proc
             limit = replay_grace if role.module == "replay" else grace
             if until(partial(_ended, p), start + limit - time.monotonic(), every=0.1) is None:
-                _say(f"{role.name} did not stop within {limit:.0f} s of SIGTERM: killing it")
+                _say(f"{role.name} did not stop within {limit:.0f} s of SIGTERM: killing it (its threads' "
+                     f"stacks are in its log)")
+                p.send_signal(STACKS_SIGNAL)
+                until(partial(_ended, p), 1.0, every=0.1)  # the dump is written from its signal handler
                 p.kill()
         for p in self.procs:
             p.wait()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import os
 import signal
@@ -156,9 +157,15 @@ def refuse_if_foreign(session: Any, cfg: Any, timeout: float, stop: threading.Ev
              EXIT_BAD_INPUT)
 
 
+STACKS_SIGNAL = signal.SIGUSR2
+
+
 def setup_logging(role: str) -> logging.Logger:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format=f"%(asctime)s {role} %(levelname)s %(message)s", datefmt="%H:%M:%S")
+    # `kill -USR2 PID` writes every thread's stack into the role's log, from C, so even a process whose
+    # main thread hangs in native code says where (launch.py sends it before it kills one that hung).
+    faulthandler.register(STACKS_SIGNAL, all_threads=True)
     log = logging.getLogger(role)
     if "SLURMD_NODENAME" in os.environ:  # a Slurm job step (deploy/slurm.py): where this process runs
         log.info("on Slurm node %s (job %s, step %s)", os.environ["SLURMD_NODENAME"],

@@ -137,8 +137,10 @@ class Run:
             if until(partial(_ended, p), start + limit - time.monotonic(), every=0.1) is None:
                 _say(f"{role.name} did not stop within {limit:.0f} s of SIGTERM: killing it (its threads' "
                      f"stacks are in its log)")
+                log = self.logs / role.log
+                before = _size(log)
                 p.send_signal(STACKS_SIGNAL)
-                until(partial(_ended, p), 1.0, every=0.1)  # the dump is written from its signal handler
+                _await_stacks(log, p, before)
                 p.kill()
         for p in self.procs:
             p.wait()
@@ -181,6 +183,28 @@ class Run:
             for session in sessions:
                 close_session(session)
         return None if up.is_set() else replay.returncode
+
+
+def _size(path: Path) -> int:
+    try:
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def _await_stacks(log: Path, p: subprocess.Popen, before: int, timeout: float = 5.0) -> None:
+    """Until the stacks STACKS_SIGNAL asked for are in `log`: it grew past `before` bytes and then stayed
+    0.2 s the same (the process writes them at once, from its signal handler), or the process ended; at
+    most `timeout` s."""
+    deadline = time.monotonic() + timeout
+    last, still_since = before, None
+    while p.poll() is None and time.monotonic() < deadline:
+        size = _size(log)
+        if size != last:
+            last, still_since = size, time.monotonic()
+        elif still_since is not None and time.monotonic() - still_since >= 0.2:
+            return
+        time.sleep(0.05)
 
 
 def _ended(p: subprocess.Popen) -> bool:

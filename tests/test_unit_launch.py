@@ -27,12 +27,14 @@ stuck_here(lock)
 
 
 def test_a_process_that_ignores_sigterm_leaves_its_stacks_in_its_log_and_is_killed(tmp_path):
-    log = tmp_path / "hung.log"
+    cfg = RunConfig(run="hung", run_dir=str(tmp_path))
+    cfg.run_path().mkdir(parents=True)
+    log = cfg.run_path() / "learner0.log"  # the role's log, where launch.py waits for the stacks
     with open(log, "w") as out:
         p = subprocess.Popen([sys.executable, "-c", HUNG], stdout=out, stderr=subprocess.STDOUT,
                              cwd=launch.ROOT)
     assert until(lambda: "stuck" in log.read_text(), 60.0), log.read_text()
-    run = launch.Run(RunConfig(run="hung", run_dir=str(tmp_path)), [])
+    run = launch.Run(cfg, [])
     run.roles.append(launch.Role("learner0", "learner", proc=p))
     run.stop(grace=0.5)
     assert p.returncode == -9  # killed: it did not end on TERM, nor on the stacks' signal

@@ -228,10 +228,11 @@ def test_a_runs_session_keeps_the_runners_nice_value():
     scheduling is a scheduling group of its own; it takes the runner's nice, not the new group's 0."""
     code = ("import os, subprocess\n"
             "from experiments.runner import _die_with_parent\n"
-            "os.nice(7)\n"
+            "print(os.nice(7))\n"  # the runner's nice: 7 more than this test's own (0 unless run under nice)
             "print(subprocess.run(['cat', '/proc/self/autogroup'], preexec_fn=_die_with_parent,\n"
             "                     capture_output=True, text=True, check=True).stdout.strip())\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).parents[1], capture_output=True,
                          text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[-2:] == ["nice", "7"], out.stdout
+    runner_nice, group = out.stdout.strip().splitlines()
+    assert int(runner_nice) >= 7 and group.split()[-2:] == ["nice", runner_nice], out.stdout  # not the new group's 0

@@ -196,15 +196,15 @@ def _await_stacks(log: Path, p: subprocess.Popen, before: int, timeout: float = 
     """Until the stacks STACKS_SIGNAL asked for are in `log`: it grew past `before` bytes and then stayed
     0.2 s the same (the process writes them at once, from its signal handler), or the process ended; at
     most `timeout` s."""
-    deadline = time.monotonic() + timeout
-    last, still_since = before, None
-    while p.poll() is None and time.monotonic() < deadline:
-        size = _size(log)
-        if size != last:
-            last, still_since = size, time.monotonic()
-        elif still_since is not None and time.monotonic() - still_since >= 0.2:
-            return
-        time.sleep(0.05)
+    seen = {"size": before, "at": time.monotonic()}
+
+    def written() -> bool:
+        size, now = _size(log), time.monotonic()
+        if size != seen["size"]:
+            seen.update(size=size, at=now)
+        return _ended(p) or (size > before and now - seen["at"] >= 0.2)
+
+    until(written, timeout, every=0.05)
 
 
 def _ended(p: subprocess.Popen) -> bool:

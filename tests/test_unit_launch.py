@@ -11,7 +11,7 @@ from proto import RunConfig
 from proto.waiting import until
 
 HUNG = """
-import signal, sys, threading
+import signal, threading
 from proto.runtime import setup_logging
 setup_logging("hung")
 signal.signal(signal.SIGTERM, lambda *a: None)  # as a main thread stuck in native code: TERM does nothing

@@ -30,7 +30,7 @@ class LearnerView:
     # sends them again), none from `at` on (they are taken again, and may have died with a buffer killed
     # at the same time: docs/design.md, "Nothing lost at the buffer").
     caps: dict[str, int] = field(default_factory=dict)
-    t: int = 0
+    t: int = 0  # the newest incarnation's time step, as last heard
     ever_alive: bool = False
     evals: dict[int, float] = field(default_factory=dict)
 
@@ -46,7 +46,15 @@ class LearnerView:
         if env_steps >= self.steps.get(incarnation, 0):  # the newest word of it (statuses can cross reports)
             self.steps[incarnation] = env_steps
             self.starts[incarnation] = t - env_steps
-        self.t = max(self.t, t)
+            # t is where the newest incarnation (the last one heard of) is: one resumed from a checkpoint
+            # is behind its dead predecessor's last word, and t_stop is spread from where it is.
+            if incarnation == self.newest:
+                self.t = t
+
+    @property
+    def newest(self) -> str | None:
+        """The incarnation heard of last: the process of this learner that runs now, if any does."""
+        return next(reversed(self.starts), None)
 
     def resumed(self, incarnation: str, at: int) -> None:
         """Incarnation went on from its checkpoint at time step `at`: the steps its predecessors took up to

@@ -39,7 +39,8 @@ class Periods:
         self.d_best: float | None = None
         self.d_change: float | None = None
         self.guide: Guide | None = None
-        self._running: set[int] | None = None  # the running learners the last t_stop was spread over
+        # The running learners the last t_stop was spread over, with their newest incarnations.
+        self._running: dict[int, str | None] | None = None
         # A restored chief: the learners that were running at its checkpoint and have not come back yet
         # (docs/design.md, "Checkpoints"). Until they are back, no period step is taken without them (up
         # to a barrier timeout) and no t_stop is spread without them (eso, drl: up to --start-timeout).
@@ -89,9 +90,13 @@ class Periods:
         if self.awaiting_return():
             return  # a resumed run's learners come back one by one: spread over all of them
         running = self.learners.running()
-        if running == self._running or self.guide is None:
+        # Spread again also when a running learner's newest incarnation changes: the first status of one
+        # resumed from a checkpoint says where it went on from (its liveliness token, which made it
+        # running, came before it, while the chief still knew only its predecessor's t).
+        key = {i: self.learners.view[i].newest for i in running}
+        if key == self._running or self.guide is None:
             return
-        self._running = running
+        self._running = key
         if running:
             self._spread()
 

@@ -190,9 +190,17 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
         st = last(i)
         return st is not None and st.t >= t
 
-    if method == "single":  # killed 100 steps before its t_stop, past its checkpoint at 2500
-        obs.wait(lambda: at_least(0, t_stop - 100), 240, f"learner 0 at t = {t_stop - 100}")
-        os.kill(learner_pid(run, endpoint, 0), signal.SIGKILL)
+    if method == "single":
+        # Frozen past its checkpoint at 2500 and killed short of its t_stop: at a few hundred steps a
+        # second it would reach t_stop between two statuses if it were killed at a t seen closer to it.
+        obs.wait(lambda: at_least(0, 1), 240, "learner 0 at t = 1")
+        victim = learner_pid(run, endpoint, 0)
+        held = child_pid(victim, "ipe-env")
+        obs.wait(lambda: at_least(0, 2600), 240, "learner 0 at t = 2600")
+        os.kill(held, signal.SIGSTOP)
+        assert last(0).phase != "done"
+        os.kill(victim, signal.SIGKILL)
+        os.kill(held, signal.SIGKILL)
     else:
         obs.wait(lambda: at_least(1, 300), 240, "learner 1 at t = 300")
         victim = learner_pid(run, endpoint, 1)
@@ -214,9 +222,14 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "the run ended with ... env steps"
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
-    assert obs.chief[-1].env_steps >= budget
+    # Spent once: t_stop is rounded up per learner, so at most n - 1 steps past the budget. single's
+    # successor went on from its checkpoint 400 steps behind its predecessor, and its t_stop came from
+    # where it went on: the steps after 2500 are taken twice, and the budget counts them (not 400 more).
+    assert budget <= obs.chief[-1].env_steps < budget + n, obs.chief[-1]
     chief_log = (tmp_path / run / "chief.log").read_text()
-    if method != "single":
+    if method == "single":
+        assert re.search(r"learners \[0\] run on: t_stop \d+ -> 2\d\d\d", chief_log), chief_log[-2000:]
+    else:
         # learner 0, waiting at its t_stop, was given learner 1's share and took it
         assert re.search(rf"learners \[0\] run on: t_stop {t_stop} -> \d+", chief_log), chief_log[-2000:]
         assert re.search(rf"t_stop moved to \d+: going on from t = {t_stop}", log_of(tmp_path / run, 0))

@@ -584,6 +584,44 @@ def test_without_periods_a_dead_learners_share_goes_to_the_others():
     assert loud[-1].t_stop == 1500  # shared by two again
 
 
+def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went_on():
+    # single (also eso, drl): the grid's TD3 x4 seed 3, as its chief heard it. A took t = 0..50211 and
+    # was killed; B went on from A's checkpoint at 50000 and was heard of up to t = 71867 before it was
+    # killed; C goes on from B's checkpoint at 70000. Its liveliness token comes first, while the chief
+    # knows only B's t: C's first status must move t_stop to where C spends the rest, 70000 + 27920.
+    from chief.methods.single import Single
+
+    cfg = RunConfig(run=RUN, learners=1, method="single", env_steps=100_000)
+    learners = learners_of(FakeSession(), 1)
+    loud: list[Guide] = []
+    periods = Periods(cfg, learners, Single(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+                      loud.append)
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=100_000))
+    loud.clear()
+    v = learners.view[0]
+    v.count("A", 50212, 50212)
+    v.count("B", 0, 50000)
+    v.resumed("B", 50000)
+    v.count("B", 21868, 71868)
+    periods.respread()
+    assert [g.t_stop for g in loud] == [100_000 - 212]  # as the chief knew it then: B runs to 99788
+    learners.alive._set(0, False)  # B killed
+    periods.respread()
+    learners.alive._set(0, True)  # C's token: C's first status is still on its way
+    periods.respread()
+    assert len(loud) == 1 and v.t == 71868
+    learners.status(0, dataclasses.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
+                                           resumed_at=70000))
+    assert v.t == 70000 and v.env_steps == 50212 + 21868
+    periods.respread()
+    assert [g.t_stop for g in loud] == [99788, 97920]
+    assert v.env_steps + (loud[-1].t_stop - 70000) == 100_000  # the budget, spent once
+    # A late word of B (crossing C's) changes neither where the learner is nor t_stop.
+    v.count("B", 21868, 71868)
+    periods.respread()
+    assert v.t == 70000 and len(loud) == 2
+
+
 def test_a_resumed_chief_without_periods_spreads_t_stop_only_once_its_learners_are_back():
     # eso, drl: the first learner back must not get the whole rest of the budget for itself while the
     # others are still starting (its t_stop would go out, and back again a second later).

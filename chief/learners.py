@@ -111,6 +111,7 @@ class LearnerView:
     def state_dict(self) -> dict:
         return {"recent": list(self.recent), "episodes": self.episodes, "last_reward": self.last_reward,
                 "steps": self.steps, "sent": self.sent, "starts": self.starts, "credited": sorted(self.credited),
+                "caps": self.caps,
                 "t": self.t, "ever_alive": self.ever_alive, "evals": {str(k): r for k, r in self.evals.items()},
                 "status": self.status.encode().hex() if self.status is not None else None}
 
@@ -120,6 +121,9 @@ class LearnerView:
         self.t, self.ever_alive = s["t"], s["ever_alive"]
         self.steps, self.sent, self.starts = dict(s["steps"]), dict(s["sent"]), dict(s["starts"])
         self.credited = set(s.get("credited", []))
+        # What D owes of incarnations a successor went on from: `resumed` sets it once (credited), so a
+        # restored chief that lost it would count their steps taken twice as owed.
+        self.caps = dict(s.get("caps", {}))
         self.evals = {int(k): r for k, r in s["evals"].items()}
         self.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
 

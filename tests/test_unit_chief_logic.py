@@ -339,3 +339,25 @@ def test_an_incarnation_killed_before_any_checkpoint_owes_what_it_sent(a_took, a
     v.count("C", c_took, 2000 + c_took)
     v.sent["C"] = c_took
     assert v.promised() == a_sent + b_held + c_took
+
+
+def test_a_restored_chief_keeps_what_d_owes_of_incarnations_a_successor_went_on_from():
+    import collections
+    import json
+
+    from chief.learners import LearnerView
+
+    # B went on from A's checkpoint at 400 after A and the server died together: D owes A's steps up to
+    # 400 only. A chief restored from a checkpoint written after that must owe the same.
+    v = LearnerView(recent=collections.deque(maxlen=10))
+    v.count("A", 433, 433)
+    v.sent["A"] = 433
+    v.count("B", 100, 500)
+    v.sent["B"] = 100
+    v.resumed("B", 400)
+    assert v.promised() == 500
+    w = LearnerView(recent=collections.deque(maxlen=10))
+    w.load_state_dict(json.loads(json.dumps(v.state_dict())))  # as the checkpoint's state.json holds it
+    assert w.caps == {"A": 400} and w.promised() == 500
+    w.resumed("B", 400)  # credited already: nothing changes
+    assert w.promised() == 500 and w.newest == "B"

@@ -10,6 +10,7 @@ interquartile mean with its 95% stratified bootstrap interval (experiments/stats
 
     # analysis.toml: the comparisons of variant a - variant b, paired by seed, declared before the runs
     compare = [["ipe", "eso"], ["ipe", "single-x4"]]
+    first = 24  # optional: each comparison also over every run's first 24 evaluations (secondary)
 """
 
 from __future__ import annotations
@@ -167,23 +168,38 @@ def _fmt(x: float | None, digits: int = 0) -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{digits}f}"
 
 
-def scores_of(runs: dict[tuple[str, str], dict[int, Path]], grid: Grid, env: str) -> dict[str, dict[str, dict]]:
-    """{variant: {metric: {seed: value}}} of an env's complete runs."""
+def scores_of(runs: dict[tuple[str, str], dict[int, Path]], grid: Grid, env: str,
+              first: int | None = None) -> dict[str, dict[str, dict]]:
+    """{variant: {metric: {seed: value}}} of an env's complete runs; with `first`, also "auc_first",
+    the AUC of each run's first `first` evaluations."""
     out: dict[str, dict[str, dict]] = {}
     for v in grid.variants:
         seeds = runs.get((v.name, env), {})
         if seeds:
             curves = {s: read_curve(p / "curve.csv") for s, p in sorted(seeds.items())}
             out[v.name] = {m: {s: metric(c, m) for s, c in curves.items()} for m in ("auc", "final", "auc_mean")}
+            if first:
+                out[v.name]["auc_first"] = {s: float(np.mean(c.max_return[:first])) for s, c in curves.items()}
     return out
+
+
+def _analysis(folder: Path) -> dict:
+    path = folder / "analysis.toml"
+    return tomllib.loads(path.read_text()) if path.is_file() else {}
+
+
+def first_points(folder: Path) -> int | None:
+    """`first = K` in analysis.toml: the comparisons also over each run's first K evaluations."""
+    k = _analysis(folder).get("first")
+    if k is not None and not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+        raise GridError(f"{folder / 'analysis.toml'}: first is a number of evaluations (>= 1), not {k!r}")
+    return k
 
 
 def declared(folder: Path, grid: Grid) -> list[tuple[Variant, Variant]]:
     """The paired comparisons `analysis.toml` declares ([a, b]: a - b), checked against the grid."""
     path = folder / "analysis.toml"
-    if not path.is_file():
-        return []
-    raw = tomllib.loads(path.read_text())
+    raw = _analysis(folder)
     by_name = {v.name: v for v in grid.variants}
     pairs = []
     for pair in raw.get("compare", []):
@@ -295,15 +311,17 @@ def comparisons(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, 
               "P(a > b): over every pair of a run of a and a run of b (not paired by seed), 1 where a's AUC is "
               "higher and ½ where equal; with its 95% stratified bootstrap interval.", "",
               "| env | a | b | runs of a, b | P(a > b) | 95% interval |", "|---|---|---|---:|---:|---|"]
+    first = first_points(folder)
+    metrics = dict(METRICS) | ({"auc_first": f"AUC of the first {first} evaluations"} if first else {})
     for env in grid.envs:
-        scores = scores_of(runs, grid, env)
+        scores = scores_of(runs, grid, env, first)
         done = [(a, b) for a, b in pairs if a.name in scores and b.name in scores]
         tests = {(a.name, b.name, m): stats.paired(scores[a.name][m], scores[b.name][m])
-                 for a, b in done for m in METRICS}
+                 for a, b in done for m in metrics}
         primary = {(a.name, b.name): t.p for a, b in done if (t := tests[(a.name, b.name, "auc")]) is not None}
         adjusted = dict(zip(primary, stats.holm(list(primary.values())), strict=True))
         for a, b in done:
-            for m, label in METRICS.items():
+            for m, label in metrics.items():
                 t = tests[(a.name, b.name, m)]
                 if t is None:
                     continue

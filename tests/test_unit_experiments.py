@@ -196,6 +196,30 @@ def test_the_report_pairs_the_declared_comparisons_by_seed(tmp_path, few_resampl
     assert p.split("|")[5].strip() == f"{5 / 9:.2f}"
 
 
+def test_the_report_compares_the_first_k_evaluations_where_declared(tmp_path, few_resamples):
+    (tmp_path / "grid.toml").write_text(textwrap.dedent(GRID))
+    (tmp_path / "analysis.toml").write_text('compare = [["ipe", "single-x4"]]\nfirst = 2\n')
+    # The last point of every ipe run is far off (a run that overspent its budget): over the first two
+    # points ipe - single-x4 is +10, +20, -5 per seed; over all three 740 - 66.7, 60 - 40 and 10 - 15.
+    ipe = [[100.0, 120.0, 2000.0], [50.0, 70.0, 60.0], [10.0, 10.0, 10.0]]
+    x4 = [[90.0, 110.0, 0.0], [30.0, 50.0, 40.0], [15.0, 15.0, 15.0]]
+    for seed in range(3):
+        _run(tmp_path, f"ipe__Hopper-v5__s{seed}",
+             [(4000 * (k + 1), [v, 1.0, 1.0, 1.0]) for k, v in enumerate(ipe[seed])])
+        _run(tmp_path, f"single-x4__Hopper-v5__s{seed}", [(4000 * (k + 1), [v]) for k, v in enumerate(x4[seed])])
+    report(tmp_path)
+    text = (tmp_path / "table.md").read_text()
+    rows = {r.split("|")[3].strip(): [x.strip() for x in r.strip("|").split("|")]
+            for r in text.splitlines() if r.startswith("| Hopper-v5 | IPE-TD3 − single-x4 |")}
+    assert list(rows) == ["AUC", "final", "AUC of the mean over learners", "AUC of the first 2 evaluations"]
+    assert rows["AUC of the first 2 evaluations"][4] == f"{(10 + 20 - 5) / 3:+.0f}"  # +8
+    assert rows["AUC"][4] == f"{((2220 - 200) / 3 + 20 - 5) / 3:+.0f}"  # +229
+    assert rows["AUC of the first 2 evaluations"][7] == "-"  # secondary: no Holm correction
+    (tmp_path / "analysis.toml").write_text('compare = [["ipe", "single-x4"]]\nfirst = 0\n')
+    with pytest.raises(GridError, match="first is a number of evaluations"):
+        report(tmp_path)
+
+
 def test_the_report_rebuilds_the_same_files(tmp_path, few_resamples):
     _paired_grid(tmp_path)
     report(tmp_path)

@@ -71,9 +71,15 @@ class Curve:
         """Every evaluating learner has published evaluation idx, gone past it, or cannot publish it:
         gone, or done with every evaluation its status announced delivered; and every live learner has
         said how far it is (a chief restored from the run's start knows none yet: a row's environment
-        steps would count from 0)."""
-        if any(self.learners.view[i].status is None for i in live if i in self.learners.view):
-            return False
+        steps would count from 0), up to its evaluation's time step (or the row's) unless it is done: a
+        learner restarted from a checkpoint far behind the run takes the run's clock from a guide, and
+        until its status after that jump is in, the row would count the steps it jumped as taken."""
+        ev = self.evals[idx]
+        t_row = min((e.t for e in ev.values()), default=0)
+        for i in live:
+            v = self.learners.view.get(i)
+            if v is not None and (v.status is None or (not v.done and v.t < (ev[i].t if i in ev else t_row))):
+                return False
         for i in self.evaluators:
             if i in self.evals[idx] or i not in live:
                 continue

@@ -109,7 +109,10 @@ def test_a_row_waits_for_every_live_learner_and_not_for_one_past_it(tmp_path):
     learners.status(1, _status(1, 200, "run", evals=0, eval_index=0))
     curve.write()
     assert _rows(tmp_path) == []  # learner 1 is alive and short of evaluation 1
-    curve.add(1, _eval(1, 2, 7.0))  # learner 1 went past 1 (it joined late): row 1 goes without it
+    curve.add(1, _eval(1, 2, 7.0))  # learner 1 went past 1 (it joined late): row 1 goes without it,
+    curve.write()
+    assert _rows(tmp_path) == []  # once its status says it is past row 1's t = 300 too
+    learners.status(1, _status(1, 600, "run", evals=1, eval_index=2, env_steps=200))
     curve.write()
     assert [r[0] for r in _rows(tmp_path)] == ["1"]
     assert _rows(tmp_path)[0][3:] == ["5.0", ""]
@@ -182,3 +185,22 @@ def test_a_chief_restored_from_the_save_before_its_rows_counts_no_fewer_steps_th
 
     assert restored(saved[0]) == 667 + 500  # c0's steps counted still
     assert restored(at_start) == 667  # what the checkpoint at the start alone would give: a step back
+
+
+def test_a_row_waits_for_the_status_of_a_learner_that_took_the_runs_clock(tmp_path):
+    # Seen in the seeded chaos test: learner 1's incarnation "b" went on from its checkpoint at t = 2000
+    # while the run was at 6000, took the run's clock from the guide and evaluated at t = 6001 with one
+    # step of its own. Its evaluation came before its status after the jump: row 18 counted the 4000
+    # time steps it jumped as steps taken (18762 env steps, then 17761 in row 19).
+    curve, learners, records = _curve(tmp_path, n=2)
+    learners.status(0, _status(0, 6000, "run", evals=18, eval_index=18))
+    learners.status(1, _status(1, 2450, "run", evals=0, eval_index=0, inc="a"))
+    learners.status(1, _status(1, 2000, "run", evals=0, eval_index=0, inc="b", env_steps=0))
+    curve.add(0, _eval(0, 18, 5.0, t=6000))
+    curve.add(1, _eval(1, 18, 6.0, t=6001))
+    curve.write()
+    assert _rows(tmp_path) == []  # b's last word is at t = 2000: where it began is not known yet
+    learners.status(1, _status(1, 6001, "run", evals=1, eval_index=18, inc="b", env_steps=1))
+    curve.write()
+    records.close()
+    assert _rows(tmp_path) == [["18", str(6001 + 2450 + 1), "6.0", "5.0", "6.0"]]

@@ -81,7 +81,7 @@ class Curve:
             if v is not None and (v.status is None or (not v.done and v.t < (ev[i].t if i in ev else t_row))):
                 return False
         for i in self.evaluators:
-            if i in self.evals[idx] or i not in live:
+            if i in ev or i not in live:
                 continue
             got = self._held(i)
             if got and max(got) > idx:  # results go out in index order: idx will not come from i

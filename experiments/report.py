@@ -49,9 +49,10 @@ class Curve:
     def final(self, column: str = "max_return") -> float:
         return float(np.mean(getattr(self, column)[-FINAL_POINTS:]))
 
-    def auc(self, column: str = "max_return") -> float:
-        """The mean over every evaluation point: the area under the curve per evaluation."""
-        return float(np.mean(getattr(self, column)))
+    def auc(self, column: str = "max_return", points: int | None = None) -> float:
+        """The mean over every evaluation point (the first `points` only, if given): the area under the
+        curve per evaluation."""
+        return float(np.mean(getattr(self, column)[:points]))
 
 
 def read_curve(path: Path) -> Curve:
@@ -179,7 +180,7 @@ def scores_of(runs: dict[tuple[str, str], dict[int, Path]], grid: Grid, env: str
             curves = {s: read_curve(p / "curve.csv") for s, p in sorted(seeds.items())}
             out[v.name] = {m: {s: metric(c, m) for s, c in curves.items()} for m in ("auc", "final", "auc_mean")}
             if first:
-                out[v.name]["auc_first"] = {s: float(np.mean(c.max_return[:first])) for s, c in curves.items()}
+                out[v.name]["auc_first"] = {s: c.auc(points=first) for s, c in curves.items()}
     return out
 
 

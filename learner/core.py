@@ -20,7 +20,7 @@ import torch
 
 from learner.algorithm import build_acting, build_algorithm
 from learner.batches import ToBatches
-from learner.envproc import choose_action
+from learner.envproc import EnvProcessError, choose_action
 from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
 from learner.nets import numpy_params, torch_params
@@ -252,23 +252,35 @@ class LearnerCore:
 
     def act_overlapped(self, obs: np.ndarray, kept: Callable[..., None]) -> np.ndarray:
         """Lines 6-11 in the env process while the updates run here (learner/envproc.py); the next state.
-        `kept(t, transition)`: where the transition goes if the updates are cut short by a stop."""
+        `kept(t, transition)`: where the transition goes if the updates are cut short by a stop.
+
+        Where the env process ends before it replies (a SIGTERM to the whole process group, as Slurm's
+        scancel and requeue send, reaches it too), time step t was not taken: t goes back to t - 1, so
+        that the checkpoint written on the way out counts only the steps whose transition exists, and a
+        successor takes step t again (the budget and D's count stay exact)."""
         assert self.envproc is not None
+        try:
+            return self._act_overlapped(obs, kept, self.envproc)
+        except EnvProcessError:
+            self.t -= 1
+            raise
+
+    def _act_overlapped(self, obs: np.ndarray, kept: Callable[..., None], envproc: EnvProcess) -> np.ndarray:
         t = self.t
-        self.envproc.act(explore=t < self.cfg.t_initial, version=self.algo.policy_steps, t=t)
+        envproc.act(explore=t < self.cfg.t_initial, version=self.algo.policy_steps, t=t)
         try:
             self.update(patience=FIRST_BATCH_PATIENCE_S)
         except NoBatchYet:
             # D has nothing to sample yet (with one learner, a restart that lost D): this time step's
             # transition goes in first, then its updates, in Algorithm 1's order; none was done yet.
-            action, next_obs, reward, terminated, truncated, reset_obs = self.envproc.collect()
+            action, next_obs, reward, terminated, truncated, reset_obs = envproc.collect()
             obs = self._stored(obs, action, next_obs, reward, terminated, truncated, reset_obs)
             self.update()
             return obs
         except BaseException:
-            kept(t, obs, *self.envproc.collect()[:5])
+            kept(t, obs, *envproc.collect()[:5])
             raise
-        action, next_obs, reward, terminated, truncated, reset_obs = self.envproc.collect()
+        action, next_obs, reward, terminated, truncated, reset_obs = envproc.collect()
         return self._stored(obs, action, next_obs, reward, terminated, truncated, reset_obs)
 
     def _stored(self, obs, action, next_obs, reward, terminated, truncated, reset_obs) -> np.ndarray:

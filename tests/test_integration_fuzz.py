@@ -5,13 +5,15 @@ of them enters the buffer, and beta and b follow eq. (2) from the learners' own 
 from __future__ import annotations
 
 import json
+import os
 import re
+import signal
 from collections import Counter
 
 import msgpack
 import numpy as np
 import pytest
-from conftest import finish
+from conftest import child_pid, finish, learner_pid
 
 from chief.logic import period_distances, update_beta
 from proto import (
@@ -127,14 +129,19 @@ def _accepted(kind: type[Message], payload: bytes, key_id: int | None, params: d
     return 0 <= learner < N and key_id == learner
 
 
-def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
-    run = "fuzz"
-    # A budget the run cannot spend while the payloads go out, even on a machine a few times slower than
-    # this one: every process must be there to count what it rejected (6000 steps once ran out on a slow one).
-    p, obs = observed_run(run, N, 12000, "--restarts", "0", "--seed", "5")
-    keys = Keys(run)
-    obs.wait(lambda: max(obs.guides, default=-1) >= 1 and len(obs.learners) == N and len(obs.replay) > 0, 120,
-             "guide 1 and every learner's status")
+def _counted(obs) -> Counter:
+    """The rejections each process's newest status counts: (process, kind) -> count."""
+    got: Counter[tuple[str, str]] = Counter()
+    for name, status in [("chief", obs.chief[-1:]), ("replay", obs.replay[-1:]),
+                         *[(f"learner{i}", obs.learners.get(i, [])[-1:]) for i in range(N)]]:
+        for st in status:
+            got.update({(name, k): v for k, v in st.rejected.items()})
+    return got
+
+
+def _send_hostile(obs, keys: Keys) -> tuple[int, Counter]:
+    """Every hostile payload, then a wait until the processes other than the frozen learner 0 counted
+    theirs: the payloads sent and the rejections each process must count."""
     params = {k: np.zeros_like(v) for k, v in obs.guides[max(obs.guides)].params.items()}
     rng = np.random.default_rng(0)
     s = obs.session
@@ -180,19 +187,31 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
         sent += 1
     assert sent >= 10_000
     print(f"sent {sent} hostile payloads; rejections expected: {dict(expect)}")
+    others = Counter({k: v for k, v in expect.items() if k[0] != "learner0"})
+    obs.wait(lambda: +Counter({k: v for k, v in _counted(obs).items() if k[0] != "learner0"}) == others, 120,
+             f"the rejections of the {sent} sent counted, learner 0's aside")
+    return sent, expect
 
-    def counted() -> Counter:
-        got: Counter[tuple[str, str]] = Counter()
-        for name, status in [("chief", obs.chief[-1:]), ("replay", obs.replay[-1:]),
-                             *[(f"learner{i}", obs.learners.get(i, [])[-1:]) for i in range(N)]]:
-            for st in status:
-                got.update({(name, k): v for k, v in st.rejected.items()})
-        return got
 
-    obs.wait(lambda: counted() == expect, 120, f"the rejections counted to match the {sent} sent")
+def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
+    run = "fuzz"
+    # Learners act in an env process: freezing learner 0's holds the run (learner 1 waits at the barrier
+    # or at its t_stop) while the payloads go out, however fast or slow the machine, and every process
+    # is there to count what it rejected. Learner 0's Zenoh session counts on; its status waits for SIGCONT.
+    p, obs = observed_run(run, N, 12000, "--restarts", "0", "--seed", "5", "--env-process", "on")
+    keys = Keys(run)
+    obs.wait(lambda: max(obs.guides, default=-1) >= 1 and len(obs.learners) == N and len(obs.replay) > 0, 120,
+             "guide 1 and every learner's status")
+    held = child_pid(learner_pid(run, endpoint, 0), "ipe-env")
+    os.kill(held, signal.SIGSTOP)
+    try:
+        sent, expect = _send_hostile(obs, keys)
+    finally:
+        os.kill(held, signal.SIGCONT)
+    obs.wait(lambda: _counted(obs) == expect, 120, f"the rejections counted to match the {sent} sent")
     code, out = finish(p, timeout=400)
     assert code == 0, out[-3000:]
-    assert counted() == expect
+    assert _counted(obs) == expect
     # Nothing hostile entered D: its inserts are the learners' own transitions.
     replay_log = (tmp_path / run / "replay.log").read_text()
     inserts = int(re.search(r"final: size \d+, inserts (\d+)", replay_log).group(1))

@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import signal
 import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, finish, local_sh, poll_until
+from conftest import PY, ROOT, child_pid, finish, local_sh, pids_of, poll_until
 
 pytestmark = pytest.mark.slow
 
@@ -29,12 +30,29 @@ eval-every = 1000
 eval-episodes = 2
 hidden = [64, 64]
 status-period = 0.2
+env-process = "on"
 run-dir = "{runs}"
 """
 
 
 def _cmd(name: str, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / name), *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def _hold(folder: Path) -> int:
+    """Freeze learner 0's env process: the learner waits for its next step with its Zenoh session alive,
+    learner 1 waits at the period barrier, and the run cannot spend its budget (however fast the machine)
+    until the env process gets SIGCONT. Its pid."""
+    run, endpoint = folder.name, json.loads((folder / "config.json").read_text())["endpoint"]
+
+    def learner0() -> list[int]:
+        return [pid for pid in pids_of(run, endpoint, "-m learner")
+                if "--id 0 " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+
+    poll_until(lambda: len(learner0()) == 1, 120, f"learner 0 of {run}")
+    env = child_pid(learner0()[0], "ipe-env")
+    os.kill(env, signal.SIGSTOP)
+    return env
 
 
 def _folder(runs: Path, exclude: set[str]) -> Path | None:
@@ -52,10 +70,14 @@ def test_config_file_two_runs_side_by_side_watch_stop_and_play(tmp_path, procs):
     procs.append(first)
     poll_until(lambda: _folder(runs, set()) is not None, 120, "the first run's folder")
     a = _folder(runs, set())
+    assert a is not None
+    held = {a: _hold(a)}  # both runs wait for the watches below
     second = local_sh(["--config", str(config)])
     procs.append(second)
     poll_until(lambda: _folder(runs, {a.name}) is not None, 120, "the second run's folder")
     b = _folder(runs, {a.name})
+    assert b is not None
+    held[b] = _hold(b)
     assert a.name.startswith("InvertedPendulum-v5__td3-ipe__s0__") and a != b
     ends = {d: json.loads((d / "config.json").read_text())["endpoint"] for d in (a, b)}
     assert ends[a] != ends[b]  # the second found the first one's port taken and took a free one
@@ -66,7 +88,9 @@ def test_config_file_two_runs_side_by_side_watch_stop_and_play(tmp_path, procs):
         assert r.returncode == 0, r.stderr
         assert f"run {d.name}" in r.stdout and "env steps" in r.stdout
 
-    second.send_signal(signal.SIGINT)  # Ctrl-C in the second terminal
+    os.kill(held[a], signal.SIGCONT)
+    second.send_signal(signal.SIGINT)  # Ctrl-C in the second terminal (its learner 0 ends once its env replies)
+    os.kill(held[b], signal.SIGCONT)
     code, out = finish(second, timeout=60)
     assert code == 130, out[-2000:]
     code, out = finish(first, timeout=400)  # the first went on undisturbed

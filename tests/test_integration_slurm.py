@@ -5,12 +5,16 @@ where Slurm cannot be installed."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
+import signal
 import subprocess
+from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, SMALL_RUN, curve_is_continuous, poll_until
+from conftest import PY, ROOT, SMALL_RUN, child_pid, curve_is_continuous, poll_until
 from slurmcluster import Cluster, missing
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
@@ -44,6 +48,30 @@ def rows(folder) -> int:
     return len(curve.read_text().splitlines()) - 1 if curve.exists() else 0
 
 
+def _pids(run: str, *needles: str) -> list[int]:
+    """The PIDs whose command line holds `--run <run>` and each of `needles`, srun's own steps aside (the
+    nodes are this machine's processes)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                args = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            line = b" ".join(args).decode(errors="replace")
+            if not args[0].endswith(b"srun") and f"--run {run} " in line and all(n in line for n in needles):
+                found.append(int(d.name))
+    return found
+
+
+def _checkpointed(folder, learner: int) -> int:
+    """The t of learner `learner`'s checkpoint in the run folder, or -1 before its first."""
+    try:
+        return int(json.loads((folder / "checkpoints" / f"learner{learner}" / "complete.json").read_text())["t"])
+    except (OSError, ValueError, KeyError):
+        return -1
+
+
 def node_of_log(folder, name: str) -> str:
     found = re.findall(r"on Slurm node (n\d)", (folder / f"{name}.log").read_text())
     assert found, name
@@ -64,14 +92,16 @@ def done_steps(folder) -> int:
 
 def test_a_run_over_three_nodes_is_requeued_mid_run_and_goes_on_from_its_checkpoints(tmp_path, cluster):
     run, budget = "sl-requeue", 8000
+    # Learners act in env processes, as on a cluster's nodes (--env-process auto, two cores a learner).
     p = ipe_slurm(cluster, "--nodes", "3", "--learners-per-node", "2", "--learners", "4", "--env-steps", str(budget),
-                  "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS)
+                  "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--env-process", "on")
     assert p.returncode == 0, p.stderr
     folder = tmp_path / run
     job = job_of(folder)
     poll_until(lambda: rows(folder) >= 1, 240, "the first evaluation", every=0.5)
-    # Preemption: Slurm stops every process (each checkpoints on SIGTERM) and queues the job again; the
-    # requeued job goes on from the checkpoints in the same run folder.
+    # Preemption: Slurm stops every process (each checkpoints on SIGTERM; the env processes get it too,
+    # and a step one of them had not answered is taken again) and queues the job again; the requeued job
+    # goes on from the checkpoints in the same run folder.
     cluster.run("scontrol", "requeue", job)
     cluster.wait(lambda: cluster.job_state(job) == "PENDING", 60, "the job back in the queue")
     cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now")  # no 2-minute requeue delay here
@@ -130,6 +160,7 @@ status-period = 0.2
 updates-per-step = 1
 checkpoint-steps = 200
 snapshot-every = 2
+env-process = "on"
 [variants.single]
 method = "single"
 [variants.eso]
@@ -163,12 +194,25 @@ def test_a_grid_through_slurm_goes_on_after_a_cancelled_job(tmp_path, cluster):
     assert p.returncode == 0, p.stdout + p.stderr
     assert "4 jobs submitted" in p.stdout
     # Two slots (--jobs 2): runs 0 and 2 share one, 1 and 3 the other; run 1 is cancelled mid-run.
+    # Its learner 0 is held (its env process frozen, its session alive) from its start to the cancel, so
+    # the run is still going when the job is cancelled however fast the machine; learner 1 checkpoints.
     victim = out / "runs" / names[1]
-    poll_until(lambda: rows(victim) >= 1, 240, "the eso run's first evaluation", every=0.5)
-    states = status_of(cluster, grid, out)
-    assert states[names[1]] == "running" and states[names[3]] == "queued", states
-    job = job_of(victim)
-    cluster.run("scancel", job)
+    poll_until(lambda: len(_pids(names[1], "-m learner", "--id 0 ")) == 1, 240, "the eso run's learner 0",
+               every=0.2)
+    held = child_pid(_pids(names[1], "-m learner", "--id 0 ")[0], "ipe-env")
+    os.kill(held, signal.SIGSTOP)
+    try:
+        poll_until(lambda: _checkpointed(victim, 1) >= 1000, 240, "the eso run's learner 1 checkpoint at t = 1000",
+                   every=0.5)
+        states = status_of(cluster, grid, out)
+        assert states[names[1]] == "running" and states[names[3]] == "queued", states
+        job = job_of(victim)
+        cluster.run("scancel", job)
+        # Once its chief is gone the run cannot end complete: learner 0 may take its step and stop.
+        cluster.wait(lambda: not _pids(names[1], "-m chief"), 120, "the cancelled run's chief to stop")
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # Slurm's cancel sends SIGCONT and SIGTERM to it too
+            os.kill(held, signal.SIGCONT)
     cluster.wait(lambda: status_of(cluster, grid, out)[names[1]] == "failed", 120, "the cancelled run failed")
     assert "exit 130" in experiments(cluster, "status", str(grid), "--out", str(out)).stdout
     # Submitted again: only the cancelled run, from its checkpoints; the others are not touched.

@@ -5,13 +5,15 @@ control message or another learner's keys."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import ROOT, SMALL_RUN, Observer, finish, free_port, local_sh
+from conftest import ROOT, SMALL_RUN, Observer, child_pid, finish, free_port, learner_pid, local_sh
 
 from proto import Control, Guide, Keys
 from proto.transport import BLOCK, TransportError, close_session, open_session
@@ -41,14 +43,20 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
     run = "secure"
     endpoint = f"tls/127.0.0.1:{free_port()}"
     keys = Keys(run)
-    # A budget the run cannot spend while the test connects (three clients, each up to seconds on a busy
-    # machine) and puts: the chief must still be there to count what got through.
-    p = local_sh(["--learners", "2", "--env-steps", "20000", "--run", run, "--endpoint", endpoint,
-                  "--run-dir", str(tmp_path), "--zenoh-config", str(kit), "--restarts", "0", *SMALL_RUN])
+    # The run is held while the test connects (three clients, each up to seconds on a busy machine) and
+    # puts: learner 0's env process frozen, so the run cannot spend its budget however fast the machine,
+    # and the chief is still there to count what got through.
+    budget = 6000
+    p = local_sh(["--learners", "2", "--env-steps", str(budget), "--run", run, "--endpoint", endpoint,
+                  "--run-dir", str(tmp_path), "--zenoh-config", str(kit), "--restarts", "0", *SMALL_RUN,
+                  "--env-process", "on"])
     procs.append(p)
     obs = Observer(run, endpoint, zenoh_config=str(kit))  # the watcher's credentials: it may listen
+    held = None
     try:
         obs.wait(lambda: max(obs.guides, default=-1) >= 1 and len(obs.chief) > 0, 120, "guide 1 and the chief")
+        held = child_pid(learner_pid(run, endpoint, 0), "ipe-env")
+        os.kill(held, signal.SIGSTOP)
         # Without credentials, with TLS or without, nobody gets in.
         for conf in (None, kit / "ca-only.json5"):
             if conf is not None:
@@ -70,11 +78,14 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
             obs.wait(lambda: obs.chief[-1].rejected.get("episode", 0) >= 1, 60, "the chief to count the own-key put")
         finally:
             close_session(me)
+        os.kill(held, signal.SIGCONT)
         code, out = finish(p, timeout=400)
         assert code == 0, out[-3000:]
-        assert obs.chief[-1].env_steps >= 20000 and obs.chief[-1].rejected == {"episode": 1}, obs.chief[-1]
+        assert obs.chief[-1].env_steps >= budget and obs.chief[-1].rejected == {"episode": 1}, obs.chief[-1]
         assert all(t_stop > 1 for _, t_stop in obs.guide_order), "a forged guide got through"
         assert obs.replay[-1].rejected == {}, obs.replay[-1].rejected
         assert all(st[-1].rejected == {} for st in obs.learners.values())
     finally:
+        if held is not None and p.poll() is None:
+            os.kill(held, signal.SIGCONT)  # a failed wait above: the run's processes can then stop
         obs.close()

@@ -10,7 +10,7 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -37,7 +37,7 @@ def free_port() -> int:
 
 
 @pytest.fixture
-def small_disk(tmp_path) -> Path:
+def small_disk(tmp_path) -> Iterator[Path]:
     """A real filesystem of 256 KiB, a tmpfs mounted for the test: a write past it fails with ENOSPC."""
     where = tmp_path / "disk"
     where.mkdir()

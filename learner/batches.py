@@ -27,6 +27,26 @@ log = logging.getLogger("learner")
 MIN_REPLY_BATCHES = 4
 
 
+class _Query:
+    """One sample query in flight: its first reply's bytes, copied out of Zenoh on arrival, and whether
+    it is over. A reply held in a query's channel until its turn (seconds, while the learner waits at a
+    barrier) was at times read back as zeros on a loaded host: the copy is taken at once instead."""
+
+    __slots__ = ("payload", "ready")
+
+    def __init__(self) -> None:
+        self.payload: bytes | None = None
+        self.ready = threading.Event()
+
+    def on_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is not None and self.payload is None:
+            self.payload = reply.ok.payload.to_bytes()
+        self.ready.set()
+
+    def on_end(self) -> None:
+        self.ready.set()
+
+
 class Sampler:
     """Keeps `depth` sample queries in flight so that an update never waits on the network."""
 
@@ -39,14 +59,18 @@ class Sampler:
         self.request = SampleRequest(learner=learner, batches=batches, batch_size=batch_size).encode()
         self.depth = depth
         self.timeout = timeout
-        self.pending: collections.deque = collections.deque()
+        self.pending: collections.deque[_Query] = collections.deque()
         self.rejects = RejectCounter(log)
         self.stop = stop
         self._waiting_since: float | None = None
         self._told = False
 
     def _issue(self) -> None:
-        self.pending.append(self.session.get(self.key, payload=self.request, timeout=self.timeout))
+        q = _Query()
+        # Run on Zenoh's own thread: the default hop to a Python thread cost ~0.7 ms a reply (bench/NOTES.md).
+        self.session.get(self.key, zenoh.handlers.Callback(q.on_reply, q.on_end, indirect=False),
+                         payload=self.request, timeout=self.timeout)
+        self.pending.append(q)
 
     def next(self, give_up_at: float, patience: float | None = None) -> SampleReply:
         """The next reply; re-asks while the buffer is empty or a reply is lost. `patience`: NoBatchYet
@@ -54,12 +78,12 @@ class Sampler:
         def attempt() -> SampleReply | None:
             while len(self.pending) < self.depth:
                 self._issue()
-            handler = self.pending.popleft()
+            q = self.pending.popleft()
             self._issue()
-            for reply in handler:
-                if reply.ok is not None:
-                    return self.rejects.decode(SampleReply, reply.ok.payload.to_bytes(), self.key)
-                break
+            # Zenoh ends every query by its timeout; the margin only guards against a callback never run.
+            q.ready.wait(self.timeout + 1.0)
+            if q.payload is not None:
+                return self.rejects.decode(SampleReply, q.payload, self.key)
             if self.on_wait is not None:
                 self.on_wait()
             now = time.monotonic()

@@ -55,9 +55,10 @@ class ChiefCore:
         self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=resume_at)
         self.learners = Learners(cfg.learners, cfg.recent_episodes, alive)
         self.exports = Exports(cfg)
-        self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records, self.exports)
         self.periods = Periods(cfg, self.learners, self.method, self.records, fetch_policy,
                                lambda g: send(g, False), lambda g: send(g, True))
+        self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records, self.exports,
+                           awaited=self.periods.awaited)
         self.fetch_policy = fetch_policy
         self.phase = "start"
         self.started_at = time.monotonic()

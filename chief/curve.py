@@ -13,8 +13,13 @@ from proto import EvalResult
 
 
 class Curve:
-    def __init__(self, learners: Learners, evaluators: set[int], records: RunRecords, exports: Exports | None = None):
+    def __init__(self, learners: Learners, evaluators: set[int], records: RunRecords, exports: Exports | None = None,
+                 awaited: Callable[[], set[int]] = set):
         self.learners = learners
+        # The learners a restored chief still waits for (Periods.awaiting_return): not live yet, but not
+        # gone either. A row written without one would miss its results, and its own rows would come
+        # after later ones.
+        self.awaited = awaited
         self.exports = exports  # the run's policy files, from each row's evaluated policies
         self.evaluators = evaluators  # the learners whose policies are evaluated (drl: learner 0 only)
         self.records = records
@@ -102,7 +107,7 @@ class Curve:
         that a chief restored later knows every incarnation these rows counted and its next row cannot
         count fewer steps than they do.
         """
-        live = self.learners.live()
+        live = self.learners.live() | self.awaited()
         for idx in sorted(set(self.evals) - self.written):
             if not final and not self._row_ready(idx, live):
                 return

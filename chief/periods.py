@@ -55,6 +55,10 @@ class Periods:
         self.expected_back -= self.learners.live()
         return self.expected_back
 
+    def awaited(self) -> set[int]:
+        """The learners this restored chief still waits for, until --start-timeout from the restore."""
+        return set(self.expected_back) if self.awaiting_return() else set()
+
     def awaiting_return(self) -> bool:
         """A restored chief still waits for learners that were running at its checkpoint (at most
         --start-timeout from the restore; then it goes on without them)."""

@@ -204,3 +204,31 @@ def test_a_row_waits_for_the_status_of_a_learner_that_took_the_runs_clock(tmp_pa
     curve.write()
     records.close()
     assert _rows(tmp_path) == [["18", str(6001 + 2450 + 1), "6.0", "5.0", "6.0"]]
+
+
+def test_a_restored_chief_writes_no_row_before_a_learner_it_waits_for_is_back(tmp_path):
+    # Seen in the Slurm cancel test (eso, 2 learners): learner 1 was done with evaluations 1-6 and
+    # learner 0 held at t = 110 when the job was cancelled. The restored chief got learner 1's results
+    # 3-6 again while learner 0 was not live yet, took it for gone and wrote rows 3-6 without it; rows 1
+    # and 2 followed, from learner 0 alone.
+    learners = Learners(2, 10, _Alive({1}))
+    records = RunRecords(tmp_path, 2)
+    awaited = {0}
+    curve = Curve(learners, {0, 1}, records, awaited=lambda: set(awaited))
+    learners.status(0, _status(0, 110, "run", evals=0, eval_index=0))  # from the chief's checkpoint
+    learners.status(1, _status(1, 1500, "done", evals=6, eval_index=6))
+    for k in (3, 4, 5, 6):
+        curve.add(1, _eval(1, k, 10.0 * k, t=250 * k))
+    curve.write()
+    assert _rows(tmp_path) == []  # learner 0 is awaited: rows 3-6 would go without its results
+    learners.alive.ids = {0, 1}
+    awaited.clear()
+    learners.status(0, _status(0, 250, "run", evals=1, eval_index=1, inc="b", env_steps=140))
+    curve.add(0, _eval(0, 1, 2.0, t=250))
+    curve.write()
+    assert [r[0] for r in _rows(tmp_path)] == ["1"]
+    # Once the wait is over (learner 0 back, or the start timeout passed), rows go as before.
+    learners.alive.ids = {1}
+    curve.write()
+    records.close()
+    assert [r[0] for r in _rows(tmp_path)] == ["1", "3", "4", "5", "6"]

@@ -122,10 +122,15 @@ def local_sh(args: list[str], **kw) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
 
 
+def learner_pids(run: str, endpoint: str, i: int) -> list[int]:
+    """The PIDs of learner i of `run` on `endpoint` (none before it started)."""
+    return [pid for pid in pids_of(run, endpoint, "-m learner")
+            if f"--id {i} " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+
+
 def learner_pid(run: str, endpoint: str, i: int) -> int:
     """The PID of learner i of `run` on `endpoint` (exactly one must exist)."""
-    found = [pid for pid in pids_of(run, endpoint, "-m learner")
-             if f"--id {i} " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
+    found = learner_pids(run, endpoint, i)
     assert len(found) == 1, found
     return found[0]
 

@@ -13,7 +13,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, child_pid, finish, local_sh, pids_of, poll_until
+from conftest import PY, ROOT, child_pid, finish, learner_pid, learner_pids, local_sh, poll_until
 
 pytestmark = pytest.mark.slow
 
@@ -44,13 +44,8 @@ def _hold(folder: Path) -> int:
     learner 1 waits at the period barrier, and the run cannot spend its budget (however fast the machine)
     until the env process gets SIGCONT. Its pid."""
     run, endpoint = folder.name, json.loads((folder / "config.json").read_text())["endpoint"]
-
-    def learner0() -> list[int]:
-        return [pid for pid in pids_of(run, endpoint, "-m learner")
-                if "--id 0 " in open(f"/proc/{pid}/cmdline").read().replace("\0", " ")]
-
-    poll_until(lambda: len(learner0()) == 1, 120, f"learner 0 of {run}")
-    env = child_pid(learner0()[0], "ipe-env")
+    poll_until(lambda: len(learner_pids(run, endpoint, 0)) == 1, 120, f"learner 0 of {run}")
+    env = child_pid(learner_pid(run, endpoint, 0), "ipe-env")
     os.kill(env, signal.SIGSTOP)
     return env
 

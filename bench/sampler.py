@@ -19,7 +19,7 @@ from types import SimpleNamespace
 import zenoh
 
 from bench.learner import free_port
-from learner.batches import Sampler, _Query
+from learner.batches import Sampler
 from proto import Keys, SampleReply
 from proto.messages import sample_reply_buffer
 from proto.transport import close_session, open_session
@@ -45,11 +45,7 @@ class _Channel(Sampler):
 class _Indirect(Sampler):
     """The callback on a Python thread of Zenoh's (its default)."""
 
-    def _issue(self) -> None:
-        q = _Query()
-        self.session.get(self.key, zenoh.handlers.Callback(q.on_reply, q.on_end), payload=self.request,
-                         timeout=self.timeout)
-        self.pending.append(q)
+    INDIRECT = True
 
 
 def main() -> None:

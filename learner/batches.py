@@ -50,6 +50,10 @@ class _Query:
 class Sampler:
     """Keeps `depth` sample queries in flight so that an update never waits on the network."""
 
+    # Replies copied on Zenoh's own thread: the default hop to a Python thread cost ~0.7 ms a reply
+    # (bench/NOTES.md section 18, `python -m bench.sampler`).
+    INDIRECT = False
+
     def __init__(self, session: zenoh.Session, keys: Keys, learner: int, batches: int, batch_size: int,
                  depth: int, timeout: float, stop: threading.Event, on_wait: Callable[[], None] | None = None):
         """`on_wait`: called each time a request brings no batch (D empty, the server away)."""
@@ -67,8 +71,7 @@ class Sampler:
 
     def _issue(self) -> None:
         q = _Query()
-        # Run on Zenoh's own thread: the default hop to a Python thread cost ~0.7 ms a reply (bench/NOTES.md).
-        self.session.get(self.key, zenoh.handlers.Callback(q.on_reply, q.on_end, indirect=False),
+        self.session.get(self.key, zenoh.handlers.Callback(q.on_reply, q.on_end, indirect=self.INDIRECT),
                          payload=self.request, timeout=self.timeout)
         self.pending.append(q)
 

@@ -10,6 +10,7 @@ import random
 import re
 import shutil
 import signal
+import subprocess
 import time
 
 import pytest
@@ -190,10 +191,26 @@ def test_a_stop_while_evaluations_are_in_flight_loses_no_curve_row(tmp_path, end
     assert len(in_flight) >= 2 and in_flight == [(k, 300 * k) for k in range(1, len(in_flight) + 1)], in_flight
 
 
-def _exits_within(pid: int, seconds: float) -> float:
+def _exits_within(proc: int | subprocess.Popen, seconds: float) -> float:
+    """SIGTERM `proc` and the seconds it took to end, at most `seconds`. A Popen that outlives them is
+    asked for its threads' stacks (SIGUSR2, proto.runtime) and killed; the failure carries its output."""
+    pid = proc if isinstance(proc, int) else proc.pid
     t0 = time.monotonic()
     os.kill(pid, signal.SIGTERM)
-    wait_gone(pid, seconds)
+    if isinstance(proc, int):
+        wait_gone(pid, seconds)
+        return time.monotonic() - t0
+    try:
+        out, _ = proc.communicate(timeout=seconds)
+    except subprocess.TimeoutExpired:
+        os.kill(pid, signal.SIGUSR2)
+        try:
+            out, _ = proc.communicate(timeout=2)
+        except subprocess.TimeoutExpired:
+            os.killpg(pid, signal.SIGKILL)
+            out, _ = proc.communicate()
+        raise AssertionError(f"process {pid} still ran {seconds:.0f} s after SIGTERM; its output:\n"
+                             f"{out[-12000:]}") from None
     return time.monotonic() - t0
 
 
@@ -207,7 +224,7 @@ def test_every_wait_ends_on_sigterm(endpoint, procs, tmp_path, observer_factory)
     lonely = module("learner", [*base, "--id", "1"])
     procs.append(lonely)
     _wait_log(lonely, "waiting up to")
-    assert _exits_within(lonely.pid, STOPPED) < STOPPED  # waiting for a chief that is not there
+    assert _exits_within(lonely, STOPPED) < STOPPED  # waiting for a chief that is not there
 
     chief = module("chief", base)
     procs.append(chief)
@@ -217,9 +234,9 @@ def test_every_wait_ends_on_sigterm(endpoint, procs, tmp_path, observer_factory)
     deadline = time.monotonic() + 120
     while not token_present(obs.session, key, timeout=1.0):
         assert time.monotonic() < deadline, "learner 0 never declared its token"
-    assert _exits_within(learner.pid, STOPPED) < STOPPED  # waiting for guide 0
-    assert _exits_within(chief.pid, STOPPED) < STOPPED  # waiting for its second learner (--start-timeout)
-    assert _exits_within(replay.pid, STOPPED) < STOPPED
+    assert _exits_within(learner, STOPPED) < STOPPED  # waiting for guide 0
+    assert _exits_within(chief, STOPPED) < STOPPED  # waiting for its second learner (--start-timeout)
+    assert _exits_within(replay, STOPPED) < STOPPED
 
 
 def _wait_log(p, needle: str, timeout: float = 60.0) -> None:

@@ -8,6 +8,7 @@ from proto.runtime import (
     EXIT_INTERRUPTED,
     EXIT_LOST,
     EXIT_PEER_MISSING,
+    ExitWatchdog,
     exit_now,
     join_run,
     parse,
@@ -24,6 +25,7 @@ def main(args: list[str] | None = None) -> int:
     stop = stop_event()
     keys = Keys(cfg.run)
     session = join_run(cfg, "chief")
+    watchdog = ExitWatchdog(stop, log)
     chief = None
     token = None
     try:
@@ -43,16 +45,17 @@ def main(args: list[str] | None = None) -> int:
         if stop.is_set():
             # Complete rows only: the learners' checkpoints carry the rest, which a resumed run's
             # learners publish again (a row written now with some learners' results would stay so).
-            chief.core.curve.write()
-            if chief.core.phase == "run":
-                chief.save(stopping=True)  # a run stopped by a signal resumes from here (--resume)
+            with watchdog.paused():
+                chief.core.curve.write()
+                if chief.core.phase == "run":
+                    chief.save(stopping=True)  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED
         return code if code in (0, 1, EXIT_LOST) else EXIT_FAILED
     finally:
         if token is not None:
             token.undeclare()
         if chief is not None:
-            chief.close()
+            chief.close(watchdog.paused)
         close_session(session)
 
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import zenoh
@@ -190,8 +192,10 @@ class Chief:
                 next_status = now + self.cfg.status_period
         return 130
 
-    def close(self) -> None:
-        self.core.close()
+    def close(self, disk_work: Callable[[], AbstractContextManager] = nullcontext) -> None:
+        """`disk_work`: what the chief's files close inside (a stopped chief's ExitWatchdog.paused)."""
+        with disk_work():
+            self.core.close()
         for d in self.decls:
             d.undeclare()
 

@@ -7,6 +7,7 @@ from proto.runtime import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_PEER_MISSING,
+    ExitWatchdog,
     exit_now,
     fail,
     join_run,
@@ -37,6 +38,7 @@ def main(args: list[str] | None = None) -> int:
     if stop.is_set():
         children.close()
         return EXIT_INTERRUPTED
+    watchdog = ExitWatchdog(stop, log)  # its thread only now: the children are forked
     keys = Keys(cfg.run)
     try:
         session = join_run(cfg, f"learner{cfg.id}")
@@ -68,7 +70,8 @@ def main(args: list[str] | None = None) -> int:
             log.info("after the signal: %s", exc)
         if stop.is_set():
             log.info("stopped by signal at t = %d", learner.t)
-            learner.save()  # a run stopped by a signal resumes from here (--resume)
+            with watchdog.paused():
+                learner.save()  # a run stopped by a signal resumes from here (--resume)
             return EXIT_INTERRUPTED
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import logging
 import os
@@ -183,3 +184,67 @@ def stop_event() -> threading.Event:
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     return ev
+
+
+EXIT_GRACE_S = 10.0  # a stopped role's own network goodbyes take well under a second; close_session 5 s
+
+
+class ExitWatchdog:
+    """After SIGINT or SIGTERM, the process ends within `grace` s of its own time, whatever hangs.
+
+    A stopped role says goodbye over Zenoh (a last status put with congestion control BLOCK, undeclares,
+    the session's close), and a wedged session can keep any of these from returning. Python runs a
+    signal's handler on the main thread only, so a main thread stuck in native code never even sees the
+    signal; here the interpreter's C-level handler writes a byte into a pipe (signal.set_wakeup_fd) and
+    a thread waiting on it sets `stop` itself, then, `grace` s later, writes every thread's stack into
+    the log and leaves with `code`. What must not be cut (a checkpoint, D's final snapshot) runs inside
+    `paused()`, and the grace starts again when it ends. Started once the process may have threads (a
+    learner forks its children first), from the main thread."""
+
+    def __init__(self, stop: threading.Event, log: logging.Logger, code: int = EXIT_INTERRUPTED,
+                 grace: float = EXIT_GRACE_S):
+        self.stop, self.log, self.code, self.grace = stop, log, code, grace
+        self._lock = threading.Lock()
+        self._paused = 0
+        self._since: float | None = None  # when the grace began: the signal, or the end of a pause
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+        self._r = r
+        threading.Thread(target=self._watch, name="exit-watchdog", daemon=True).start()
+
+    def _watch(self) -> None:
+        import time
+
+        if not self.stop.is_set():  # a signal before the watchdog started set `stop` only
+            os.read(self._r, 1)  # the C-level handler's byte: SIGINT or SIGTERM
+            self.stop.set()
+        with self._lock:
+            self._since = time.monotonic()
+        while True:
+            time.sleep(0.1)
+            with self._lock:
+                if self._paused or time.monotonic() - self._since < self.grace:
+                    continue
+            self.log.error("still running %g s after the signal (a hang in a network call?): every "
+                           "thread's stack follows; leaving with code %d", self.grace, self.code)
+            for h in logging.getLogger().handlers:
+                h.flush()
+            faulthandler.dump_traceback(sys.stderr, all_threads=True)
+            sys.stderr.flush()
+            os._exit(self.code)
+
+    @contextlib.contextmanager
+    def paused(self) -> typing.Iterator[None]:
+        """Disk work of the stop that must be whole (a checkpoint, a snapshot): not cut, however long."""
+        import time
+
+        with self._lock:
+            self._paused += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                self._paused -= 1
+                if self._since is not None:
+                    self._since = time.monotonic()

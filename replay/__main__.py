@@ -3,7 +3,16 @@
 from __future__ import annotations
 
 from proto import RunConfig
-from proto.runtime import EXIT_INTERRUPTED, EXIT_TRANSPORT, exit_now, fail, parse, setup_logging, stop_event
+from proto.runtime import (
+    EXIT_INTERRUPTED,
+    EXIT_TRANSPORT,
+    ExitWatchdog,
+    exit_now,
+    fail,
+    parse,
+    setup_logging,
+    stop_event,
+)
 from proto.transport import TransportError, close_session, open_session
 
 
@@ -15,15 +24,17 @@ def main(args: list[str] | None = None) -> int:
         session = open_session(cfg, hub=True, role="replay")
     except TransportError as exc:
         fail(str(exc), EXIT_TRANSPORT)
+    watchdog = ExitWatchdog(stop, log)
     from replay.server import ReplayServer
 
     server = ReplayServer(cfg, session)
     try:
         code = server.serve(stop)
         if stop.is_set():
-            server.snapshots.final()  # a run stopped by a signal resumes with D as it is now (--resume)
+            with watchdog.paused():
+                server.snapshots.final()  # a run stopped by a signal resumes with D as it is now (--resume)
     finally:
-        server.close()
+        server.close(watchdog.paused)
         close_session(session)
     if stop.is_set():
         log.info("stopped by signal")

@@ -15,6 +15,8 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 import numpy as np
@@ -395,10 +397,12 @@ class ReplayServer:
             return EXIT_LOST
         return 0
 
-    def close(self) -> None:
+    def close(self, disk_work: Callable[[], AbstractContextManager] = nullcontext) -> None:
+        """`disk_work`: what the insert log closes inside (a stopped server's ExitWatchdog.paused)."""
         self.inbox.close()
         if self.journal is not None:
-            self.journal.close()
+            with disk_work():
+                self.journal.close()
         self.chief.undeclare()
         self.token.undeclare()
         for d in self.decls:

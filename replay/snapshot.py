@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import signal
 import time
 from pathlib import Path
 
@@ -126,6 +127,7 @@ class Snapshots:
         if pid == 0:  # the child: write the image it inherited, then leave without any of the parent's cleanup
             code = 1
             try:
+                signal.set_wakeup_fd(-1)  # a signal to this child is not one to the server (ExitWatchdog)
                 # Its own name in ps, not the server's command line, which `pkill -f "replay --run X"`
                 # (or a supervisor looking up the server) would otherwise find twice while it writes.
                 setproctitle.setproctitle(f"ipe-snapshot of pid {os.getppid()}")

@@ -28,6 +28,7 @@ from conftest import (
 )
 
 from experiments import pull
+from proto.runtime import EXIT_INTERRUPTED
 from proto.transport import token_present
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
@@ -192,8 +193,9 @@ def test_a_stop_while_evaluations_are_in_flight_loses_no_curve_row(tmp_path, end
 
 
 def _exits_within(proc: int | subprocess.Popen, seconds: float) -> float:
-    """SIGTERM `proc` and the seconds it took to end, at most `seconds`. A Popen that outlives them is
-    asked for its threads' stacks (SIGUSR2, proto.runtime) and killed; the failure carries its output."""
+    """SIGTERM `proc` and the seconds it took to end, at most `seconds`. A Popen must end with
+    EXIT_INTERRUPTED; one that outlives them is asked for its threads' stacks (SIGUSR2, proto.runtime)
+    and killed; either failure carries its output."""
     pid = proc if isinstance(proc, int) else proc.pid
     t0 = time.monotonic()
     os.kill(pid, signal.SIGTERM)
@@ -211,6 +213,7 @@ def _exits_within(proc: int | subprocess.Popen, seconds: float) -> float:
             out, _ = proc.communicate()
         raise AssertionError(f"process {pid} still ran {seconds:.0f} s after SIGTERM; its output:\n"
                              f"{out[-12000:]}") from None
+    assert proc.returncode == EXIT_INTERRUPTED, f"exit {proc.returncode}; its output:\n{out[-12000:]}"
     return time.monotonic() - t0
 
 

@@ -74,6 +74,11 @@ def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
     connect = cfg.connect
     _set(conf, "mode", json.dumps("router" if hub else "client"), from_file)
     _set(conf, "scouting/multicast/enabled", "false", from_file)
+    # Zenoh hands payloads of 3 KB and more between processes of one host through a shared-memory pool
+    # that the sender reclaims from a receiver that has not confirmed its chunks for a few seconds: a
+    # starved or stopped process then reads another message's bytes in what it still holds (a sample
+    # reply, transitions waiting in the server's inbox). Copies over loopback instead (bench/NOTES.md §19).
+    _set(conf, "transport/shared_memory/enabled", "false", from_file)
     # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
     # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
     # loaded machine into a departure (docs/design.md, "Liveliness and lapses").

@@ -24,6 +24,8 @@ def test_without_a_file_the_role_sets_mode_endpoints_and_lease():
     assert json.loads(client.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
     assert json.loads(client.get_json("transport/link/tx/lease")) == 10000
     assert json.loads(client.get_json("scouting/multicast/enabled")) is False
+    for conf in (router, client):  # tests/test_integration_held_payloads.py: what shared memory did
+        assert json.loads(conf.get_json("transport/shared_memory/enabled")) is False
 
 
 def test_a_file_adds_to_the_role_and_wins_where_it_speaks(tmp_path):

@@ -2,7 +2,7 @@
 stopped meanwhile (a starved host, SIGSTOP): with the sessions proto.transport opens, Zenoh copies
 payloads between processes instead of lending them from a shared-memory pool that the sender reclaims
 from a receiver it has not heard from for a few seconds (bench/NOTES.md §19). With that pool on, this
-test read another message's bytes in most of the 400 held replies in 3 of 4 tries."""
+test read another message's bytes in 337 and 266 of the 400 held replies, in 2 of 3 tries."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ HELD = 400  # 7 MB held: enough that a pool of 16 MB reuses what it reclaims
 FROZEN_S = 10.0
 
 COMMON = f"""
-import sys, time
+import sys
 from types import SimpleNamespace
 from proto.transport import open_session
 PAT = bytes((i * 7 + 1) % 251 + 1 for i in range({SIZE}))  # no zero byte

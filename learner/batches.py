@@ -30,7 +30,8 @@ MIN_REPLY_BATCHES = 4
 class _Query:
     """One sample query in flight: its first reply's bytes, copied out of Zenoh on arrival, and whether
     it is over. A reply held in a query's channel until its turn (seconds, while the learner waits at a
-    barrier) was at times read back as zeros on a loaded host: the copy is taken at once instead."""
+    barrier) was at times read back as zeros on a loaded host (Zenoh's shared memory, since turned off:
+    bench/NOTES.md section 19); the copy is taken at once, so Zenoh's buffers are freed at once too."""
 
     __slots__ = ("payload", "ready")
 

@@ -15,6 +15,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import json5
+import yaml
 import zenoh
 
 from proto.waiting import until
@@ -43,14 +45,31 @@ def config_file(path: str, role: str) -> Path:
     raise TransportError(f"the Zenoh config folder {p} has no {' or '.join(names)}")
 
 
-_DEFAULTS = zenoh.Config()
+def file_keys(path: Path) -> Callable[[str], bool]:
+    """Whether the config file at `path` names a key ('transport/link/tx/lease'), read from its own text:
+    a file that gives a key Zenoh's default value (shared memory `true`, say) still speaks for it."""
+    text = path.read_text()
+    tree = yaml.safe_load(text) if path.suffix in (".yaml", ".yml") else json5.loads(text)
+
+    def names(key: str) -> bool:
+        node = tree
+        for part in key.split("/"):
+            if not isinstance(node, dict) or part not in node:
+                return False
+            node = node[part]
+        return True
+
+    return names
 
 
-def _set(conf: zenoh.Config, key: str, value: str, from_file: bool) -> None:
-    """Set `key` unless the config file gave it a value of its own (a value other than Zenoh's default)."""
-    if from_file and conf.get_json(key) != _DEFAULTS.get_json(key):
-        return
-    conf.insert_json5(key, value)
+def _no_file(key: str) -> bool:
+    return False
+
+
+def _set(conf: zenoh.Config, key: str, value: str, given: Callable[[str], bool]) -> None:
+    """Set `key` unless the config file gave it a value of its own."""
+    if not given(key):
+        conf.insert_json5(key, value)
 
 
 def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
@@ -64,34 +83,32 @@ def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
         path = config_file(cfg.zenoh_config, role)
         try:
             conf = zenoh.Config.from_file(str(path))
+            given = file_keys(path)
         except Exception as exc:
             raise TransportError(f"cannot read Zenoh config {path}: {exc}") from None
-        from_file = True
     else:
         conf = zenoh.Config()
-        from_file = False
+        given = _no_file
     listen = cfg.listen
     connect = cfg.connect
-    _set(conf, "mode", json.dumps("router" if hub else "client"), from_file)
-    _set(conf, "scouting/multicast/enabled", "false", from_file)
+    _set(conf, "mode", json.dumps("router" if hub else "client"), given)
+    _set(conf, "scouting/multicast/enabled", "false", given)
     # Zenoh hands payloads of 3 KB and more between processes of one host through a shared-memory pool
     # that the sender reclaims from a receiver that has not confirmed its chunks for a few seconds: a
     # starved or stopped process then reads another message's bytes in what it still holds (a sample
     # reply, transitions waiting in the server's inbox). Copies over loopback instead (bench/NOTES.md §19).
-    _set(conf, "transport/shared_memory/enabled", "false", from_file)
+    _set(conf, "transport/shared_memory/enabled", "false", given)
     # Zenoh's own lease (10 s): a killed process's tokens go at once (its TCP link closes); a hung or
     # starved one's after the lease. A shorter lease turned a few seconds of CPU starvation on a
     # loaded machine into a departure (docs/design.md, "Liveliness and lapses").
-    _set(conf, "transport/link/tx/lease", str(LEASE_MS), from_file)
+    _set(conf, "transport/link/tx/lease", str(LEASE_MS), given)
     if not hub:
         # Fail fast on a bad endpoint; processes retry opening themselves (open_session).
-        _set(conf, "connect/timeout_ms", "1000", from_file)
-        _set(conf, "connect/exit_on_failure", "true", from_file)
-    file_listen = from_file and conf.get_json("listen/endpoints") != _DEFAULTS.get_json("listen/endpoints")
-    file_connect = from_file and conf.get_json("connect/endpoints") != _DEFAULTS.get_json("connect/endpoints")
-    if listen is None and not file_listen:
+        _set(conf, "connect/timeout_ms", "1000", given)
+        _set(conf, "connect/exit_on_failure", "true", given)
+    if listen is None and not given("listen/endpoints"):
         listen = [cfg.endpoint] if hub else []
-    if connect is None and not file_connect:
+    if connect is None and not given("connect/endpoints"):
         connect = [] if hub else [cfg.endpoint]
     try:
         if listen is not None:

@@ -42,6 +42,29 @@ def test_a_file_adds_to_the_role_and_wins_where_it_speaks(tmp_path):
     assert json.loads(zenoh_config(_cfg(f), hub=False).get_json("mode")) == "peer"
 
 
+def test_a_file_that_gives_zenohs_default_value_still_wins(tmp_path):
+    # Shared memory is on by Zenoh's default and off by the role's: the file's `true` is the file's word.
+    f = tmp_path / "z.json5"
+    f.write_text('{transport: {shared_memory: {enabled: true}}, // a comment, as JSON5 allows\n'
+                 ' listen: {endpoints: []},}')
+    router = zenoh_config(_cfg(f), hub=True)
+    assert json.loads(router.get_json("transport/shared_memory/enabled")) is True
+    assert json.loads(router.get_json("listen/endpoints")) == []
+    assert json.loads(router.get_json("mode")) == "router"  # what it does not name is still the role's
+    y = tmp_path / "z.yaml"
+    y.write_text("transport:\n  shared_memory:\n    enabled: true\n")
+    client = zenoh_config(_cfg(y), hub=False)
+    assert json.loads(client.get_json("transport/shared_memory/enabled")) is True
+    assert json.loads(client.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7999"]
+
+
+def test_an_unreadable_file_is_one_clear_error(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text("{transport: ")
+    with pytest.raises(TransportError, match="cannot read Zenoh config"):
+        zenoh_config(_cfg(f), hub=False)
+
+
 def test_a_folder_holds_one_file_per_role(tmp_path):
     (tmp_path / "chief.json5").write_text("{}")
     (tmp_path / "learner.json5").write_text("{}")

@@ -138,10 +138,15 @@ def iqm(by_variant: dict[str, list[float]], reps: int | None = None) -> dict[str
     interval (rliable.library.get_interval_estimates, percentile)."""
     from rliable import library, metrics
 
-    np.random.seed(SEED)  # rliable's resampling draws from numpy's global generator
-    point, ci = library.get_interval_estimates({k: _scores(v) for k, v in by_variant.items()},
-                                               lambda s: np.array([metrics.aggregate_iqm(s)]), reps=reps or REPS)
-    return {k: (float(point[k][0]), float(ci[k][0][0]), float(ci[k][1][0])) for k in by_variant}
+    out = {}
+    for k, v in by_variant.items():
+        # rliable's resampling draws from numpy's global generator, one variant after another: seeded
+        # per variant, an interval depends on that variant's runs alone, not on which others are listed.
+        np.random.seed(SEED)
+        point, ci = library.get_interval_estimates({k: _scores(v)}, lambda s: np.array([metrics.aggregate_iqm(s)]),
+                                                   reps=reps or REPS)
+        out[k] = (float(point[k][0]), float(ci[k][0][0]), float(ci[k][1][0]))
+    return out
 
 
 @functools.lru_cache(maxsize=64)
@@ -162,7 +167,9 @@ def profiles(by_variant: dict[str, list[float]], taus: np.ndarray, reps: int | N
     95% stratified bootstrap bands."""
     from rliable import library
 
-    np.random.seed(SEED)
-    prof, cis = library.create_performance_profile({k: _scores(v) for k, v in by_variant.items()}, taus,
-                                                   reps=reps or PROFILE_REPS)
-    return {k: (np.asarray(prof[k]), np.asarray(cis[k][0]), np.asarray(cis[k][1])) for k in by_variant}
+    out = {}
+    for k, v in by_variant.items():
+        np.random.seed(SEED)  # per variant, as in iqm
+        prof, cis = library.create_performance_profile({k: _scores(v)}, taus, reps=reps or PROFILE_REPS)
+        out[k] = (np.asarray(prof[k]), np.asarray(cis[k][0]), np.asarray(cis[k][1]))
+    return out

@@ -87,6 +87,11 @@ def test_rliable_figures_match_their_definitions_and_are_the_same_every_time():
     assert got["b"][0] == pytest.approx(25.0)  # the middle two of four
     assert all(lo <= m <= hi for m, lo, hi in got.values())
     assert stats.iqm(runs, reps=500) == got
+    # One variant's interval and band come from its own runs: listing another beside it moves neither.
+    assert stats.iqm({"b": runs["b"]}, reps=500)["b"] == got["b"]
+    assert stats.iqm({"b": runs["b"], "a": runs["a"]}, reps=500)["a"] == got["a"]
     taus = np.array([-1.0, 4.5, 11.0])
     prof = stats.profiles(runs, taus, reps=200)
+    alone = stats.profiles({"b": runs["b"]}, taus, reps=200)["b"]
+    assert all(np.array_equal(u, w) for u, w in zip(alone, prof["b"], strict=True))
     assert list(prof["a"][0]) == [1.0, 7 / 12, 0.0]  # the share of runs above each tau

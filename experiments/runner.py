@@ -59,6 +59,27 @@ def commit_of(root: Path = ROOT) -> str:
     return out.stdout.strip() + ("+changes" if dirty else "") if out.returncode == 0 else "unknown"
 
 
+def log_audit(folder: Path) -> dict:
+    """What a reader needs to check a run's loss and pairing claims, kept from its logs (which are not
+    committed): the replay server's count of D at the exit ("expecting N transitions, have M") and each
+    learner's phi^init digest (runs of one seed start from the same one)."""
+    replay = [line.split(" INFO ", 1)[-1].strip()
+              for p in sorted(folder.glob("replay*.log")) for line in _lines(p) if "expecting" in line]
+    phi: dict[str, list[str]] = {}
+    for p in sorted(folder.glob("learner*.log")):
+        got = [line.rsplit(" ", 1)[-1].strip() for line in _lines(p) if " phi^init " in line]
+        if got:
+            phi[p.stem.removeprefix("learner")] = got
+    return {"replay_summary": replay, "phi_init": phi}
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return path.read_text(errors="replace").splitlines()
+    except OSError:
+        return []
+
+
 def _die_with_parent() -> None:
     """In the child before exec: SIGINT when the runner dies, so that local.sh stops its run
     (PR_SET_PDEATHSIG survives exec; local.sh traps INT and stops every process it started).
@@ -178,7 +199,7 @@ class Runner:
                 {"run": a.spec.name, "variant": a.spec.variant.name, "env": a.spec.env, "seed": a.spec.seed,
                  "env_steps": a.spec.env_steps, "exit": code, "wall_s": round(wall, 1), "command": a.command,
                  "commit": json.loads((folder / "attempt.json").read_text())["commit"],
-                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S")}, indent=2) + "\n")
+                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **log_audit(folder)}, indent=2) + "\n")
             self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min")
         elif code == EXIT_LOST:  # the run ended; going on from its checkpoints cannot bring D's loss back
             self.failures[a.spec.name] = self.retries + 1

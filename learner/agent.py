@@ -27,11 +27,12 @@ from learner.experience import Experience
 from learner.guides import NUDGE_S, GuideInbox
 from learner.methods import METHODS
 from learner.methods.base import MethodContext
+from learner.nets import numpy_params
 from learner.seeds import LearnerSeeds
 from learner.shared import ZenohSharedPolicy
 from learner.status import Rates, StatusReporter
 from learner.stops import PeerLost, Stopped
-from proto import Guide, Keys, LearnerConfig, RejectCounter
+from proto import Guide, Keys, LearnerConfig, RejectCounter, params_digest
 from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
@@ -311,6 +312,8 @@ class Learner:
         self.phase = "run"
         log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
                  self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, core.t_stop, core.n_updates)
+        if core.t == 0 and not self.resumed:  # runs of a seed share phi^init (Alg. 1, line 1): checkable
+            log.info("phi^init %s", params_digest(numpy_params(core.algo)))
         try:
             # A resumed learner's first updates sample D: what its checkpoint kept goes back in first
             # (D may have come back without it, or empty: learner/experience.py).

@@ -41,6 +41,10 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     assert code == 0, text[-3000:]
     markers = {n: json.loads((out / "runs" / n / "complete.json").read_text()) for n in names}
     assert all(m["exit"] == 0 and m["env_steps"] == 1200 for m in markers.values())
+    # What a reader checks the loss and pairing claims by, kept from the logs: D holds every promised
+    # transition, and each seed's learner starts from a phi^init of its own.
+    assert all(m["replay_summary"][-1].endswith("expecting 1200 transitions, have 1200") for m in markers.values())
+    assert len({m["phi_init"]["0"][0] for m in markers.values()}) == 3
     ports = [json.loads((out / "runs" / n / "attempt.json").read_text())["port"] for n in names]
     assert len(set(ports)) == 3
     log = (out / "runner.log").read_text().splitlines()
@@ -78,7 +82,8 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
 
     code, text = finish(_runner(grid, out), timeout=600)
     assert code == 0, text[-3000:]
-    assert (out / "runs" / names[1] / "complete.json").is_file()
+    resumed = json.loads((out / "runs" / names[1] / "complete.json").read_text())
+    assert resumed["phi_init"] == markers[names[1]]["phi_init"], "a resumed run keeps its phi^init digest"
     assert {n: (out / "runs" / n / "curve.csv").stat().st_mtime_ns for n in kept} == kept
     # The first attempt had ended without a checkpoint to go on from: moved aside, started afresh. The
     # one stopped mid-run went on from its checkpoints, to one curve without a gap.

@@ -32,6 +32,7 @@ from proto import (
     RunIdentity,
     TrainStats,
 )
+from proto.events import Events
 from proto.runtime import EXIT_LOST
 from proto.transport import BLOCK, AliveSet
 from proto.waiting import until
@@ -45,6 +46,7 @@ class Chief:
     def __init__(self, cfg: RunConfig, session: zenoh.Session, out=print):
         self.cfg, self.session, self.keys, self.out = cfg, session, Keys(cfg.run), out
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
+        self.events = Events(cfg.run_path(), "chief")
         self._guide_bytes: bytes | None = None
         marker = chief_checkpoint.peek(cfg) if cfg.resume else None
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
@@ -84,6 +86,7 @@ class Chief:
     def _on_alive(self, i: int, up: bool) -> None:
         if up:
             self.core.learners.view[i].ever_alive = True
+        self.events.emit("learner_joined" if up else "learner_gone", learner=i)
 
     def _on_guide_query(self, query: zenoh.Query) -> None:
         with query:
@@ -136,9 +139,17 @@ class Chief:
             log.error("D lost %d of %d promised transitions", lost, promised)
             line += f"; D lost {lost} of {promised} promised transitions"
             code = EXIT_LOST if code == 0 else code
+        # A run whose end some learner did not reach ran part of its budget with fewer learners than it
+        # asked: degraded, and a grid does not count it as a run of its variant (experiments/runner.py).
+        finished = sorted(i for i, v in core.learners.view.items() if v.done)
+        degraded = len(finished) < self.cfg.learners
+        if degraded:
+            line += f"; degraded: {len(finished)} of {self.cfg.learners} learners reached the end"
         core.records.end({"exit": code, "reason": reason, "env_steps": core.learners.env_steps(),
                           "env_steps_budget": self.cfg.env_steps, "transitions_promised": promised,
-                          "transitions_held": held, "transitions_lost": lost})
+                          "transitions_held": held, "transitions_lost": lost, "learners": self.cfg.learners,
+                          "learners_finished": finished, "degraded": degraded})
+        self.events.emit("ended", exit=code, reason=reason, degraded=degraded, learners_finished=finished)
         self.out(line)
         return code
 

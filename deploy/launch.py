@@ -44,6 +44,10 @@ class Interrupted(Exception):
     """SIGINT or SIGTERM: stop every process of the run."""
 
 
+class StoppedOutside(Interrupted):
+    """A process of the run was stopped by a signal from outside (Run.stopped_from_outside): the run stops."""
+
+
 NAME = "local.sh"  # who speaks on the terminal (deploy/slurm.py: ipe-slurm)
 
 
@@ -109,6 +113,14 @@ class Run:
     def command(self, role: Role, args: list[str]) -> list[str]:
         """How `role`'s process is started: here, as it is (deploy/slurm.py: as an srun step)."""
         return args
+
+    def tick(self) -> None:
+        """Called on every turn of the supervisor's loop (deploy/slurm.py: lost nodes)."""
+
+    def stopped_from_outside(self, role: Role, code: int) -> bool:
+        """Whether `role` ending with `code` means the whole run is being stopped from outside (on one
+        machine never: a process killed alone is started again)."""
+        return False
 
     def _tee(self, p: subprocess.Popen, append: bool) -> None:
         """The chief's one line per period into chief.out and onto this terminal."""
@@ -383,6 +395,7 @@ def supervise(run: Run) -> int:
     _say(f"run {cfg.run}: replay server, chief and {here} learners started{others}; logs in {run.logs}/")
     _say(f"watch it with: {Path(sys.executable).parent / 'ipe-watch'} {cfg.run_path()}")
     while True:
+        run.tick()
         now = time.monotonic()
         for role in run.roles:
             p = role.proc
@@ -391,6 +404,8 @@ def supervise(run: Run) -> int:
                 run.start(role, resume=True)
                 _say(f"{role.name} started again from its checkpoint")
             elif p is not None and role.restart_at is None and p.poll() is not None:
+                if run.stopped_from_outside(role, p.returncode):
+                    raise StoppedOutside(role.name)
                 if role is chief and p.returncode in FINAL["chief"]:
                     return _finish(run, p.returncode)
                 kind = "learner" if role.module == "learner" else role.module
@@ -408,7 +423,24 @@ def supervise(run: Run) -> int:
                 role.restart_at = now + delay
                 _say(f"{role.name} exited with {p.returncode}; starting it again from its checkpoint in "
                      f"{delay:.0f} s ({role.restarts} of {cfg.restarts})")
+        if here == cfg.learners and (code := _no_learner_left(run)) is not None:
+            _say(f"no learner of run {cfg.run} is left running, and none finished: stopping the run (exit {code})")
+            run.stop()
+            return code
         time.sleep(0.2)  # polling the processes: the supervisor's tick, not synchronisation
+
+
+def _no_learner_left(run: Run) -> int | None:
+    """When every learner process has ended for good without finishing (each refused its input, or was
+    left down after its restarts): the run's exit code (2 if one refused its input), else None."""
+    learners = [r for r in run.roles if r.module == "learner"]
+    if not learners or any(r.restart_at is not None or (r.proc is not None and r.proc.poll() is None)
+                           for r in learners):
+        return None
+    codes = [r.proc.returncode for r in learners if r.proc is not None]
+    if 0 in codes:
+        return None
+    return EXIT_BAD_INPUT if EXIT_BAD_INPUT in codes else 1
 
 
 def _finish(run: Run, code: int) -> int:

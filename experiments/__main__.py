@@ -5,6 +5,7 @@
     python -m experiments status GRID.toml [--out DIR]
     python -m experiments report [results/hopper-100k ...]
     python -m experiments pull RUN_FOLDER          (experiments/pull.py)
+    python -m experiments audit [results/hopper-100k ...]   (experiments/audit.py)
 
 `run` runs every run of the grid not yet complete (see experiments/runner.py) under
 results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
@@ -49,6 +50,8 @@ def main(argv: list[str] | None = None) -> int:
     status.add_argument("--out", type=Path, help="the grid's folder (default results/<grid name>)")
     sub.add_parser("pull", add_help=False, help="how hard eq. (6)'s IPE term pulls against its Q term, at an "
                    "IPE-TD3 run's checkpoints (python -m experiments pull --help)")
+    aud = sub.add_parser("audit", help="each run's phi^init digest and D's count at the exit, into pairing.md")
+    aud.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
     rep = sub.add_parser("report", help="plots and a Table-1 table from a grid folder's CSVs")
     rep.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
     args, slurm_argv = ap.parse_known_args(argv)
@@ -77,11 +80,15 @@ def main(argv: list[str] | None = None) -> int:
 
             grid = load_grid(args.grid)
             return main_run(grid, args.out or RESULTS / grid.name, args.jobs, args.retries)
-        from experiments.report import report
-
         folders = args.folders or sorted(p.parent for p in RESULTS.glob("*/grid.toml"))
         if not folders:
             raise GridError(f"no grid folder under {RESULTS} (a folder with a grid.toml)")
+        if args.command == "audit":
+            from experiments.audit import main as audit
+
+            return audit(folders)
+        from experiments.report import report
+
         for folder in folders:
             for path in report(folder):
                 print(f"wrote {path}")

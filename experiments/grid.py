@@ -5,6 +5,7 @@
     seeds = [0, 1, 2]
     env_steps = 100_000
     flags = {}                    # flags every run gets (optional)
+    count_degraded = false        # a run that ended with fewer learners than it asked is not complete
 
     [variants.ipe]                # one table per variant: its flags, as deploy/local.sh takes them
     method = "ipe"
@@ -116,6 +117,7 @@ class Grid:
     variants: list[Variant]
     common: dict[str, Any]
     source: str  # the TOML text, copied into the results folder
+    count_degraded: bool = False  # a run that ended with fewer learners than it asked counts as complete
 
     def runs(self) -> list[RunSpec]:
         """Seed by seed, so that a grid cut short still has every variant on its first seeds."""
@@ -142,7 +144,7 @@ def parse_grid(text: str, origin: str = "<grid>") -> Grid:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise GridError(f"{origin}: not valid TOML: {exc}") from None
-    known = {"name", "envs", "seeds", "env_steps", "flags", "variants"}
+    known = {"name", "envs", "seeds", "env_steps", "flags", "variants", "count_degraded"}
     for key in raw:
         if key not in known:
             raise GridError(f"{origin}: unknown key {key!r} (known: {', '.join(sorted(known))})")
@@ -158,6 +160,9 @@ def parse_grid(text: str, origin: str = "<grid>") -> Grid:
     if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
         raise GridError(f"{origin}: env_steps must be a whole number >= 1")
     common = _check_flags("flags", raw.get("flags", {}))
+    count_degraded = raw.get("count_degraded", False)
+    if not isinstance(count_degraded, bool):
+        raise GridError(f"{origin}: count_degraded must be true or false")
     table = raw.get("variants")
     if not isinstance(table, dict) or not table:
         raise GridError(f"{origin}: needs at least one [variants.NAME] table")
@@ -177,7 +182,7 @@ def parse_grid(text: str, origin: str = "<grid>") -> Grid:
             raise GridError(f"variants.{vname}.seeds must be a non-empty list of distinct seeds of the grid's")
         variants.append(Variant(vname, _check_flags(f"variants.{vname}", body), label,
                                 tuple(own) if own is not None else None))
-    return Grid(name, list(envs), list(seeds), steps, variants, common, text)
+    return Grid(name, list(envs), list(seeds), steps, variants, common, text, count_degraded)
 
 
 def load_grid(path: str | Path) -> Grid:
@@ -187,3 +192,23 @@ def load_grid(path: str | Path) -> Grid:
     except OSError as exc:
         raise GridError(f"cannot read grid file {p}: {exc.strerror}") from None
     return parse_grid(text, str(p))
+
+
+MARKER = "complete.json"  # a run folder's: written when its run ended with exit 0
+
+
+def marker_of(folder: Path) -> dict | None:
+    """A run folder's complete.json, or None (none yet, or unreadable)."""
+    import json
+
+    try:
+        return json.loads((folder / MARKER).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def counts_as_complete(folder: Path, grid: Grid) -> bool:
+    """A run the grid counts: it ended with exit 0, and with every learner it asked for at its end (or the
+    grid's count_degraded says a degraded one counts too)."""
+    m = marker_of(folder)
+    return m is not None and (not m.get("degraded", False) or grid.count_degraded)

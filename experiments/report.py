@@ -2,7 +2,8 @@
 of the paper's Table 1 (Markdown), the guidance diagnostics of the guided runs and, where the folder
 declares them (`analysis.toml`), paired comparisons over seeds with rliable's figures beside.
 
-Only complete runs (those with complete.json) count; the table says how many seeds each row has.
+Only complete runs (those with complete.json, and not degraded: experiments/grid.py) count; the table
+says how many seeds each row has.
 Two metrics per run, each over its evaluation points (each point the max over learners of their
 10-episode means, section 4.2): AUC, the mean over all of them, and the final, the mean of the last
 FINAL_POINTS. A row gives each as mean ± sample standard deviation over seeds and as the
@@ -24,8 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from chief.methods import METHODS
-from experiments.grid import Grid, GridError, Variant, load_grid, tomllib
-from experiments.runner import MARKER
+from experiments.grid import Grid, GridError, Variant, counts_as_complete, load_grid, marker_of, tomllib
 
 FINAL_POINTS = 3
 # The paper's Table 1 (steady state after 10^6 environment steps, gym's MuJoCo v1 envs, 5 seeds).
@@ -82,7 +82,7 @@ def complete_runs(folder: Path, grid: Grid) -> dict[tuple[str, str], dict[int, P
     out: dict[tuple[str, str], dict[int, Path]] = {}
     for spec in grid.runs():
         run = folder / "runs" / spec.name
-        if (run / MARKER).is_file() and (run / "curve.csv").is_file():
+        if counts_as_complete(run, grid) and (run / "curve.csv").is_file():
             out.setdefault((spec.variant.name, spec.env), {})[spec.seed] = run
     return out
 
@@ -284,9 +284,13 @@ def table(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, Path]]
                     f"| {100 * g['share_change_active']:.0f}% | {100 * g['share_up']:.0f}% "
                     f"| {100 * g['share_down']:.0f}% "
                     f"| {g['best_changes']} of {g['periods'] - 1} |")
-    pending = [s.name for s in grid.runs() if not (folder / "runs" / s.name / MARKER).is_file()]
+    pending = [s.name for s in grid.runs() if not counts_as_complete(folder / "runs" / s.name, grid)]
+    degraded = [s.name for s in grid.runs() if not grid.count_degraded
+                and (marker_of(folder / "runs" / s.name) or {}).get("degraded")]
     lines += ["", f"Complete runs: {len(grid.runs()) - len(pending)} of {len(grid.runs())}."
-              + (f" Not yet complete: {', '.join(pending)}." if pending else "")]
+              + (f" Not yet complete: {', '.join(pending)}." if pending else "")
+              + (f" Left out as degraded (fewer learners at the end than asked): {', '.join(degraded)}."
+                 if degraded else "")]
     return "\n".join(lines) + "\n"
 
 
@@ -303,11 +307,12 @@ def comparisons(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, 
              "interval, the shifts that the exact sign-flip permutation test does not reject; that test's "
              "two-sided p (all 2^n flips), Holm-corrected over the comparisons for the primary metric, AUC; an "
              "exact sign test; how many seeds a is above b; and the smallest mean difference these n pairs "
-             f"detect with {stats.POWER:.0%} power at α = {stats.ALPHA} (paired t, from the differences' "
-             "standard deviation).", "",
+             f"detect with {stats.POWER:.0%} power (paired t, from the differences' standard deviation) at α = "
+             f"{stats.ALPHA} and, for AUC, at α = {stats.ALPHA}/k, the level Holm's first step judges the "
+             "smallest of the k primary p values at.", "",
              "| env | a − b | metric | seeds | mean difference | 95% interval | p | p, Holm | sign test p "
-             "| a above b | detectable (80%) | sd of differences |",
-             "|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "| a above b | detectable (80%) | detectable at α/k | sd of differences |",
+             "|---|---|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|"]
     better = ["", "## Probability of improvement (rliable, AUC)", "",
               "P(a > b): over every pair of a run of a and a run of b (not paired by seed), 1 where a's AUC is "
               "higher and ½ where equal; with its 95% stratified bootstrap interval.", "",
@@ -327,9 +332,12 @@ def comparisons(folder: Path, grid: Grid, runs: dict[tuple[str, str], dict[int, 
                 if t is None:
                     continue
                 holm = _fmt(adjusted.get((a.name, b.name)), 3) if m == "auc" else "-"
+                strict = (f"{stats.detectable(t.sd, len(t.seeds), stats.ALPHA / len(primary)):.0f}"
+                          if m == "auc" and primary else "-")
                 lines.append(f"| {env} | {a.label} − {b.label} | {label} | {len(t.seeds)} | {t.mean:+.0f} "
                              f"| {t.low:+.0f} to {t.high:+.0f} | {t.p:.3f} | {holm} | {t.sign_p:.3f} "
-                             f"| {int((t.diffs > 0).sum())} of {len(t.seeds)} | {t.detectable:.0f} | {t.sd:.0f} |")
+                             f"| {int((t.diffs > 0).sum())} of {len(t.seeds)} | {t.detectable:.0f} | {strict} "
+                             f"| {t.sd:.0f} |")
             x, y = tuple(scores[a.name]["auc"].values()), tuple(scores[b.name]["auc"].values())
             p, low, high = stats.improvement(x, y)
             better.append(f"| {env} | {a.label} | {b.label} | {len(x)}, {len(y)} | {p:.2f} | {low:.2f} to {high:.2f} |")

@@ -28,10 +28,10 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from experiments.grid import Grid, GridError, RunSpec
+from experiments.grid import MARKER, Grid, GridError, RunSpec, counts_as_complete, marker_of
+from proto.runinfo import commit_of, degraded_fields, log_audit
 
 ROOT = Path(__file__).resolve().parent.parent
-MARKER = "complete.json"
 EXIT_TRANSPORT = 4  # local.sh: the endpoint could not be bound (the port was taken meanwhile)
 EXIT_LOST = 5  # the run ended, but D lost transitions (proto/runtime.py)
 
@@ -47,37 +47,6 @@ def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def commit_of(root: Path = ROOT) -> str:
-    try:
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.TimeoutExpired):
-        return "unknown"
-    return out.stdout.strip() + ("+changes" if dirty else "") if out.returncode == 0 else "unknown"
-
-
-def log_audit(folder: Path) -> dict:
-    """What a reader needs to check a run's loss and pairing claims, kept from its logs (which are not
-    committed): the replay server's count of D at the exit ("expecting N transitions, have M") and each
-    learner's phi^init digest (runs of one seed start from the same one)."""
-    replay = [line.split(" INFO ", 1)[-1].strip()
-              for p in sorted(folder.glob("replay*.log")) for line in _lines(p) if "expecting" in line]
-    phi: dict[str, list[str]] = {}
-    for p in sorted(folder.glob("learner*.log")):
-        got = [line.rsplit(" ", 1)[-1].strip() for line in _lines(p) if " phi^init " in line]
-        if got:
-            phi[p.stem.removeprefix("learner")] = got
-    return {"replay_summary": replay, "phi_init": phi}
-
-
-def _lines(path: Path) -> list[str]:
-    try:
-        return path.read_text(errors="replace").splitlines()
-    except OSError:
-        return []
 
 
 def _die_with_parent() -> None:
@@ -143,7 +112,12 @@ class Runner:
         return self.runs_dir / spec.name
 
     def complete(self, spec: RunSpec) -> bool:
-        return (self.folder(spec) / MARKER).is_file()
+        return counts_as_complete(self.folder(spec), self.grid)
+
+    def degraded(self, spec: RunSpec) -> bool:
+        """Ended with exit 0 but not every learner at its end, and the grid does not count such a run."""
+        m = marker_of(self.folder(spec))
+        return m is not None and not self.complete(spec)
 
     def need(self, spec: RunSpec) -> int:
         return max(1, min(self.cores, spec.variant.updating_learners))
@@ -172,7 +146,9 @@ class Runner:
         return (folder / "config.json").is_file() and checkpoint.find(folder / "checkpoints" / "chief") is not None
 
     def start(self, spec: RunSpec) -> Active:
-        resume = self.resumable(spec)
+        if self.degraded(spec):  # its run is over: a run of this variant with every learner takes its place
+            self.say(f"{spec.name}: ended degraded (fewer learners than it asked); running it again afresh")
+        resume = self.resumable(spec) and not self.degraded(spec)
         if resume:
             self.say(f"{spec.name}: an earlier attempt did not complete; going on from its checkpoints")
         else:
@@ -199,8 +175,14 @@ class Runner:
                 {"run": a.spec.name, "variant": a.spec.variant.name, "env": a.spec.env, "seed": a.spec.seed,
                  "env_steps": a.spec.env_steps, "exit": code, "wall_s": round(wall, 1), "command": a.command,
                  "commit": json.loads((folder / "attempt.json").read_text())["commit"],
-                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **log_audit(folder)}, indent=2) + "\n")
-            self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min")
+                 "finished": time.strftime("%Y-%m-%dT%H:%M:%S"), **degraded_fields(folder), **log_audit(folder)},
+                indent=2) + "\n")
+            if self.degraded(a.spec):
+                self.failures[a.spec.name] = self.failures.get(a.spec.name, 0) + 1
+                self.say(f"{a.spec.name}: ended degraded in {wall / 60:.1f} min (fewer learners at its end than it "
+                         f"asked): not counted as a run of {a.spec.variant.name} (count_degraded = true counts it)")
+            else:
+                self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min")
         elif code == EXIT_LOST:  # the run ended; going on from its checkpoints cannot bring D's loss back
             self.failures[a.spec.name] = self.retries + 1
             self.say(f"{a.spec.name}: D lost transitions (exit {code}, see {folder.relative_to(self.out)}/end.json); "

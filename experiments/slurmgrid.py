@@ -21,8 +21,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from experiments.grid import Grid, RunSpec
-from experiments.runner import MARKER, Runner, _hms, commit_of, run_progress
+from experiments.grid import MARKER, Grid, RunSpec, marker_of
+from experiments.runner import Runner, _hms, run_progress
+from proto.runinfo import commit_of
 
 ACTIVE = {"PENDING": "queued", "CONFIGURING": "running", "RUNNING": "running", "COMPLETING": "running",
           "REQUEUED": "queued", "REQUEUE_HOLD": "queued", "REQUEUE_FED": "queued", "SUSPENDED": "queued",
@@ -36,11 +37,24 @@ def job_of(folder: Path) -> str | None:
         return None
 
 
+class QueueUnknown(Exception):
+    """squeue failed (slurmctld does not answer, ...): no job's state is known, so nothing may be decided
+    from its absence."""
+
+
 def queue_states(jobs: list[str]) -> dict[str, str]:
-    """{job id: squeue's state} of those still in the queue."""
+    """{job id: squeue's state} of those still in the queue; QueueUnknown when squeue fails."""
     if not jobs:
         return {}
-    p = subprocess.run(["squeue", "-h", "-j", ",".join(jobs), "-o", "%i %T"], capture_output=True, text=True)
+    try:
+        p = subprocess.run(["squeue", "-h", "-j", ",".join(jobs), "-o", "%i %T"], capture_output=True, text=True,
+                           timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise QueueUnknown(str(exc)) from None
+    # squeue -j with a job id it no longer knows exits 1 with "Invalid job id specified"; with several ids
+    # it lists those it knows. Any other failure leaves every state unknown.
+    if p.returncode != 0 and "Invalid job id" not in p.stderr:
+        raise QueueUnknown((p.stderr or p.stdout).strip() or f"squeue exited with {p.returncode}")
     out = {}
     for line in p.stdout.splitlines():
         parts = line.split()
@@ -60,7 +74,7 @@ def sacct_exit(job: str) -> str | None:
 @dataclass
 class RunState:
     spec: RunSpec
-    state: str  # "not submitted", "queued", "running", "complete", "failed"
+    state: str  # "not submitted", "queued", "running", "complete", "degraded", "failed", "unknown"
     job: str | None = None
     steps: int = 0
     eta_s: float | None = None
@@ -75,16 +89,31 @@ def _tail(path: Path, n: int = 3) -> str:
 
 
 def states(runner: Runner) -> list[RunState]:
+    """Every run's state. A run whose job's state squeue could not give is "unknown" (never "failed": a
+    job that may be running is not submitted again, and its folder is not moved)."""
     specs = runner.grid.runs()
     jobs = {s.name: job_of(runner.folder(s)) for s in specs}
-    queued = queue_states([j for j in jobs.values() if j is not None])
+    try:
+        queued: dict[str, str] | None = queue_states([j for j in jobs.values() if j is not None])
+        why = ""
+    except QueueUnknown as exc:
+        queued, why = None, str(exc)
     out = []
     for spec in specs:
         folder, job = runner.folder(spec), jobs[spec.name]
         steps, _ = run_progress(folder)
+        marker = marker_of(folder)
         if runner.complete(spec):
-            out.append(RunState(spec, "complete", job, steps))
-        elif job is not None and job in queued:
+            counted = "degraded, counted (count_degraded)" if marker and marker.get("degraded") else ""
+            out.append(RunState(spec, "complete", job, steps, detail=counted))
+        elif marker is not None:  # exit 0, fewer learners at the end than asked
+            lost = marker.get("lost_nodes") or []
+            out.append(RunState(spec, "degraded", job, steps, detail=(
+                f"{len(marker.get('learners_finished') or [])} of {marker.get('learners')} learners reached the end"
+                + (f" (lost nodes {', '.join(lost)})" if lost else "") + "; not counted (count_degraded = true)")))
+        elif job is not None and queued is None:
+            out.append(RunState(spec, "unknown", job, steps, detail=f"squeue failed: {why}"))
+        elif job is not None and queued is not None and job in queued:
             st = RunState(spec, ACTIVE.get(queued[job], "queued"), job, steps, detail=queued[job].lower())
             if st.state == "running":
                 st.eta_s = _eta(folder, steps, spec.env_steps)
@@ -92,7 +121,9 @@ def states(runner: Runner) -> list[RunState]:
         elif job is not None:
             try:
                 ended = json.loads((folder / "slurm" / "exit.json").read_text())
-                why = f"exit {ended['exit']}" + (" (stopped by a signal: resumable)" if ended["exit"] == 130 else "")
+                why = f"exit {ended['exit']}" + (f", {ended['state']}" if ended.get("state") else "") \
+                    + (f": {ended['reason']}" if ended.get("reason") else "") \
+                    + (" (resumable from its checkpoints)" if ended["exit"] == 130 else "")
             except (OSError, ValueError, KeyError):
                 why = sacct_exit(job) or "no exit recorded (the job was killed)"
             tail = _tail(folder / "chief.log") or _tail(folder / "slurm" / f"job-{job}.out")
@@ -118,11 +149,17 @@ def submit_grid(runner: Runner, slurm_argv: list[str], jobs: int | None, say=pri
 
     slurm.need_slurm("sbatch")
     submitted = 0
-    for st in states(runner):
+    now = states(runner)
+    unknown = [st for st in now if st.state == "unknown"]
+    if unknown:  # a job that may still run is never submitted twice, nor its folder moved
+        say(f"grid {runner.grid.name}: squeue failed ({unknown[0].detail.removeprefix('squeue failed: ')}); "
+            f"the state of {len(unknown)} runs' jobs is not known: nothing submitted")
+        return 1
+    for st in now:
         if st.state in ("complete", "queued", "running"):
             continue
         spec = st.spec
-        resume = runner.resumable(spec)
+        resume = runner.resumable(spec) and st.state != "degraded"  # a degraded run is over: afresh
         if not resume:
             runner._clear_interrupted(spec)
         extra: list[str] = []
@@ -151,14 +188,15 @@ def show(runner: Runner) -> int:
         line = f"{r.spec.name:<{width}}  {r.state:<13}"
         if r.job:
             line += f"  job {r.job:<8}"
-        if r.state in ("running", "failed", "queued") or r.steps:
+        if r.state in ("running", "failed", "queued", "unknown") or r.steps:
             line += f"  {r.steps:>9,} of {r.spec.env_steps:,} env steps"
         if r.state == "running":
             line += f"  ETA {_hms(r.eta_s)}"
         if r.detail:
             line += f"  {r.detail}"
         print(line)
-    counts = {s: sum(r.state == s for r in rows) for s in ("complete", "running", "queued", "failed", "not submitted")}
+    counts = {s: sum(r.state == s for r in rows)
+              for s in ("complete", "running", "queued", "unknown", "degraded", "failed", "not submitted")}
     print(f"grid {runner.grid.name}: " + ", ".join(f"{n} {s}" for s, n in counts.items() if n))
     return 0 if counts["complete"] == len(rows) else 1
 

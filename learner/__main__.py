@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from proto import Keys, LearnerConfig
+from proto.events import Events
 from proto.runtime import (
+    EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_PEER_MISSING,
@@ -12,6 +14,7 @@ from proto.runtime import (
     fail,
     join_run,
     parse,
+    placement,
     refuse_if_alive,
     refuse_if_foreign,
     setup_logging,
@@ -23,9 +26,14 @@ from proto.transport import close_session, wait_alive
 def main(args: list[str] | None = None) -> int:
     cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
     log = setup_logging(f"learner{cfg.id}")
-    from learner.checks import refuse_bad_input
+    from learner.checks import bad_input
 
-    refuse_bad_input(cfg)  # before anything is started
+    events = Events(cfg.run_path(), f"learner{cfg.id}")
+    events.emit("started", **placement())
+    why = bad_input(cfg)  # before anything is started; on a Slurm node, the node's own device
+    if why is not None:
+        events.emit("refused", reason=why)
+        fail(why, EXIT_BAD_INPUT)
     stop = stop_event()
     # torch, gymnasium and MuJoCo (seconds), then the child processes, forked while this process has no
     # other thread and no Zenoh session, so that they share these modules instead of loading them again
@@ -61,6 +69,7 @@ def main(args: list[str] | None = None) -> int:
         token = session.liveliness().declare_token(keys.alive("learner", cfg.id))
         try:
             learner.fetch_initial_guide(cfg.start_timeout + cfg.peer_timeout)
+            events.emit("running", t=learner.t)
             learner.run(stop)
         except (PeerLost, EnvProcessError) as exc:
             # After a signal these follow from it (its peers, or a child caught starting up, got it too):
@@ -72,10 +81,12 @@ def main(args: list[str] | None = None) -> int:
             log.info("stopped by signal at t = %d", learner.t)
             with watchdog.paused():
                 learner.save()  # a run stopped by a signal resumes from here (--resume)
+            events.emit("stopped", t=learner.t, by="signal")
             return EXIT_INTERRUPTED
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,
                  learner.mean_update_rate(), learner.barrier_s)
+        events.emit("done", t=learner.t, env_steps=learner.experience.env_steps)
         return EXIT_OK
     finally:
         if token is not None:

@@ -12,12 +12,14 @@ episode.
 from __future__ import annotations
 
 import io
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 
 from proto import Guide, checkpoint
+from proto.events import Events
 
 if TYPE_CHECKING:
     from learner.core import LearnerCore
@@ -38,12 +40,15 @@ def save(cfg: LearnerConfig, core: LearnerCore, experience: Experience, evals: E
         "experience": experience.state_dict(),
         "evaluations": evals.state_dict() if evals is not None else None,
     }
+    t0 = time.monotonic()
     buf = io.BytesIO()
     torch.save(state, buf)
     data = buf.getvalue()
-    return checkpoint.save(folder_of(cfg), {"state.pt": lambda f: f.write(data)},
-                           {"role": "learner", "learner": cfg.id, "t": core.t, "period": core.t // cfg.period},
-                           cfg.digest())
+    out = checkpoint.save(folder_of(cfg), {"state.pt": lambda f: f.write(data)},
+                          {"role": "learner", "learner": cfg.id, "t": core.t, "period": core.t // cfg.period},
+                          cfg.digest())
+    Events(cfg.run_path(), f"learner{cfg.id}").emit("checkpoint", t=core.t, seconds=round(time.monotonic() - t0, 3))
+    return out
 
 
 def load(cfg: LearnerConfig) -> dict | None:
@@ -52,7 +57,9 @@ def load(cfg: LearnerConfig) -> dict | None:
     if folder is None:
         return None
     checkpoint.load_marker(folder, cfg.digest())
-    return torch.load(folder / "state.pt", weights_only=False)
+    state = torch.load(folder / "state.pt", weights_only=False)
+    Events(cfg.run_path(), f"learner{cfg.id}").emit("resumed", t=int(state["t"]) if "t" in state else None)
+    return state
 
 
 def restore(state: dict, core: LearnerCore, experience: Experience, evals: Evaluations | None) -> Guide | None:

@@ -34,7 +34,13 @@ def check_device(device: str) -> None:
         import torch
 
         if not torch.cuda.is_available():
-            raise ValueError("--device cuda, but torch sees no CUDA device (use --device auto or cpu)")
+            import os
+
+            where = f" on Slurm node {os.environ['SLURMD_NODENAME']}" if "SLURMD_NODENAME" in os.environ else ""
+            given = os.environ.get("CUDA_VISIBLE_DEVICES")
+            raise ValueError(f"--device cuda, but torch sees no CUDA device{where}"
+                             + (f" (CUDA_VISIBLE_DEVICES={given})" if given is not None else "")
+                             + " (use --device auto or cpu)")
 
 
 def resolve_device(device: str) -> torch.device:

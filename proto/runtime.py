@@ -169,9 +169,23 @@ def setup_logging(role: str) -> logging.Logger:
     faulthandler.register(STACKS_SIGNAL, all_threads=True)
     log = logging.getLogger(role)
     if "SLURMD_NODENAME" in os.environ:  # a Slurm job step (deploy/slurm.py): where this process runs
-        log.info("on Slurm node %s (job %s, step %s)", os.environ["SLURMD_NODENAME"],
-                 os.environ.get("SLURM_JOB_ID", "?"), os.environ.get("SLURM_STEP_ID", "?"))
+        p = placement()
+        log.info("on Slurm node %s (job %s, step %s; CUDA_VISIBLE_DEVICES %s; cores %s)", p["node"], p["job"],
+                 p["step"], p["cuda_visible_devices"], ",".join(map(str, p["cores"])))
     return log
+
+
+def placement() -> dict:
+    """Where this process runs: its Slurm node, job and step (None outside Slurm), the GPUs it was given
+    and the cores it is bound to."""
+    env = os.environ
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = []
+    return {"node": env.get("SLURMD_NODENAME"), "job": env.get("SLURM_JOB_ID"), "step": env.get("SLURM_STEP_ID"),
+            "restart": int(env.get("SLURM_RESTART_COUNT", "0") or 0),
+            "cuda_visible_devices": env.get("CUDA_VISIBLE_DEVICES"), "cores": cores}
 
 
 def stop_event() -> threading.Event:

@@ -1,24 +1,38 @@
-"""Runs on a real Slurm cluster (tests/slurmcluster.py: munged, slurmctld and slurmd n1, n2, n3 on this
-machine): a run over three nodes requeued mid-run, a node lost mid-run, a grid through
-`experiments run --slurm` with a job cancelled and submitted again, and bad input. Skipped, saying why,
-where Slurm cannot be installed."""
+"""Runs on a real Slurm cluster whose nodes are separate hosts (tests/slurmcluster.py: four slurmd, each in
+a network namespace of its own, links with 2 ms of latency and 0.1% loss, stand-in GPUs, a preempting
+partition), everything submitted and watched from a "login" namespace, as a user does:
+
+- a time limit that fires: every process checkpoints at the signal, the job requeues itself and goes on
+  from those checkpoints, over the second network (`--interface ib0`), watched with ipe-watch;
+- a preemption by a higher-priority job, twice: the second past the requeue cap, so the run stops, says
+  so, and is submitted again through the grid from its checkpoints;
+- two learners on one node with GPUs of their own (and cores), under salloc; a submission that asks for
+  GPUs from a host without CUDA, refused by each learner on its node;
+- a learner's node lost silently (its links down, its processes running): the learner starts again on a
+  node with room, over TLS; with no room, the run ends degraded and the grid does not count it; a
+  failing squeue changes nothing;
+- the first node lost: its guard requeues the job and fences the lost attempt off;
+- bad input.
+
+The tests read the processes' events (proto/events.py) and the run folders' JSON, not their logs.
+Skipped, saying why, where Slurm cannot be installed or namespaces made."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import re
-import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, SMALL_RUN, child_pid, curve_is_continuous, poll_until
-from slurmcluster import Cluster, missing
+from conftest import PY, ROOT, SMALL_RUN, curve_is_continuous
+from slurmcluster import FABRIC, GRACE_S, NET, Cluster, missing
+
+from proto import events as run_events
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
-CHECKPOINTS = ["--checkpoint-steps", "200", "--snapshot-every", "2"]
+# A cut-off learner leaves after 20 s (--peer-timeout); its node is lost after 25 s (--node-timeout).
+FAST_LOSS = ["--peer-timeout", "20", "--node-timeout", "25"]
 
 
 @pytest.fixture(scope="module")
@@ -34,210 +48,324 @@ def cluster(tmp_path_factory):
         c.stop()
 
 
-def ipe_slurm(cluster: Cluster, *args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([PY, "-m", "deploy.slurm", *args], cwd=ROOT, env=env or cluster.env,
-                          capture_output=True, text=True, timeout=120)
-
-
-def job_of(folder) -> str:
-    return json.loads((folder / "slurm" / "job.json").read_text())["job"]
-
-
-def rows(folder) -> int:
-    curve = folder / "curve.csv"
-    return len(curve.read_text().splitlines()) - 1 if curve.exists() else 0
-
-
-def _pids(run: str, *needles: str) -> list[int]:
-    """The PIDs whose command line holds `--run <run>` and each of `needles`, srun's own steps aside (the
-    nodes are this machine's processes)."""
-    found = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                args = (d / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            line = b" ".join(args).decode(errors="replace")
-            if not args[0].endswith(b"srun") and f"--run {run} " in line and all(n in line for n in needles):
-                found.append(int(d.name))
-    return found
-
-
-def _checkpointed(folder, learner: int) -> int:
-    """The t of learner `learner`'s checkpoint in the run folder, or -1 before its first."""
-    try:
-        return int(json.loads((folder / "checkpoints" / f"learner{learner}" / "complete.json").read_text())["t"])
-    except (OSError, ValueError, KeyError):
-        return -1
-
-
-def node_of_log(folder, name: str) -> str:
-    found = re.findall(r"on Slurm node (n\d)", (folder / f"{name}.log").read_text())
-    assert found, name
-    return found[-1]
-
-
-def finished(cluster: Cluster, folder, job: str, timeout: float) -> dict:
-    """Wait for the job to leave the queue; its exit.json."""
-    cluster.wait(lambda: cluster.job_state(job) in (None, "COMPLETED", "FAILED", "CANCELLED"), timeout,
-                 f"job {job} to end", every=0.5)
-    cluster.wait(lambda: (folder / "slurm" / "exit.json").is_file(), 30, "its exit.json")
-    return json.loads((folder / "slurm" / "exit.json").read_text())
-
-
-def done_steps(folder) -> int:
-    return int(re.findall(r"done: (\d+) of", (folder / "chief.out").read_text())[-1])
-
-
-def test_a_run_over_three_nodes_is_requeued_mid_run_and_goes_on_from_its_checkpoints(tmp_path, cluster):
-    run, budget = "sl-requeue", 8000
-    # Learners act in env processes, as on a cluster's nodes (--env-process auto, two cores a learner).
-    p = ipe_slurm(cluster, "--nodes", "3", "--learners-per-node", "2", "--learners", "4", "--env-steps", str(budget),
-                  "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--env-process", "on")
-    assert p.returncode == 0, p.stderr
-    folder = tmp_path / run
-    job = job_of(folder)
-    poll_until(lambda: rows(folder) >= 1, 240, "the first evaluation", every=0.5)
-    # Preemption: Slurm stops every process (each checkpoints on SIGTERM; the env processes get it too,
-    # and a step one of them had not answered is taken again) and queues the job again; the requeued job
-    # goes on from the checkpoints in the same run folder.
-    cluster.run("scontrol", "requeue", job)
-    cluster.wait(lambda: cluster.job_state(job) == "PENDING", 60, "the job back in the queue")
-    cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now")  # no 2-minute requeue delay here
-    ended = finished(cluster, folder, job, 400)
-    assert ended["exit"] == 0 and ended["restart"] == 1, ended
-    assert (folder / "complete.json").is_file()
-    # Replay server and chief on n1, learners 0-1 on n2 and 2-3 on n3 (each process logs its node).
-    assert [node_of_log(folder, n) for n in ("replay", "chief", "learner0", "learner1", "learner2", "learner3")] == \
-        ["n1", "n1", "n2", "n2", "n3", "n3"]
-    out = (folder / "slurm" / f"job-{job}.out").read_text()
-    assert out.count("going on from the run's checkpoints") == 1, out[-3000:]
-    # The budget spent once, every evaluation index once, and D holds every step.
-    done = done_steps(folder)
-    assert budget <= done < budget + 4, done
-    curve_is_continuous(folder, done)
-    replay = (folder / "replay.log").read_text()
-    assert re.findall(r"final: size \d+, inserts (\d+)", replay)[-1] == str(done), replay[-2000:]
-    assert "promised transitions arrived" not in replay
-    assert json.loads((folder / "config.json").read_text())["endpoint"].startswith("tcp/127.0.0.1:")
-
-
-def test_a_lost_node_takes_its_learners_and_the_run_spends_its_budget_securely(tmp_path, cluster):
-    kit = tmp_path / "secure"
-    made = subprocess.run([PY, "deploy/secure.py", str(kit), "--learners", "4", "--host", "127.0.0.1"], cwd=ROOT,
-                          capture_output=True, text=True)
-    assert made.returncode == 0, made.stderr
-    run, budget = "sl-lost", 8000
-    p = ipe_slurm(cluster, "--nodes", "3", "--learners-per-node", "2", "--learners", "4", "--env-steps", str(budget),
-                  "--secure", str(kit), "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN, "--restarts", "1")
-    assert p.returncode == 0, p.stderr
-    folder = tmp_path / run
-    job = job_of(folder)
-    poll_until(lambda: rows(folder) >= 1, 240, "the first evaluation", every=0.5)
-    assert cluster.kill_node("n3")  # its slurmd and its steps: learners 2 and 3
-    ended = finished(cluster, folder, job, 400)
-    assert ended["exit"] == 0, ended
-    assert done_steps(folder) >= budget
-    assert json.loads((folder / "config.json").read_text())["endpoint"].startswith("tls/127.0.0.1:")
-    chief = (folder / "chief.log").read_text()
-    assert "learner 2 is gone" in chief and "learner 3 is gone" in chief
-    curve_is_continuous(folder, done_steps(folder))
-
-
-TINY = """
-name = "tiny"
-envs = ["InvertedPendulum-v5"]
-seeds = [0, 1]
-env_steps = 3000
-[flags]
-period = 50
-t-initial = 50
-eval-every = 500
-eval-episodes = 2
-hidden = [32, 32]
-status-period = 0.2
-updates-per-step = 1
-checkpoint-steps = 200
-snapshot-every = 2
-env-process = "on"
-[variants.single]
-method = "single"
-[variants.eso]
-method = "eso"
-learners = 2
-"""
+def ipe_slurm(cluster: Cluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return cluster.run(PY, "-m", "deploy.slurm", *args, cwd=ROOT, timeout=timeout, check=False)
 
 
 def experiments(cluster: Cluster, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([PY, "-m", "experiments", *args], cwd=ROOT, env=cluster.env, capture_output=True,
-                          text=True, timeout=120)
+    return cluster.run(PY, "-m", "experiments", *args, cwd=ROOT, timeout=120, check=False)
 
 
-def status_of(cluster: Cluster, grid, out) -> dict[str, str]:
+def job_of(folder: Path) -> str:
+    return json.loads((folder / "slurm" / "job.json").read_text())["job"]
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def ev(folder: Path, role: str, name: str | None = None) -> list[dict]:
+    return [e for e in run_events.read(folder, role) if name is None or e["event"] == name]
+
+
+def wait_for(cluster: Cluster, pred, timeout: float, what: str, every: float = 0.5) -> None:
+    cluster.wait(pred, timeout, what, every=every)
+
+
+def attempt(folder: Path, restart: int) -> dict | None:
+    """The job_started event of attempt `restart` of the run's job."""
+    got = [e for e in ev(folder, "slurm", "job_started") if e["restart"] == restart]
+    return got[-1] if got else None
+
+
+def release(cluster: Cluster, job: str, *more: str) -> None:
+    """A requeued job starts now, not after Slurm's two minutes' hold."""
+    cluster.wait(lambda: cluster.job_state(job) == "PENDING", 120, f"job {job} back in the queue")
+    cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now", *more)
+
+
+def learners_of(folder: Path, n: int) -> list[str]:
+    return [f"learner{i}" for i in range(n)]
+
+
+def stops(folder: Path, n: int) -> dict[str, list[int]]:
+    """Per learner, the t of each stop by a signal, each with its checkpoint at that same t."""
+    out = {}
+    for name in learners_of(folder, n):
+        stopped = [e["t"] for e in ev(folder, name, "stopped")]
+        saved = {e["t"] for e in ev(folder, name, "checkpoint")}
+        assert set(stopped) <= saved, (name, stopped, saved)
+        out[name] = stopped
+    return out
+
+
+def resumes(folder: Path, n: int) -> dict[str, list[int]]:
+    return {name: [e["t"] for e in ev(folder, name, "resumed")] for name in learners_of(folder, n)}
+
+
+def run_done(folder: Path) -> dict:
+    return read_json(folder / "end.json")
+
+
+def test_a_time_limit_checkpoints_every_process_and_the_requeued_job_goes_on(tmp_path, cluster):
+    # A budget no attempt spends: what is checked is the stop at the time limit and the requeued attempt's
+    # start from those checkpoints (a run spent to its end across requeues: the preemption test below).
+    run, n = "sl-limit", 2
+    folder = tmp_path / run
+    p = ipe_slurm(cluster, "--nodes", "3", "--learners-per-node", "1", "--cpus-per-learner", "1", "--learners", str(n),
+                  "--env-steps", "1000000", "--time", "00:02:00", "--signal-before", "60", "--max-requeues", "2",
+                  "--interface", "ib0", "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN,
+                  "--checkpoint-steps", "100000")
+    assert p.returncode == 0, p.stderr
+    job = job_of(folder)
+    # Slurm signals the batch shell 30-60 s into the job.
+    wait_for(cluster, lambda: ev(folder, "slurm", "requeued"), 240, "the time limit's requeue")
+    limit = ev(folder, "slurm", "time_limit")[0]["at"]
+    stopped = stops(folder, n)
+    assert all(len(ts) == 1 for ts in stopped.values()), stopped
+    saved_at = max(e["at"] for name in learners_of(folder, n) for e in ev(folder, name, "checkpoint")
+                   if e["t"] == stopped[name][0])
+    assert saved_at - limit < 60, "a checkpoint came after the time limit itself"  # the deadline, not a speed
+    first = attempt(folder, 0)
+    assert first is not None and first["endpoint"].startswith(f"tcp/{FABRIC}."), first  # over ib0
+    # The nodes as Slurm placed them: the replay server and the chief on the first, a learner on each other.
+    assert ev(folder, "learner0", "started")[0]["node"] == first["placed"]["0"] != first["nodes"][0]
+    rows_before = len((folder / "curve.csv").read_text().splitlines())
+    # An administrator gives the requeued job more time (else it would meet its limit again), and no hold.
+    release(cluster, job, "TimeLimit=15")
+    wait_for(cluster, lambda: all(len(ev(folder, name, "running")) == 2 for name in learners_of(folder, n)), 180,
+             "every learner's first step after the requeue")
+    # Every learner went on from its stop checkpoint: no step lost, none taken twice.
+    assert resumes(folder, n) == stopped
+    wait_for(cluster, lambda: len((folder / "curve.csv").read_text().splitlines()) > rows_before, 180,
+             "the first evaluation after the requeue")
+    watch = cluster.run(str(Path(PY).parent / "ipe-watch"), str(folder), "--once", "--timeout", "60", check=False,
+                        timeout=90)
+    assert watch.returncode == 0, watch.stdout + watch.stderr
+    cluster.run("scancel", job)  # the user's cancel: every process checkpoints, nothing requeues
+    wait_for(cluster, lambda: read_json(folder / "slurm" / "exit.json").get("restart") == 1, 120, "the cancel")
+    assert read_json(folder / "slurm" / "exit.json")["state"] == "stopped"
+    assert len(ev(folder, "slurm", "requeued")) == 1
+    assert resumes(folder, n) == {name: ts[:1] for name, ts in stops(folder, n).items()}
+    curve_is_continuous(folder, int((folder / "curve.csv").read_text().splitlines()[-1].split(",")[1]))
+
+
+GRID = """
+name = "slurm-grid"
+envs = ["InvertedPendulum-v5"]
+seeds = [0]
+env_steps = {steps}
+[flags]
+period = 50
+t-initial = 50
+eval-every = 1000
+eval-episodes = 2
+hidden = [64, 64]
+status-period = 0.2
+updates-per-step = 1
+checkpoint-steps = 100000
+peer-timeout = 20
+[variants.ipe]
+method = "ipe"
+learners = {learners}
+"""
+
+
+def _state(cluster: Cluster, grid: Path, out: Path) -> dict[str, tuple[str, str]]:
+    """`experiments status`: {run: (state, the rest of its line)}."""
     p = experiments(cluster, "status", str(grid), "--out", str(out))
     found = {}
     for line in p.stdout.splitlines():
-        m = re.match(r"(\S+__\S+__s\d)\s+(not submitted|queued|running|complete|failed)", line)
-        if m:
-            found[m.group(1)] = m.group(2)
+        parts = line.split(None, 2)
+        if len(parts) >= 2 and "__" in parts[0]:
+            found[parts[0]] = (parts[1] if parts[1] != "not" else "not submitted", line)
     return found
 
 
-def test_a_grid_through_slurm_goes_on_after_a_cancelled_job(tmp_path, cluster):
-    grid, out = tmp_path / "tiny.toml", tmp_path / "out"
-    grid.write_text(TINY)
-    names = [f"{v}__InvertedPendulum-v5__s{s}" for s in (0, 1) for v in ("single", "eso")]
-    assert set(status_of(cluster, grid, out).values()) == {"not submitted"}
-    p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", "--nodes", "1", "--head-learners", "2",
-                    "--jobs", "2")
+def test_a_preempted_run_checkpoints_in_its_grace_and_past_its_requeue_cap_stops_and_is_resubmitted(tmp_path,
+                                                                                                    cluster):
+    grid, out, n = tmp_path / "grid.toml", tmp_path / "out", 2
+    grid.write_text(GRID.format(steps=60_000, learners=n))
+    name = "ipe__InvertedPendulum-v5__s0"
+    folder = out / "runs" / name
+    slurm = ["--nodes", "3", "--learners-per-node", "1", "--cpus-per-learner", "1", "--max-requeues", "1"]
+    p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", *slurm)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert "4 jobs submitted" in p.stdout
-    # Two slots (--jobs 2): runs 0 and 2 share one, 1 and 3 the other; run 1 is cancelled mid-run.
-    # Its learner 0 is held (its env process frozen, its session alive) from its start to the cancel, so
-    # the run is still going when the job is cancelled however fast the machine; learner 1 checkpoints.
-    victim = out / "runs" / names[1]
-    poll_until(lambda: len(_pids(names[1], "-m learner", "--id 0 ")) == 1, 240, "the eso run's learner 0",
-               every=0.2)
-    held = child_pid(_pids(names[1], "-m learner", "--id 0 ")[0], "ipe-env")
-    os.kill(held, signal.SIGSTOP)
+    job = job_of(folder)
+    for k in range(2):  # preempted twice: the first requeues the job, the second meets --max-requeues 1
+        wait_for(cluster, lambda k=k: attempt(folder, k) is not None and all(
+            len(ev(folder, name, "running")) == k + 1 for name in learners_of(folder, n)), 240, f"attempt {k} running")
+        node = attempt(folder, k)["placed"]["0"]
+        urgent = cluster.run("sbatch", "--parsable", "-p", "urgent", "-w", node, "-N1", "--exclusive", "--wrap",
+                             "sleep 1", "-o", str(tmp_path / f"urgent{k}.out"))
+        assert urgent.returncode == 0, urgent.stderr
+        wait_for(cluster, lambda k=k: len(ev(folder, "slurm", "preempted")) == k + 1, 120, f"preemption {k}")
+        wait_for(cluster, lambda k=k: len(ev(folder, "slurm", "stopped")) == k + 1, GRACE_S,
+                 f"every process stopped ({k})")
+        preempted = ev(folder, "slurm", "preempted")[k]["at"]
+        for learner in learners_of(folder, n):
+            assert len(ev(folder, learner, "stopped")) == k + 1, learner
+            assert ev(folder, learner, "stopped")[k]["at"] - preempted < GRACE_S
+        if k == 0:
+            wait_for(cluster, lambda: ev(folder, "slurm", "requeued"), 60, "the requeue")
+            release(cluster, job)
+    wait_for(cluster, lambda: read_json(folder / "slurm" / "exit.json").get("restart") == 1, 60, "the second exit")
+    ended = read_json(folder / "slurm" / "exit.json")
+    assert ended["state"] == "stopped" and "--max-requeues 1" in ended["reason"], ended
+    assert ev(folder, "slurm", "requeue_cap") and len(ev(folder, "slurm", "requeued")) == 1
+    wait_for(cluster, lambda: cluster.job_state(job) is None, 120, "the capped job to leave the queue")
+    state, line = _state(cluster, grid, out)[name]
+    assert state == "failed" and "stopped" in line and "resumable" in line, line
+    # Submitted again through the grid: from its checkpoints, to its end.
+    p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", *slurm)
+    assert p.returncode == 0, p.stdout + p.stderr
+    wait_for(cluster, lambda: _state(cluster, grid, out).get(name, ("",))[0] == "complete", 400, "the run complete")
+    # What the preemptions cost: no time step redone (each learner went on from its stop checkpoint).
+    assert resumes(folder, n) == stops(folder, n)
+    end = run_done(folder)
+    assert end["exit"] == 0 and 60_000 <= end["env_steps"] < 60_000 + n and end["transitions_lost"] == 0, end
+    curve_is_continuous(folder, end["env_steps"])
+    print(f"preemption: stopped {[round(e['seconds'], 2) for e in ev(folder, 'slurm', 'stopped')]} s after the "
+          f"signal; steps redone 0; stop t {stops(folder, n)}")
+
+
+def test_learners_get_gpus_and_cores_of_their_own_and_check_cuda_on_their_node(tmp_path, cluster):
+    common = ["--learners", "2", "--env-steps", "4000", "--run-dir", str(tmp_path), *SMALL_RUN]
+    # Under salloc (this process on the login node), two learners on one node, one GPU and one core each;
+    # the port is found free on the node that runs the router.
+    alloc = cluster.run("salloc", "-N1", "-n1", "-c2", "--gres=gpu:2", PY, "-m", "deploy.slurm", "--cpus-per-learner",
+                        "1", "--gpus-per-learner", "1", "--device", "cpu", "--run", "sl-gpus", *common, cwd=ROOT,
+                        timeout=300, check=False)
+    assert alloc.returncode == 0, alloc.stdout[-2000:] + alloc.stderr[-2000:]
+    folder = tmp_path / "sl-gpus"
+    got = {name: ev(folder, name, "started")[0] for name in ("learner0", "learner1")}
+    assert got["learner0"]["node"] == got["learner1"]["node"], got
+    assert {g["cuda_visible_devices"] for g in got.values()} == {"0", "1"}, got
+    assert len({tuple(g["cores"]) for g in got.values()}) == 2 and all(len(g["cores"]) == 1 for g in got.values())
+    assert attempt(folder, 0)["endpoint"].startswith(f"tcp/{NET}."), attempt(folder, 0)
+    assert read_json(folder / "slurm" / "exit.json")["state"] == "complete"
+    # From the login node, which has no CUDA: accepted; each learner finds no CUDA on its node and says so.
+    p = ipe_slurm(cluster, "--cpus-per-learner", "1", "--gpus-per-learner", "1", "--run", "sl-nocuda", *common)
+    assert p.returncode == 0, p.stderr
+    folder = tmp_path / "sl-nocuda"
+    assert "#SBATCH --gres=gpu:2" in (folder / "slurm" / "job.sh").read_text()
+    wait_for(cluster, lambda: read_json(folder / "slurm" / "exit.json").get("exit") is not None, 180, "the job's end")
+    assert read_json(folder / "slurm" / "exit.json")["exit"] == 2
+    for name in ("learner0", "learner1"):
+        (refused,) = ev(folder, name, "refused")
+        node = ev(folder, name, "started")[0]["node"]
+        assert "no CUDA device" in refused["reason"] and node in refused["reason"], refused
+
+
+def test_a_learner_node_lost_silently_moves_its_learner_to_a_node_with_room(tmp_path, cluster):
+    kit = tmp_path / "secure"
+    hosts = [a for k in range(1, 5) for a in ("--host", f"{NET}.{10 + k}")]
+    made = subprocess.run([PY, "deploy/secure.py", str(kit), "--learners", "3", *hosts], cwd=ROOT,
+                          capture_output=True, text=True)
+    assert made.returncode == 0, made.stderr
+    run, budget = "sl-moved", 80_000
+    folder = tmp_path / run
+    p = ipe_slurm(cluster, "--nodes", "4", "--learners-per-node", "2", "--cpus-per-learner", "1", "--learners", "3",
+                  "--env-steps", str(budget), "--secure", str(kit), "--run", run, "--run-dir", str(tmp_path),
+                  *SMALL_RUN, "--checkpoint-steps", "1000", *FAST_LOSS)
+    assert p.returncode == 0, p.stderr
+    wait_for(cluster, lambda: ev(folder, "learner2", "checkpoint"), 240, "learner 2's first checkpoint")
+    placed = attempt(folder, 0)
+    lost = placed["placed"]["2"]
+    assert placed["endpoint"].startswith("tls/") and lost not in (placed["placed"]["0"], placed["nodes"][0])
+    cluster.lose_node(lost)
     try:
-        poll_until(lambda: _checkpointed(victim, 1) >= 1000, 240, "the eso run's learner 1 checkpoint at t = 1000",
-                   every=0.5)
-        states = status_of(cluster, grid, out)
-        assert states[names[1]] == "running" and states[names[3]] == "queued", states
-        job = job_of(victim)
-        cluster.run("scancel", job)
-        # Once its chief is gone the run cannot end complete: learner 0 may take its step and stop.
-        cluster.wait(lambda: not _pids(names[1], "-m chief"), 120, "the cancelled run's chief to stop")
+        wait_for(cluster, lambda: ev(folder, "slurm", "learner_moved"), 150, "learner 2 started again elsewhere")
+        (moved,) = ev(folder, "slurm", "learner_moved")
+        assert moved["source"] == lost and moved["node"] not in (lost, placed["nodes"][0]), moved
+        assert ev(folder, "chief", "learner_gone")
+        wait_for(cluster, lambda: read_json(folder / "slurm" / "exit.json").get("state") == "complete", 400,
+                 "the run's end")
     finally:
-        with contextlib.suppress(ProcessLookupError):  # Slurm's cancel sends SIGCONT and SIGTERM to it too
-            os.kill(held, signal.SIGCONT)
-    cluster.wait(lambda: status_of(cluster, grid, out)[names[1]] == "failed", 120, "the cancelled run failed")
-    assert "exit 130" in experiments(cluster, "status", str(grid), "--out", str(out)).stdout
-    # Submitted again: only the cancelled run, from its checkpoints; the others are not touched.
-    p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", "--nodes", "1", "--head-learners", "2")
+        cluster.restore_node(lost)
+    end = run_done(folder)
+    assert end["exit"] == 0 and not end["degraded"] and end["learners_finished"] == [0, 1, 2], end
+    assert end["env_steps"] >= budget and end["transitions_lost"] == 0, end
+    assert ev(folder, "learner2", "started")[-1]["node"] == moved["node"]
+    curve_is_continuous(folder, end["env_steps"])
+
+
+def test_a_node_lost_without_room_ends_degraded_and_a_failing_squeue_changes_nothing(tmp_path, cluster):
+    grid, out = tmp_path / "grid.toml", tmp_path / "out"
+    grid.write_text(GRID.format(steps=100_000, learners=3))
+    name = "ipe__InvertedPendulum-v5__s0"
+    folder = out / "runs" / name
+    slurm = ["--nodes", "3", "--learners-per-node", "2", "--cpus-per-learner", "1", "--node-timeout", "25"]
+    p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", *slurm)
     assert p.returncode == 0, p.stdout + p.stderr
-    assert re.findall(r"(\S+): job \d+", p.stdout) == [names[1]], p.stdout
-    assert "resumed from its checkpoints" in p.stdout
-    cluster.wait(lambda: set(status_of(cluster, grid, out).values()) == {"complete"}, 600, "every run complete",
-                 every=2.0)
-    final = experiments(cluster, "status", str(grid), "--out", str(out))
-    assert final.returncode == 0, final.stdout
-    for name in names:
-        curve_is_continuous(out / "runs" / name, 3000)
-    assert job_of(victim) != job
-    assert "going on from the run's checkpoints" in (victim / "slurm" / f"job-{job_of(victim)}.out").read_text()
+    wait_for(cluster, lambda: ev(folder, "learner2", "running"), 240, "learner 2 running")
+    # slurmctld stops answering: the state is unknown, nothing is submitted again, no folder moves.
+    ctl = int((cluster.folder / "slurmctld.pid").read_text())
+    cluster.stop_ctld()
+    try:
+        state, line = _state(cluster, grid, out)[name]
+        assert state == "unknown", line
+        again = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", *slurm)
+        assert again.returncode == 1 and "nothing submitted" in again.stdout, again.stdout + again.stderr
+        assert folder.is_dir() and not (out / "attempts").exists()
+    finally:
+        cluster.start_ctld()
+    assert ctl != int((cluster.folder / "slurmctld.pid").read_text())
+    wait_for(cluster, lambda: _state(cluster, grid, out)[name][0] == "running", 60, "the job running again")
+    lost = attempt(folder, 0)["placed"]["2"]
+    cluster.lose_node(lost)  # learner 2's; the other node holds learners 0 and 1: no room for it
+    try:
+        wait_for(cluster, lambda: ev(folder, "slurm", "learner_left_out"), 150, "learner 2 left out")
+        wait_for(cluster, lambda: (folder / "complete.json").exists(), 400, "the run's end")
+    finally:
+        cluster.restore_node(lost)
+    marker = read_json(folder / "complete.json")
+    assert marker["degraded"] and marker["learners_finished"] == [0, 1] and marker["lost_nodes"] == [lost], marker
+    state, line = _state(cluster, grid, out)[name]
+    assert state == "degraded" and "2 of 3 learners" in line, line
+    assert read_json(folder / "end.json")["env_steps"] >= 100_000
+
+
+def test_the_first_node_lost_requeues_the_job_and_fences_the_lost_attempt(tmp_path, cluster):
+    run = "sl-head"
+    folder = tmp_path / run
+    p = ipe_slurm(cluster, "--nodes", "2", "--learners-per-node", "1", "--cpus-per-learner", "1", "--learners", "1",
+                  "--env-steps", "500000", "--run", run, "--run-dir", str(tmp_path), *SMALL_RUN, *FAST_LOSS)
+    assert p.returncode == 0, p.stderr
+    job = job_of(folder)
+    wait_for(cluster, lambda: ev(folder, "learner0", "running"), 240, "the learner running")
+    head = attempt(folder, 0)["nodes"][0]
+    cut = time.time()
+    cluster.lose_node(head)
+    try:
+        wait_for(cluster, lambda: ev(folder, "slurm", "first_node_lost"), 150, "the guard's verdict")
+        ended = read_json(folder / "slurm" / "exit.json")
+        assert ended["state"] == "requeued" and head in ended["reason"] and ended["restart"] == 0, ended
+        assert read_json(folder / "slurm" / "fence.json") == {"job": job, "restart": 0, "reason": ended["reason"]}
+        wait_for(cluster, lambda: cluster.job_field(job, "Restarts") == "1", 60, "Slurm's record of the requeue")
+        print(f"first node lost: requeued {ev(folder, 'slurm', 'first_node_lost')[0]['at'] - cut:.0f} s after the cut")
+    finally:
+        cluster.restore_node(head)
+    cluster.run("scancel", job)
+    # The attempt cut off on the first node ends when its link is back; fenced, it leaves exit.json alone.
+    wait_for(cluster, lambda: cluster.job_state(job) is None, 300, "the job to end")
+    assert read_json(folder / "slurm" / "exit.json") == ended
 
 
 def test_bad_input_gets_one_line_and_nothing_is_submitted(tmp_path, cluster):
     args = ["--learners", "4", "--run", "sl-bad", "--run-dir", str(tmp_path), *SMALL_RUN]
-    no_slurm = ipe_slurm(cluster, "--nodes", "3", *args, env={**cluster.env, "PATH": "/nonexistent"})
+    no_slurm = cluster.run(PY, "-m", "deploy.slurm", "--nodes", "3", *args, cwd=ROOT, check=False,
+                           env={**cluster.env, "PATH": "/nonexistent"})
     assert no_slurm.returncode == 2 and "no Slurm here: sbatch is not on the PATH" in no_slurm.stderr
     assert len(no_slurm.stderr.strip().splitlines()) == 1, no_slurm.stderr
     small = ipe_slurm(cluster, "--nodes", "2", "--learners-per-node", "1", *args)
     assert small.returncode == 2, small.stderr
     assert "--learners 4 do not fit the allocation: 2 nodes hold 1 learners" in small.stderr
+    idle_gpus = ipe_slurm(cluster, "--gpus-per-learner", "1", "--learners-per-node", "2", "--head-learners", "0", *args)
+    assert idle_gpus.returncode == 2 and "GPUs of it idle" in idle_gpus.stderr, idle_gpus.stderr
     assert not (tmp_path / "sl-bad" / "slurm" / "job.sh").exists()
     refused = ipe_slurm(cluster, "--nodes", "3", "--learners-per-node", "2", "--partition", "nosuch", *args)
     assert refused.returncode == 1 and "sbatch refused the job" in refused.stderr

@@ -246,6 +246,24 @@ def test_the_committed_report_is_what_its_files_rebuild(tmp_path):
         assert p.read_bytes() == (src / p.name).read_bytes(), f"{p.name} differs from the committed one"
 
 
+def test_the_committed_pairing_is_what_audit_rebuilds_and_every_logged_phi_init_is_the_recomputed_one(tmp_path):
+    """results/hopper-100k/pairing.md is what `python -m experiments audit` makes of the committed runs; a run
+    that logged its phi^init logged the one its config gives, and the runs of a seed share one."""
+    import shutil
+
+    from experiments.audit import audit
+
+    src = Path(__file__).resolve().parent.parent / "results" / "hopper-100k"
+    dst = tmp_path / "hopper-100k"
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("checkpoints", "*.log", "local.out", "attempts"))
+    out = audit(dst)
+    assert out.read_bytes() == (src / "pairing.md").read_bytes()
+    rows = [line.split(" | ") for line in out.read_text().splitlines() if line.startswith("| ") and "`" in line]
+    logged = [r for r in rows if r[3] != "-"]
+    assert len(logged) >= 6 and all(r[3] == r[2] for r in logged), logged
+    assert out.read_text().rstrip().endswith("Every seed's runs share one φ^init.")
+
+
 @pytest.mark.skipif(not os.path.exists("/proc/self/autogroup"), reason="a kernel without autogroup scheduling")
 def test_a_runs_session_keeps_the_runners_nice_value():
     """`nice -n 19 python -m experiments run`: each run starts a session of its own, which with autogroup

@@ -277,6 +277,7 @@ def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control], held: 
                          sample_requests=0, batches_served=0, insert_rate=0.0, sample_rate=0.0, phase="done")
     return SimpleNamespace(
         cfg=cfg, core=core, stop=threading.Event(), drain=lambda s: None, out=lambda line: None, replay_final=final,
+        events=SimpleNamespace(emit=lambda event, **fields: None),
         status=lambda: SimpleNamespace(encode=lambda: b""), pub_status=SimpleNamespace(put=lambda b: None),
         pub_control=SimpleNamespace(put=lambda b: controls.append(Control.decode(b))))
 

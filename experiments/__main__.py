@@ -6,6 +6,7 @@
     python -m experiments report [results/hopper-100k ...]
     python -m experiments pull RUN_FOLDER          (experiments/pull.py)
     python -m experiments audit [results/hopper-100k ...]   (experiments/audit.py)
+    python -m experiments plan experiments/table1.toml      (experiments/plan.py)
 
 `run` runs every run of the grid not yet complete (see experiments/runner.py) under
 results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
@@ -27,6 +28,21 @@ from experiments.grid import GridError, load_grid
 RESULTS = Path(__file__).resolve().parent.parent / "results"
 
 
+def _folders(given: list[Path]) -> list[Path]:
+    """The grid folders named, or every results/*/ with a grid.toml."""
+    folders = given or sorted(p.parent for p in RESULTS.glob("*/grid.toml"))
+    if not folders:
+        raise GridError(f"no grid folder under {RESULTS} (a folder with a grid.toml)")
+    return folders
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a comma-separated list of seeds, not {text!r}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["pull"]:  # its own flags (experiments/pull.py)
@@ -44,12 +60,20 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--retries", type=int, default=1, help="start a failed run again this many times (default 1)")
     run.add_argument("--slurm", action="store_true", help="submit each run as a Slurm job (ipe-slurm) instead; "
                      "the flags this command does not know go to ipe-slurm (--partition, --time, --nodes, ...)")
+    run.add_argument("--env-steps", type=int, help="a try of the grid: this budget for every run instead")
+    run.add_argument("--seeds", type=_ints, help="a try of the grid: only these of its seeds (e.g. 0,1)")
+    run.add_argument("--envs", type=lambda s: s.split(","), help="a try of the grid: only these of its envs")
     status = sub.add_parser("status", help="each run's state on Slurm: queued, running (with its ETA), complete, "
                             "failed (with its exit code and its log's tail)")
     status.add_argument("grid", help="the grid's TOML file")
     status.add_argument("--out", type=Path, help="the grid's folder (default results/<grid name>)")
+    status.add_argument("--seeds", type=_ints, help="only these of its seeds (a try's)")
+    status.add_argument("--envs", type=lambda s: s.split(","), help="only these of its envs (a try's)")
     sub.add_parser("pull", add_help=False, help="how hard eq. (6)'s IPE term pulls against its Q term, at an "
                    "IPE-TD3 run's checkpoints (python -m experiments pull --help)")
+    pln = sub.add_parser("plan", help="what a grid costs at its budget and the seeds its comparisons need, "
+                         "into <grid>-cost.md (experiments/plan.py)")
+    pln.add_argument("grids", nargs="+", type=Path, help="grid files")
     aud = sub.add_parser("audit", help="each run's phi^init digest and D's count at the exit, into pairing.md")
     aud.add_argument("folders", nargs="*", type=Path, help="grid folders (default: every results/*/ with a grid.toml)")
     rep = sub.add_parser("report", help="plots and a Table-1 table from a grid folder's CSVs")
@@ -57,11 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     args, slurm_argv = ap.parse_known_args(argv)
     if slurm_argv and not (args.command == "run" and args.slurm):
         ap.error(f"unrecognized arguments: {' '.join(slurm_argv)}")
+    if args.command == "run" and args.out is None and (args.env_steps or args.seeds or args.envs):
+        # its runs are named as the grid's: in the grid's folder they would stand for the real ones
+        ap.error("a try of a grid (--env-steps, --seeds, --envs) needs --out DIR, a folder of its own")
     try:
         if args.command in ("run", "status") and (args.slurm if args.command == "run" else True):
             from experiments import slurmgrid
 
-            grid = load_grid(args.grid)
+            grid = load_grid(args.grid).narrowed(getattr(args, "env_steps", None), args.seeds, args.envs)
             runner = slurmgrid.runner_for(grid, args.out or RESULTS / grid.name)
             runner.out.mkdir(parents=True, exist_ok=True)
             if args.command == "status":
@@ -78,18 +105,19 @@ def main(argv: list[str] | None = None) -> int:
                 raise GridError("--retries must be >= 0")
             from experiments.runner import main_run
 
-            grid = load_grid(args.grid)
+            grid = load_grid(args.grid).narrowed(args.env_steps, args.seeds, args.envs)
             return main_run(grid, args.out or RESULTS / grid.name, args.jobs, args.retries)
-        folders = args.folders or sorted(p.parent for p in RESULTS.glob("*/grid.toml"))
-        if not folders:
-            raise GridError(f"no grid folder under {RESULTS} (a folder with a grid.toml)")
-        if args.command == "audit":
-            from experiments.audit import main as audit
+        if args.command in ("plan", "audit"):
+            from experiments.audit import audit
+            from experiments.plan import plan
 
-            return audit(folders)
+            write = plan if args.command == "plan" else audit
+            for path in args.grids if args.command == "plan" else _folders(args.folders):
+                print(f"wrote {write(path)}")
+            return 0
         from experiments.report import report
 
-        for folder in folders:
+        for folder in _folders(args.folders):
             for path in report(folder):
                 print(f"wrote {path}")
         return 0

@@ -69,16 +69,5 @@ def audit(folder: Path) -> Path:
     return out
 
 
-def main(folders: list[Path]) -> int:
-    for folder in folders:
-        print(f"wrote {audit(folder)}")
-    return 0
 
-
-__all__ = ["audit", "phi_init", "main"]
-
-
-if __name__ == "__main__":  # pragma: no cover
-    import sys
-
-    raise SystemExit(main([Path(a) for a in sys.argv[1:]]))
+__all__ = ["audit", "phi_init"]

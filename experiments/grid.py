@@ -119,6 +119,24 @@ class Grid:
     source: str  # the TOML text, copied into the results folder
     count_degraded: bool = False  # a run that ended with fewer learners than it asked counts as complete
 
+    def narrowed(self, env_steps: int | None = None, seeds: list[int] | None = None,
+                 envs: list[str] | None = None) -> Grid:
+        """This grid with a smaller budget, or only some of its seeds or envs: a try of a large grid file
+        (`experiments run GRID --env-steps 2000 --seeds 0`) before its runs are spent."""
+        import dataclasses
+
+        for what, asked, have in (("seeds", seeds, self.seeds), ("envs", envs, self.envs)):
+            missing = set(asked or ()) - set(have)
+            if missing:
+                raise GridError(f"--{what}: {', '.join(map(str, missing))} not in the grid's {what}")
+        if env_steps is not None and env_steps < 1:
+            raise GridError("--env-steps must be at least 1")
+        keep = seeds if seeds is not None else self.seeds
+        variants = [dataclasses.replace(v, seeds=tuple(s for s in v.seeds if s in keep) if v.seeds else None)
+                    for v in self.variants]
+        return dataclasses.replace(self, seeds=list(keep), envs=list(envs or self.envs), variants=variants,
+                                   env_steps=env_steps or self.env_steps)
+
     def runs(self) -> list[RunSpec]:
         """Seed by seed, so that a grid cut short still has every variant on its first seeds."""
         return [RunSpec(v, env, seed, self.env_steps, self.common)

@@ -174,9 +174,9 @@ learners = {learners}
 """
 
 
-def _state(cluster: Cluster, grid: Path, out: Path) -> dict[str, tuple[str, str]]:
+def _state(cluster: Cluster, grid: Path, out: Path, *more: str) -> dict[str, tuple[str, str]]:
     """`experiments status`: {run: (state, the rest of its line)}."""
-    p = experiments(cluster, "status", str(grid), "--out", str(out))
+    p = experiments(cluster, "status", str(grid), "--out", str(out), *more)
     found = {}
     for line in p.stdout.splitlines():
         parts = line.split(None, 2)
@@ -353,6 +353,25 @@ def test_the_first_node_lost_requeues_the_job_and_fences_the_lost_attempt(tmp_pa
     # The attempt cut off on the first node ends when its link is back; fenced, it leaves exit.json alone.
     wait_for(cluster, lambda: cluster.job_state(job) is None, 300, "the job to end")
     assert read_json(folder / "slurm" / "exit.json") == ended
+
+
+def test_the_table1_grid_runs_on_the_cluster_at_a_tiny_budget(tmp_path, cluster):
+    """experiments/table1.toml (4 envs x 5 methods), seed 0 at 1000 environment steps: every run a job,
+    two learner nodes' worth at a time, each to its end."""
+    out = tmp_path / "try"
+    tiny = ["--t-initial", "50", "--period", "50", "--eval-every", "500", "--eval-episodes", "1", "--hidden", "32",
+            "32", "--updates-per-step", "1", "--head-learners", "2", "--learners-per-node", "2",
+            "--cpus-per-learner", "1"]
+    p = experiments(cluster, "run", str(ROOT / "experiments" / "table1.toml"), "--slurm", "--out", str(out),
+                    "--env-steps", "1000", "--seeds", "0", "--jobs", "2", *tiny)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "20 jobs submitted" in p.stdout, p.stdout
+    grid = ROOT / "experiments" / "table1.toml"
+    wait_for(cluster, lambda: {s for s, _ in _state(cluster, grid, out, "--seeds", "0").values()} == {"complete"},
+             900, "every run of the try complete", every=5)
+    for run in (out / "runs").iterdir():
+        end = run_done(run)
+        assert end["exit"] == 0 and end["env_steps"] >= 1000 and not end["degraded"], (run.name, end)
 
 
 def test_bad_input_gets_one_line_and_nothing_is_submitted(tmp_path, cluster):

@@ -204,7 +204,7 @@ def markdown(res: dict) -> str:
            "|---|---|---|---:|---:|---:|---:|"]
     for r in sorted(s, key=lambda r: (r["kind"], r["group"], ["before", "after", "bare"].index(r["code"]))):
         if r["kind"] == "insert":
-            what = f"{r['group']} transitions (Transitions)" if r["group"] else "1 transition (Transition)"
+            what = f"{r['group']} transitions (Transitions)" if r["group"] else "1 transition (Transitions of one)"
             per_t = f"{r['cpu_us_per_transition']:.2f}"
             rate = f"{r['transitions_per_s']:,.0f} transitions/s"
         else:

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from proto import Keys, SampleReply, SampleRequest, Transition, Transitions
+from proto import Keys, SampleReply, SampleRequest, Transitions
 from proto.messages import DecodeError
 from proto.transport import BLOCK, close_session, open_session
 
@@ -75,7 +75,7 @@ def check_reply(data: bytes | str, batch_size: int, batches: int = 1) -> str:
         msg = SampleReply.decode(data)
     except DecodeError as exc:
         return str(exc)
-    return "" if msg.reward.shape == (batches, batch_size) else f"reply of shape {msg.reward.shape}"
+    return "" if msg.rows.shape[:2] == (batches, batch_size) else f"reply of shape {msg.rows.shape[:2]}"
 
 
 def sample_window(session: zenoh.Session, key: str, learner: int, cmd: dict) -> dict:
@@ -141,21 +141,14 @@ def payload_pool(learners: int, obs_dim: int, act_dim: int, per_learner: int = 6
     rng = np.random.default_rng(0)
     width = 2 * obs_dim + act_dim + 2
     pool = []
+    group = max(group, 1)  # a message of one transition is a group of one
     for i in range(learners):
         msgs = []
         for t in range(per_learner):
-            if group:
-                rows = rng.standard_normal((group, width), dtype=np.float32)
-                rows[:, -1] = (np.arange(group) % 50 == 49)
-                msgs.append(Transitions(learner=i, t=t * group + 1, rows=rows, truncated=np.zeros(group, bool),
-                                        incarnation=f"bench-{t}").encode())
-                continue
-            msgs.append(Transition(learner=i, t=t + 1, obs=rng.standard_normal(obs_dim, dtype=np.float32),
-                                   action=rng.uniform(-1, 1, act_dim).astype(np.float32),
-                                   reward=float(rng.standard_normal()),
-                                   next_obs=rng.standard_normal(obs_dim, dtype=np.float32),
-                                   terminated=bool(t % 50 == 49), truncated=False,
-                                   incarnation=f"bench-{t}").encode())
+            rows = rng.standard_normal((group, width), dtype=np.float32)
+            rows[:, -1] = (np.arange(group) % 50 == 49)
+            msgs.append(Transitions(learner=i, t=t * group + 1, rows=rows, truncated=np.zeros(group, bool),
+                                    incarnation=f"bench-{t}").encode())
         pool.append(msgs)
     return pool
 
@@ -268,7 +261,7 @@ def main() -> None:
     ap.add_argument("--learners", type=int, default=1, help="insert: publish on transitions/0..L-1")
     ap.add_argument("--obs-dim", type=int, default=11, help="insert, floor: the transitions' shapes")
     ap.add_argument("--act-dim", type=int, default=3)
-    ap.add_argument("--group", type=int, default=0, help="insert: Transitions messages of this many (0: Transition)")
+    ap.add_argument("--group", type=int, default=0, help="insert: Transitions messages of this many (0: of one)")
     a = ap.parse_args()
     cfg = SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=a.endpoint)
     hub = a.role in ("floor", "bare-sub")

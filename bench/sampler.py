@@ -16,12 +16,12 @@ import threading
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import zenoh
 
 from bench.learner import free_port
 from learner.batches import Sampler
 from proto import Keys, SampleReply
-from proto.messages import sample_reply_buffer
 from proto.transport import close_session, open_session
 
 KEYS = Keys("bench-sampler")
@@ -55,10 +55,9 @@ def main() -> None:
     args = ap.parse_args()
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     cfg = SimpleNamespace(zenoh_config=None, listen=None, connect=None, endpoint=endpoint)
-    buf, rows = sample_reply_buffer(1000, 11, 4, 100, 11 + 3 + 1 + 11 + 1)
-    rows[:] = 1.0
-    rows[:, -1] = 0.0
-    reply = bytes(buf)
+    rows = np.ones((4, 100, 11 + 3 + 1 + 11 + 1), np.float32)
+    rows[..., -1] = 0.0
+    reply = SampleReply(size=1000, obs_dim=11, rows=rows).encode()
     server = open_session(cfg, hub=True)
 
     def answer(query: zenoh.Query) -> None:

@@ -43,11 +43,7 @@ def restore(cfg: RunConfig, core: ChiefCore) -> bool:
     if folder is None:
         return False
     checkpoint.load_marker(folder, cfg.digest())
-    state = json.loads((folder / "state.json").read_text())
-    guide = folder / "guide.msgpack"  # a checkpoint written before the guide was in state.json
-    if "guide" not in state and guide.is_file() and guide.read_bytes():
-        state["guide"] = guide.read_bytes().hex()
-    core.load_state_dict(state)
+    core.load_state_dict(json.loads((folder / "state.json").read_text()))
     return True
 
 

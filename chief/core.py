@@ -172,11 +172,8 @@ class ChiefCore:
         if self.phase == "run":  # guide 0 is out: the run goes on (learners ask for the restored guide)
             self.t0_run = time.monotonic()
         self.learners.load_state_dict(state["learners"])
-        # The learners that were running: a resumed run waits for them (Periods.expected_back). A checkpoint
-        # written before this was kept: every learner that ran and had not finished.
-        running = state.get("running")
-        if running is None:
-            running = [i for i, v in self.learners.view.items() if v.ever_alive and not v.done]
+        # The learners that were running: a resumed run waits for them (Periods.expected_back).
+        running = state["running"]
         self.running_at_save = set(running)
         if self.phase == "run":
             self.periods.expect_back(self.running_at_save)

@@ -120,10 +120,10 @@ class LearnerView:
         self.episodes, self.last_reward = s["episodes"], s["last_reward"]
         self.t, self.ever_alive = s["t"], s["ever_alive"]
         self.steps, self.sent, self.starts = dict(s["steps"]), dict(s["sent"]), dict(s["starts"])
-        self.credited = set(s.get("credited", []))
+        self.credited = set(s["credited"])
         # What D owes of incarnations a successor went on from: `resumed` sets it once (credited), so a
         # restored chief that lost it would count their steps taken twice as owed.
-        self.caps = dict(s.get("caps", {}))
+        self.caps = dict(s["caps"])
         self.evals = {int(k): r for k, r in s["evals"].items()}
         self.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
 

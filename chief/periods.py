@@ -6,10 +6,11 @@ time step at which the learners stop (the budget, shared among those running).""
 from __future__ import annotations
 
 import collections
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
+
+import msgspec
 
 from chief.learners import Learners
 from chief.logic import period_distances, spread_time_step, stop_time_step
@@ -124,7 +125,7 @@ class Periods:
                                   self.cfg.env_steps)
         if t_stop != self.guide.t_stop:
             log.info("learners %s run on: t_stop %d -> %d", sorted(live), self.guide.t_stop, t_stop)
-            self.publish(dataclasses.replace(self.guide, t_stop=t_stop), announce=True)
+            self.publish(msgspec.structs.replace(self.guide, t_stop=t_stop), announce=True)
 
     def add(self, i: int, msg: DistanceReport) -> bool:
         """Keep learner i's report; False for one of a period that has ended (sent again by the

@@ -21,7 +21,7 @@ def chief_status(chief: ChiefCore, rejects: RejectCounter) -> ChiefStatus:
         rows.append(LearnerRow(
             learner=i, alive=i in live, t=v.t, env_steps=v.env_steps, last_reward=v.last_reward,
             mean_reward=v.mean_reward(), episodes=v.episodes, updates_per_s=st.updates_per_s if st else 0.0,
-            last_eval=st.last_eval if st else None, phase=st.phase if st else "-").__dict__)
+            last_eval=st.last_eval if st else None, phase=st.phase if st else "-"))
     p = chief.periods
     return ChiefStatus(period=p.period, t=max((v.t for v in chief.learners.view.values()), default=0),
                        env_steps=chief.learners.env_steps(), env_steps_budget=chief.cfg.env_steps, beta=p.beta,

@@ -155,7 +155,7 @@ def _header(st: ChiefStatus, run: str, left_s: float | None = None) -> Text:
 
 def _learner_table(st: ChiefStatus) -> RenderableType:
     try:
-        rows = sorted(st.rows(), key=lambda r: r.learner if isinstance(r.learner, int) else -1)
+        rows = sorted(st.learners, key=lambda r: r.learner if isinstance(r.learner, int) else -1)
     except Exception as exc:  # a hand-built status with a bad row; decode() already refuses these
         return Text(f"learner rows unreadable: {exc}", style="red")
     table = Table(box=box.SIMPLE_HEAD, caption="* best learner b   dim: liveliness token gone",

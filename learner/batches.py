@@ -16,6 +16,7 @@ import zenoh
 from learner.nets import Batch
 from learner.stops import NoBatchYet, PeerLost, Stopped
 from proto import Keys, RejectCounter, SampleReply, SampleRequest
+from proto.rows import Fields, RowLayout
 from proto.waiting import until
 
 log = logging.getLogger("learner")
@@ -152,10 +153,15 @@ class BatchStream:
     def next(self, patience: float | None = None) -> Batch:
         if not self.queued:
             r = self._reply(patience)
-            self.queued.extend(self.to_batches(r.obs, r.action, r.reward, r.next_obs, r.terminated))
+            self.queued.extend(self.to_batches(*fields_of(r)))
         return self.queued.popleft()
 
     def states(self, batches: int) -> np.ndarray:
         """The states of `batches` fresh mini-batches, [batches, B, obs_dim] (the distance report)."""
         k = -(-batches // self.per_reply)  # replies for that many mini-batches
-        return np.concatenate([self._reply().obs for _ in range(k)])[:batches]
+        return np.concatenate([fields_of(self._reply()).obs for _ in range(k)])[:batches]
+
+
+def fields_of(reply: SampleReply) -> Fields:
+    """A reply's rows as their fields (proto/rows.py), views of its bytes."""
+    return RowLayout.of_width(reply.rows.shape[-1], reply.obs_dim).fields(reply.rows)

@@ -15,6 +15,7 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any, Protocol
 
+import msgspec
 import numpy as np
 import torch
 
@@ -343,7 +344,7 @@ class LearnerCore:
     def take(self, g: Guide) -> None:
         """Guide k applied: the reference pi^b, beta, b, t_stop, and the method's word on it."""
         applied, self.guide = self.guide, g
-        if applied is not None and dataclasses.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
+        if applied is not None and msgspec.structs.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
             # The same guide with another t_stop (the chief spreading the rest of the budget): only the
             # time step to stop at changes; a method acts on a guide once (Re-TD3 copies phi^b once).
             self.t_stop = g.t_stop

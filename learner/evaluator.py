@@ -209,14 +209,11 @@ class Evaluations:
                 "recent": list(self._recent), "published_index": self.published_index}
 
     def load_state_dict(self, state: dict) -> None:
-        from proto import EvalResult
 
         self.index, self.last = state["index"], state["last"]
-        recent = list(state.get("recent", []))
-        self._restored = ([EvalJob(**j) for j in state.get("in_flight", [])], recent)
-        self.published_index = state.get("published_index", -1)
-        if self.published_index < 0:  # a checkpoint written before the field: the newest result it kept
-            self.published_index = max((EvalResult.decode(p).index for p in recent), default=0)
+        recent = list(state["recent"])
+        self._restored = ([EvalJob(**j) for j in state["in_flight"]], recent)
+        self.published_index = state["published_index"]
 
     def resume(self) -> None:
         """A restored learner, once its chief is there: the last results again and the evaluations that

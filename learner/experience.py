@@ -30,9 +30,9 @@ import zenoh
 from learner.core import EpisodeBooks
 from learner.stops import PeerLost, Stopped
 from proto import Keys, RejectCounter, ReplayStatus, Transitions
+from proto.rows import row_of
 from proto.transport import BLOCK, PeerWatch
 from proto.waiting import condition_pause, until
-from replay.buffer import row_of
 
 log = logging.getLogger("learner")
 
@@ -114,13 +114,12 @@ class Experience:
 
     def load_state_dict(self, state: dict) -> None:
         self.books.episodes, self.books.last_reward = state["episodes"], state["last_reward"]
-        self.inherit(state.get("unsnapshotted", []))  # an older checkpoint has none
+        self.inherit(state["unsnapshotted"])
 
-    def inherit(self, groups: list[tuple[str, list[tuple[int, bytes]]]]) -> None:
-        """A resumed learner: what its predecessors kept, sent again before its first transition."""
-        # (t, payload) pairs: a checkpoint of single transitions, from before learners sent groups.
-        self.inherited = [(inc, [(int(k[0]), bytes(k[1]), int(k[2]) if len(k) > 2 else 1) for k in kept])
-                          for inc, kept in groups if kept]
+    def inherit(self, groups: list[tuple[str, list[tuple[int, bytes, int]]]]) -> None:
+        """A resumed learner: what its predecessors kept, sent again before its first transition: per
+        incarnation, (last t, the encoded group, its rows)."""
+        self.inherited = [(inc, [(int(t), bytes(p), int(n)) for t, p, n in kept]) for inc, kept in groups if kept]
         self._resumed = True
 
     def ensure_server(self, t: int, timeout: float, stop: threading.Event) -> None:

@@ -18,7 +18,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from proto.codec import SCHEMA_VERSION
+
 MARKER = "complete.json"
+FORMAT = SCHEMA_VERSION  # a checkpoint holds encoded messages: it is read by their version only
 
 
 class CheckpointError(RuntimeError):
@@ -64,7 +67,8 @@ def save(folder: Path, files: dict[str, Callable[[Any], None]], meta: dict, dige
         shutil.rmtree(staging)
     staging.mkdir(parents=True)
     sums = {name: write_file(staging / name, writer) for name, writer in files.items()}
-    marker = {**meta, "config_digest": digest, "files": sums, "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    marker = {**meta, "format": FORMAT, "config_digest": digest, "files": sums,
+              "written": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_file(staging / MARKER, lambda f: f.write(json.dumps(marker, indent=2).encode()))
     _fsync_dir(staging)
     old = folder.with_name(folder.name + ".old")
@@ -90,6 +94,10 @@ def find(folder: Path) -> Path | None:
 def load_marker(folder: Path, digest: str) -> dict:
     """The marker of the checkpoint in `folder`, after checking the config digest and every file's sum."""
     marker = json.loads((folder / MARKER).read_text())
+    if marker.get("format", 1) != FORMAT:  # it holds messages (kept transitions, the guide) of its version
+        raise CheckpointError(f"the checkpoint in {folder} is of format {marker.get('format', 1)} (protocol "
+                              f"version {marker.get('format', 1)}); this version reads format {FORMAT} only: "
+                              "go on with the version that wrote it, or start the run afresh")
     if marker.get("config_digest") != digest:
         raise CheckpointError(f"the checkpoint in {folder} was written by a run with other flags "
                               f"(config digest {marker.get('config_digest')}, this run's {digest})")

@@ -14,11 +14,10 @@ import dataclasses
 import difflib
 import json
 import sys
+import types
 import typing
 from pathlib import Path
 from typing import Any, Literal
-
-from proto.messages import union_member
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -81,6 +80,15 @@ def load(path: str | Path, cls: type) -> dict[str, Any]:
         except (TypeError, ValueError) as exc:
             raise ConfigFileError(f"--config {path}: key '{flag}' {exc}, got {value!r}") from None
     return out
+
+
+def union_member(tp: Any) -> tuple[Any, bool] | None:
+    """For a Union type hint (`X | None`): its first member other than None, and whether None is one of
+    its members; None for any other hint."""
+    if typing.get_origin(tp) not in (typing.Union, types.UnionType):
+        return None
+    args = typing.get_args(tp)
+    return next(a for a in args if a is not type(None)), type(None) in args
 
 
 def convert(value: Any, tp: Any) -> Any:

@@ -272,7 +272,3 @@ class Handover:
 
     def put(self, payload: bytes) -> None:
         self.handler(self.i, self.kind.decode(payload))
-
-
-def payload_bytes(sample_or_reply_ok: Any) -> bytes:
-    return sample_or_reply_ok.payload.to_bytes()

@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from proto.rows import RowLayout
+
 POOL = 1 << 16  # uniform draws made at a time for sample_into
-
-
-def row_of(obs, action, reward: float, next_obs, terminated: bool) -> np.ndarray:
-    """One transition as D stores it: [obs | action | reward | next_obs | terminated], float32."""
-    return np.concatenate([np.asarray(obs, np.float32).ravel(), np.asarray(action, np.float32).ravel(), [reward],
-                           np.asarray(next_obs, np.float32).ravel(), [float(terminated)]], dtype=np.float32)
 
 
 class RingBuffer:
@@ -37,19 +33,12 @@ class RingBuffer:
     def _allocate(self, obs_dim: int, act_dim: int) -> None:
         c = self.capacity
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        # One row per transition, [obs | action | reward | next_obs | terminated]: a mini-batch is
-        # one gather of whole rows (one numpy call, adjacent cache lines) instead of one per field.
-        # np.zeros maps pages lazily: resident memory grows with the data, not the capacity.
-        self.width = 2 * obs_dim + act_dim + 2
+        # Rows of proto/rows.py's layout. np.zeros maps pages lazily: resident memory grows with the
+        # data, not the capacity.
+        self.layout = RowLayout(obs_dim, act_dim)
+        self.width = self.layout.width
         self.rows = np.zeros((c, self.width), np.float32)
-        self.obs, self.action, self.reward, self.next_obs, self.terminated = self._fields(self.rows)
-
-    def _fields(self, rows: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Views of obs, action, reward, next_obs, terminated in rows [..., width]."""
-        o, a = self.obs_dim, self.act_dim
-        assert o is not None and a is not None
-        return (rows[..., :o], rows[..., o:o + a], rows[..., o + a], rows[..., o + a + 1:2 * o + a + 1],
-                rows[..., 2 * o + a + 1])
+        self.obs, self.action, self.reward, self.next_obs, self.terminated = self.layout.fields(self.rows)
 
     def accepts(self, obs_dim: int, act_dim: int) -> bool:
         return self.obs_dim is None or (obs_dim == self.obs_dim and act_dim == self.act_dim)
@@ -102,4 +91,4 @@ class RingBuffer:
         idx = self.rng.integers(0, self.size, size=batches * batch_size)
         rows = self.rows.take(idx, axis=0).reshape(batches, batch_size, self.width)
         # Views of a fresh copy (not of the ring): later inserts do not change a sampled batch.
-        return dict(zip(("obs", "action", "reward", "next_obs", "terminated"), self._fields(rows), strict=True))
+        return self.layout.fields(rows)._asdict()

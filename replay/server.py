@@ -22,12 +22,12 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transition, Transitions
+from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transitions
+from proto.codec import DecodeError
 from proto.envspec import dims_of
-from proto.messages import DecodeError, sample_reply_buffer
 from proto.runtime import EXIT_FAILED, EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
-from replay.buffer import RingBuffer, row_of
+from replay.buffer import RingBuffer
 from replay.journal import Journal, JournalError
 from replay.journal import folder_of as journal_folder
 from replay.journal import read as read_log
@@ -175,26 +175,17 @@ class ReplayServer:
         """The steps a transitions message brings, in D's row layout, checked but for the values of a
         group (_insert_groups checks a drain's groups together)."""
         key = str(sample.key_expr)
-        msg = self.rejects.decode_one_of((Transition, Transitions), sample.payload.to_bytes(), key,
-                                         defer=(Transitions,))
+        msg = self.rejects.decode(Transitions, sample.payload.to_bytes(), key)
         if msg is None:
             return None
-        assert isinstance(msg, (Transition, Transitions))
         if not 0 <= msg.learner < self.cfg.learners or self._learner_of(key) != msg.learner:
             self.rejects.reject(msg.KIND, f"learner id {msg.learner} outside the run or not its key", key)
             return None
-        if isinstance(msg, Transitions):
-            if msg.rows.shape[1] != self.buffer.width:
-                self.rejects.reject(msg.KIND, f"rows of width {msg.rows.shape[1]}, the buffer's are "
-                                    f"{self.buffer.width}", key)
-                return None
-            return msg.learner, msg.incarnation, msg.t, msg.rows, key
-        if not self.buffer.accepts(msg.obs.shape[0], msg.action.shape[0]):
-            self.rejects.reject(Transition.KIND, f"shape obs {msg.obs.shape} action {msg.action.shape} does not "
-                                f"match the buffer's ({self.buffer.obs_dim}, {self.buffer.act_dim})", key)
+        if msg.rows.shape[1] != self.buffer.width:
+            self.rejects.reject(msg.KIND, f"rows of width {msg.rows.shape[1]}, the buffer's are {self.buffer.width}",
+                                key)
             return None
-        return (msg.learner, msg.incarnation, msg.t,
-                row_of(msg.obs, msg.action, msg.reward, msg.next_obs, msg.terminated)[None], key)
+        return msg.learner, msg.incarnation, msg.t, msg.rows, key
 
     def _fresh(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> tuple[int, np.ndarray] | None:
         """Of learner's steps t, t + 1, ... those D does not hold yet (a step of the same incarnation at or
@@ -259,10 +250,10 @@ class ReplayServer:
             if self.buffer.size == 0:
                 query.reply_err(b"empty")
                 return
-            reply, rows = sample_reply_buffer(self.buffer.size, self.buffer.obs_dim or 0, req.batches,
-                                              req.batch_size, self.buffer.width)
-            self.buffer.sample_into(rows)  # gathered straight into the reply's bytes
-            query.reply(self.keys.replay_sample, reply)
+            rows = np.empty((req.batches, req.batch_size, self.buffer.width), np.float32)
+            self.buffer.sample_into(rows.reshape(-1, self.buffer.width))
+            reply = SampleReply(size=self.buffer.size, obs_dim=self.buffer.obs_dim or 0, rows=rows)
+            query.reply(self.keys.replay_sample, reply.encode_sized(rows.nbytes))
             self.sample_requests += 1
             self.batches_served += req.batches
 

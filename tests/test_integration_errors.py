@@ -10,7 +10,8 @@ import pytest
 import torch
 from conftest import Observer, finish, local_sh, module
 
-from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transition
+from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transitions
+from proto.rows import RowLayout
 from proto.runtime import EXIT_BAD_INPUT, EXIT_PEER_MISSING, EXIT_TRANSPORT
 from proto.transport import BLOCK
 
@@ -95,27 +96,30 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
     try:
         s = obs.session
         obs.wait(lambda: len(obs.replay) > 0, 30, "the replay server's status")
-        ok = Transition(learner=0, t=1, obs=np.zeros(4, np.float32), action=np.zeros(1, np.float32), reward=1.0,
-                        next_obs=np.ones(4, np.float32), terminated=False, truncated=True)
+        def step(t: int = 1, learner: int = 0, obs_dim: int = 4, reward: float = 1.0, incarnation: str = "",
+                 terminated: float = 0.0) -> Transitions:
+            """A group of one transition: obs 0, action 0, next_obs 1 (proto/rows.py's layout)."""
+            r = np.concatenate([np.zeros(obs_dim + 1), [reward], np.ones(obs_dim), [terminated]]).astype(np.float32)
+            return Transitions(learner=learner, t=t, rows=r[None], truncated=np.ones(1, bool), incarnation=incarnation)
+
         pub0 = s.declare_publisher(keys.transitions(0), congestion_control=BLOCK)
         bad = [
             b"\xc1 not msgpack",
             b"\x93\x01\x02\x03",  # a msgpack list, not a map
-            Transition(**{**ok.__dict__, "reward": float("nan")}).encode(),
-            Transition(**{**ok.__dict__, "obs": np.zeros(5, np.float32)}).encode(),  # obs/next_obs differ
-            Transition(**{**ok.__dict__, "learner": 1}).encode(),  # id does not match the key
+            step(reward=float("nan")).encode(),
+            step(terminated=0.5).encode(),  # terminated neither 0 nor 1
+            step(learner=1).encode(),  # id does not match the key
         ]
-        pub0.put(ok.encode())
+        pub0.put(step().encode())
         for b in bad:
             pub0.put(b)
-        s.put(keys.transitions(7), Transition(**{**ok.__dict__, "learner": 7}).encode(), congestion_control=BLOCK)
+        s.put(keys.transitions(7), step(learner=7).encode(), congestion_control=BLOCK)
         # A transition with other dimensions than the env's.
-        pub0.put(Transition(**{**ok.__dict__, "obs": np.zeros(3, np.float32),
-                               "next_obs": np.zeros(3, np.float32)}).encode())
+        pub0.put(step(obs_dim=3).encode())
         s.put(keys.control, b"\x00garbage", congestion_control=BLOCK)
-        pub0.put(Transition(**{**ok.__dict__, "t": 2}).encode())
-        obs.wait(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transition", 0) == 7, 30,
-                   "2 inserts and 7 rejected transitions")
+        pub0.put(step(t=2).encode())
+        obs.wait(lambda: obs.replay[-1].inserts == 2 and obs.replay[-1].rejected.get("transitions", 0) == 7, 30,
+                 "2 inserts and 7 rejected transitions")
         assert obs.replay[-1].size == 2
         assert obs.replay[-1].rejected.get("control") == 1
         # Queries: a garbage request gets an error reply; a good one gets 2 batches of 4 of the 2 transitions.
@@ -124,12 +128,12 @@ def test_malformed_messages_are_dropped_and_counted(endpoint, procs):
         replies = list(s.get(keys.replay_sample, payload=SampleRequest(learner=0, batches=2, batch_size=4).encode(),
                              timeout=5))
         batch = SampleReply.decode(replies[0].ok.payload.to_bytes())
-        assert batch.obs.shape == (2, 4, 4) and batch.size == 2
-        assert np.all(batch.next_obs == 1.0) and np.all(batch.terminated == 0.0)
+        f = RowLayout.of_width(batch.rows.shape[-1], batch.obs_dim).fields(batch.rows)
+        assert f.obs.shape == (2, 4, 4) and batch.size == 2
+        assert np.all(f.next_obs == 1.0) and np.all(f.terminated == 0.0)
         # A transition sent again (the same incarnation, a t not above the last taken) is a duplicate, not a row.
-        again = Transition(**{**ok.__dict__, "t": 9, "incarnation": "x"})
-        for msg in (again, again, Transition(**{**again.__dict__, "t": 8}), Transition(**{**again.__dict__, "t": 10})):
-            pub0.put(msg.encode())
+        for t in (9, 9, 8, 10):
+            pub0.put(step(t=t, incarnation="x").encode())
         obs.wait(lambda: obs.replay[-1].inserts == 4 and obs.replay[-1].duplicates == 2, 30, "2 duplicates")
         assert obs.replay[-1].received == {"0": 10} and obs.replay[-1].incarnations == {"0": "x"}
         assert replay.poll() is None, "the replay server died"
@@ -154,9 +158,9 @@ def test_chief_survives_garbage(tmp_path, endpoint, procs):
               congestion_control=BLOCK)  # learner id does not match the key
         s.put(keys.episode(1), EpisodeReward(learner=1, t=5, episode=1, reward=42.0, length=5).encode(),
               congestion_control=BLOCK)
-        obs.wait(lambda: obs.chief[-1].learners[1]["last_reward"] == 42.0, 30, "the valid episode reward")
+        obs.wait(lambda: obs.chief[-1].learners[1].last_reward == 42.0, 30, "the valid episode reward")
         row0 = obs.chief[-1].learners[0]
-        assert row0["episodes"] == 0 and row0["last_reward"] is None
+        assert row0.episodes == 0 and row0.last_reward is None
         assert chief.poll() is None, "the chief died"
     finally:
         obs.close()
@@ -216,6 +220,6 @@ def test_a_learner_with_other_flags_is_refused(tmp_path, endpoint, procs):
         assert "flags differ from those of run foreign" in out, out
         assert "--period 500 (the run: 250)" in out and "--seed 7 (the run: 0)" in out, out
         assert "--device" not in out and "--torch-threads" not in out, out
-        assert obs.chief[-1].learners[0]["alive"] is False and obs.chief[-1].phase == "start"
+        assert obs.chief[-1].learners[0].alive is False and obs.chief[-1].phase == "start"
     finally:
         obs.close()

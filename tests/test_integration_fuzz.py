@@ -29,9 +29,9 @@ from proto import (
     ReplayStatus,
     SampleRequest,
     TrainStats,
-    Transition,
+    Transitions,
 )
-from proto.messages import MAX_PAYLOAD
+from proto.codec import MAX_PAYLOAD
 from proto.transport import BLOCK
 
 pytestmark = pytest.mark.slow
@@ -39,13 +39,15 @@ pytestmark = pytest.mark.slow
 N = 2
 M = 50  # SMALL_RUN's --period
 OBS, ACT = 4, 1  # InvertedPendulum-v5
+WIDTH = 2 * OBS + ACT + 2  # D's rows (proto/rows.py)
 
 
 def _valid(kind: type[Message], i: int, rng: np.random.Generator, params: dict) -> Message:
     f32 = np.float32
-    if kind is Transition:
-        return Transition(learner=i, t=5, obs=rng.normal(size=OBS).astype(f32), action=rng.normal(size=ACT).astype(f32),
-                          reward=1.0, next_obs=rng.normal(size=OBS).astype(f32), terminated=False, truncated=False)
+    if kind is Transitions:
+        rows = rng.normal(size=(3, WIDTH)).astype(f32)
+        rows[:, -1] = 0.0
+        return Transitions(learner=i, t=5, rows=rows, truncated=np.zeros(3, bool))
     if kind is EpisodeReward:
         return EpisodeReward(learner=i, t=5, episode=1, reward=3.0, length=5)
     if kind is DistanceReport:
@@ -76,7 +78,7 @@ def _mutate(body: dict, rng: np.random.Generator, kind: type[Message]) -> bytes:
     ints = [k for k in fields if isinstance(body[k], int) and not isinstance(body[k], bool)]
     choice = rng.integers(12)
     if choice == 0:
-        body["v"] = [2, True, 1.0, "1", None][rng.integers(5)]
+        body["v"] = [1, 3, True, 2.0, "2", None][rng.integers(6)]
     elif choice == 1:
         body["kind"] = ["", "guide2", None, 7][rng.integers(4)]
     elif choice == 2:
@@ -126,6 +128,14 @@ def _accepted(kind: type[Message], payload: bytes, key_id: int | None, params: d
     if kind in (Control, ReplayStatus):
         return True
     learner = msg.learner  # type: ignore[attr-defined]
+    if kind is Transitions:  # the replay server's checks beyond decoding: its width, then the rows' values
+        assert isinstance(msg, Transitions)
+        try:
+            Transitions.check_rows(msg.rows)
+        except DecodeError:
+            return False
+        if msg.rows.shape[1] != WIDTH:
+            return False
     return 0 <= learner < N and key_id == learner
 
 
@@ -147,10 +157,10 @@ def _send_hostile(obs, keys: Keys) -> tuple[int, Counter]:
     s = obs.session
     expect: Counter[tuple[str, str]] = Counter()  # (process, kind) -> rejections it must count
     targets: list[tuple[type[Message], str, int | None, list[str]]] = [
-        (Transition, keys.transitions(0), 0, ["replay"]),
-        (Transition, keys.transitions(1), 1, ["replay"]),
-        (Transition, keys.transitions(7), 7, ["replay"]),
-        (Transition, keys.transitions("x"), None, ["replay"]),
+        (Transitions, keys.transitions(0), 0, ["replay"]),
+        (Transitions, keys.transitions(1), 1, ["replay"]),
+        (Transitions, keys.transitions(7), 7, ["replay"]),
+        (Transitions, keys.transitions("x"), None, ["replay"]),
         *[(k, key(i), i, ["chief"]) for k, key in ((EpisodeReward, keys.episode), (DistanceReport, keys.report),
                                                   (EvalResult, keys.evaluation), (LearnerStatus, keys.learner_status),
                                                   (TrainStats, keys.train_stats)) for i in (0, 1, 5)],
@@ -181,7 +191,7 @@ def _send_hostile(obs, keys: Keys) -> tuple[int, Counter]:
             expect[(r, kind.KIND)] += 1
         sent += 1
     # Oversized payloads, on the buffer's and the chief's keys.
-    for kind, key, r in ((Transition, keys.transitions(0), "replay"), (DistanceReport, keys.report(0), "chief")):
+    for kind, key, r in ((Transitions, keys.transitions(0), "replay"), (DistanceReport, keys.report(0), "chief")):
         s.put(key, b"\x00" * (MAX_PAYLOAD + 1), congestion_control=BLOCK)
         expect[(r, kind.KIND)] += 1
         sent += 1

@@ -66,7 +66,7 @@ def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
     final = obs.chief[-1]
     assert final.env_steps == budget
     # The reported policy is the best learner's: the E_r rule over the learners' last episodes.
-    means = {r["learner"]: r["mean_reward"] for r in final.learners}
+    means = {r.learner: r.mean_reward for r in final.learners}
     assert final.best == max(means, key=lambda i: (means[i], -i))
     assert f"best learner {final.best}" in out
     for i in range(n):
@@ -80,17 +80,17 @@ def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_
     # started: the budget leaves learner 0 thousands of steps to go when learner 1 dies.
     run, n, budget = "it-eso-kill", 2, 6000
     p, obs = observed_run(run, n, budget, "--method", "eso", "--restarts", "0")
-    obs.wait(lambda: any(r["learner"] == 1 and r["t"] >= 300 for st in obs.chief[-1:] for r in st.learners),
+    obs.wait(lambda: any(r.learner == 1 and r.t >= 300 for st in obs.chief[-1:] for r in st.learners),
              120, "learner 1 at t = 300")
     os.kill(learner_pid(run, endpoint, 1), signal.SIGKILL)
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "no learner left"
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     final = obs.chief[-1]
-    rows = {r["learner"]: r for r in final.learners}
-    assert final.env_steps >= budget and rows[1]["alive"] is False
-    assert rows[1]["t"] < budget // n  # killed before its own share was spent
-    assert rows[0]["t"] > budget // n  # learner 0 ran past its own share
+    rows = {r.learner: r for r in final.learners}
+    assert final.env_steps >= budget and rows[1].alive is False
+    assert rows[1].t < budget // n  # killed before its own share was spent
+    assert rows[0].t > budget // n  # learner 0 ran past its own share
     with obs.lock:
         assert set(obs.guides) == {0} and obs.guides[0].t_stop > budget // n  # guide 0 again, t_stop moved
 

@@ -11,21 +11,34 @@ from __future__ import annotations
 
 import hashlib
 import os
+from typing import NamedTuple
 
 import numpy as np
 import pytest
 from conftest import finish
 
-from proto import Transition, Transitions, params_digest
+from proto import Transitions, params_digest
 from proto.envspec import dims_of
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
 T_INITIAL = 60
+
+
+class Step(NamedTuple):
+    """One recorded transition, its fields as the digest reads them."""
+
+    t: int
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
 RECORDED = {"guide0": "ea9b64aabf53d360", "transitions": {0: "dcda0c43070a20f0", 1: "b2d000cbbf938109"}}
 
 
-def _digest(rows: list[Transition]) -> str:
+def _digest(rows: list[Step]) -> str:
     h = hashlib.sha256()
     for m in sorted(rows, key=lambda m: m.t):
         h.update(f"{m.t};{m.reward!r};{m.terminated};{m.truncated};".encode())
@@ -37,7 +50,7 @@ def _digest(rows: list[Transition]) -> str:
 def test_the_start_and_the_random_phase_match_the_recording(observed_run):
     run = "it-recorded"
     n = 2
-    got: dict[int, list[Transition]] = {i: [] for i in range(n)}
+    got: dict[int, list[Step]] = {i: [] for i in range(n)}
 
     p, obs = observed_run(run, n, 400, "--t-initial", str(T_INITIAL), "--seed", "3")
 
@@ -48,9 +61,8 @@ def test_the_start_and_the_random_phase_match_the_recording(observed_run):
         if g is None:
             return
         # A learner sends its steps in groups, as D stores them: each row back into the transition it was.
-        ms = [Transition(learner=g.learner, t=g.t + j, obs=r[:o], action=r[o:-o - 2], reward=float(r[-o - 2]),
-                         next_obs=r[-o - 1:-1], terminated=bool(r[-1]), truncated=bool(g.truncated[j]))
-              for j, r in enumerate(g.rows)]
+        ms = [Step(t=g.t + j, obs=r[:o], action=r[o:-o - 2], reward=float(r[-o - 2]), next_obs=r[-o - 1:-1],
+                   terminated=bool(r[-1]), truncated=bool(g.truncated[j])) for j, r in enumerate(g.rows)]
         with obs.lock:
             got[g.learner].extend(m for m in ms if m.t < T_INITIAL)
             obs.changed.notify_all()

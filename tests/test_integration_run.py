@@ -52,7 +52,7 @@ def test_local_run_to_completion(tmp_path, observed_run):
 
     # Status messages from the chief, the replay server and every learner.
     assert len(obs.chief) >= 3 and obs.chief[-1].env_steps == budget
-    assert {row["learner"] for row in obs.chief[-1].learners} == set(range(n))
+    assert {row.learner for row in obs.chief[-1].learners} == set(range(n))
     assert set(obs.learners) == set(range(n))
     sent = sum(obs.learners[i][-1].transitions_sent for i in range(n))
     final = [r for r in obs.replay if r.phase == "done"][-1]
@@ -113,10 +113,10 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
         last = obs.chief[-1]
     # The budget is still spent: the two survivors run longer (t_stop moved) and the total is reached.
     assert last.env_steps >= budget
-    rows = {r["learner"]: r for r in last.learners}
-    assert rows[2]["alive"] is False
-    assert rows[0]["alive"] and rows[1]["alive"]
-    assert rows[0]["t"] > rows[2]["t"] and rows[1]["t"] > rows[2]["t"]
+    rows = {r.learner: r for r in last.learners}
+    assert rows[2].alive is False
+    assert rows[0].alive and rows[1].alive
+    assert rows[0].t > rows[2].t and rows[1].t > rows[2].t
     assert max(g.t_stop for g in guides.values()) > budget // n
     # After the kill no guide names the dead learner as best, and periods went on.
     assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
@@ -138,7 +138,7 @@ def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
     victim = learner_pid(run, endpoint, 1)
     cmd = [a for a in open(f"/proc/{victim}/cmdline").read().split("\0") if a]
     os.kill(victim, signal.SIGKILL)
-    obs.wait(lambda: not obs.chief[-1].learners[1]["alive"], 30, "the chief to see learner 1 gone")
+    obs.wait(lambda: not obs.chief[-1].learners[1].alive, 30, "the chief to see learner 1 gone")
     first = obs.learners[1][-1].incarnation
     joined_at = max(obs.guides)
     again = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import pytest
 from conftest import SMALL_RUN, finish, local_sh
-from test_integration_recorded import RECORDED, T_INITIAL, _digest
+from test_integration_recorded import RECORDED, T_INITIAL, Step, _digest
 
 from experiments.serial import SerialRun
-from proto import RunConfig, Transition, params_digest
+from proto import RunConfig, params_digest
 from proto.runtime import parse
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
@@ -21,7 +21,7 @@ def test_the_serial_random_phase_is_the_distributed_one(tmp_path):
                                     "--run", "rec", "--run-dir", str(tmp_path)])
     run = SerialRun(cfg, out=lambda line: None)
     assert params_digest(run.snapshots[0].params) == RECORDED["guide0"]
-    got: dict[int, list[Transition]] = {0: [], 1: []}
+    got: dict[int, list[Step]] = {0: [], 1: []}
     b = run.d.buffer
     for _ in range(1, T_INITIAL):
         for i, core in enumerate(run.cores):
@@ -29,9 +29,9 @@ def test_the_serial_random_phase_is_the_distributed_one(tmp_path):
             t = core.begin()
             run.obs[i] = core.act(obs)
             row = (b.pos - 1) % b.capacity
-            got[i].append(Transition(learner=i, t=t, obs=obs, action=b.action[row].copy(), reward=float(b.reward[row]),
-                                     next_obs=b.next_obs[row].copy(), terminated=bool(b.terminated[row]),
-                                     truncated=False))  # a 1000-step time limit: no truncation this early
+            got[i].append(Step(t=t, obs=obs, action=b.action[row].copy(), reward=float(b.reward[row]),
+                               next_obs=b.next_obs[row].copy(), terminated=bool(b.terminated[row]),
+                               truncated=False))  # a 1000-step time limit: no truncation this early
             assert core.d.books.episodes - before == int(bool(b.terminated[row]))
     run.chief.close()
     assert {i: _digest(got[i]) for i in range(2)} == RECORDED["transitions"]

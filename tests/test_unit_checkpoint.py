@@ -48,6 +48,18 @@ def test_a_damaged_or_foreign_checkpoint_is_refused(tmp_path):
     assert json.loads((folder / checkpoint.MARKER).read_text())["config_digest"] == "d1"
 
 
+def test_a_checkpoint_of_another_protocol_version_is_refused_by_name(tmp_path):
+    """A checkpoint holds encoded messages (kept transitions, the guide): one of protocol version 1, with no
+    format in its marker, is refused with its version named, not half read."""
+    folder = checkpoint.save(tmp_path / "ck", {"a.txt": _write("one")}, {"t": 1}, "d1")
+    marker = json.loads((folder / checkpoint.MARKER).read_text())
+    assert marker["format"] == checkpoint.FORMAT == 2
+    del marker["format"]
+    (folder / checkpoint.MARKER).write_text(json.dumps(marker))
+    with pytest.raises(checkpoint.CheckpointError, match="format 1 .protocol version 1.; this version reads format 2"):
+        checkpoint.load_marker(folder, "d1")
+
+
 def test_the_run_digest_ignores_each_process_s_own_flags():
     base = RunConfig()
     same = RunConfig(device="cpu", endpoint="tcp/10.0.0.1:7447", status_period=2.0, run_dir="elsewhere")

@@ -190,12 +190,8 @@ def test_a_checkpoint_keeps_the_evaluation_in_flight_and_the_last_results():
     state = torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
     restored.load_state_dict(state)
     assert resent.payloads == []  # nothing before resume() (the learner's chief is not heard yet)
-    # Its status announces its predecessor's newest result (the chief waits for what is announced);
-    # a checkpoint from before the field gives the newest of the results it kept.
+    # Its status announces its predecessor's newest result (the chief waits for what is announced).
     assert restored.published_index == 1
-    legacy, _ = _evaluations(None, actor)
-    legacy.load_state_dict({k: v for k, v in state.items() if k != "published_index"})
-    assert legacy.published_index == 1
     restored.resume()
     got = [EvalResult.decode(p) for p in resent.payloads]
     assert [(r.index, r.t) for r in got] == [(1, 200), (2, 400)]

@@ -128,8 +128,8 @@ def test_a_resumed_learner_sends_again_the_groups_the_restored_d_lacks_and_count
         old.store(t, np.full(2, t, np.float32), np.zeros(1, np.float32), np.zeros(2, np.float32), 1.0, False, False)
         if t % 4 == 0:
             old.send_group()  # groups 1-4 and 5-8
-    # A checkpoint of groups, and one of single transitions from before learners sent groups.
-    e.inherit([("me", old.unsnapshotted()[-1][1]), ("older", [(3, b"x")])])
+    # A checkpoint of groups: (last t, the group's payload, its rows) per group, and another incarnation's.
+    e.inherit([("me", old.unsnapshotted()[-1][1]), ("older", [(3, b"x", 1)])])
     assert [(t, n) for t, _, n in e.inherited[0][1]] == [(4, 4), (8, 4)] and e.inherited[1][1][0][2] == 1
     e.inherited = e.inherited[:1]
     threading.Timer(0.05, _status, (e, 6, 6, "me")).start()  # the restored D holds up to t = 6

@@ -5,13 +5,13 @@ learner (section 3), the budget and t_stop. No process, no network, no torch."""
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import threading
 import time
 from types import SimpleNamespace
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -320,7 +320,7 @@ def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
     assert loud == [g5]  # learner 1 still runs: nothing to top up
     learners.alive._set(1, False)
     periods.top_up()
-    assert loud[-1] == dataclasses.replace(g5, t_stop=1550)  # the same guide, 50 steps more
+    assert loud[-1] == msgspec.structs.replace(g5, t_stop=1550)  # the same guide, 50 steps more
     periods.top_up()
     assert len(loud) == 2  # not sent again while learner 0 has not taken it
     learners.status(0, status(0, "done", t=1550, env_steps=1550))
@@ -611,7 +611,7 @@ def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went
     learners.alive._set(0, True)  # C's token: C's first status is still on its way
     periods.respread()
     assert len(loud) == 1 and v.t == 71868
-    learners.status(0, dataclasses.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
+    learners.status(0, msgspec.structs.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
                                            resumed_at=70000))
     assert v.t == 70000 and v.env_steps == 50212 + 21868
     periods.respread()

@@ -12,8 +12,7 @@ import pytest
 from conftest import free_port
 
 from learner.batches import Sampler
-from proto import Keys
-from proto.messages import sample_reply_buffer
+from proto import Keys, SampleReply
 from proto.transport import close_session, open_session
 from proto.waiting import until
 
@@ -48,12 +47,11 @@ class Server:
         close_session(self.session)
 
 
-def numbered(n: int) -> bytearray:
+def numbered(n: int) -> bytes:
     """A well-formed reply whose every row value is n."""
-    buf, rows = sample_reply_buffer(100, OBS, BATCHES, B, WIDTH)
-    rows[:] = n
-    rows[:, -1] = 0.0  # terminated is 0 or 1
-    return buf
+    rows = np.full((BATCHES, B, WIDTH), n, np.float32)
+    rows[..., -1] = 0.0  # terminated is 0 or 1
+    return SampleReply(size=100, obs_dim=OBS, rows=rows).encode()
 
 
 @pytest.fixture

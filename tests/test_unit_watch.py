@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import types
 
+import msgspec
 import pytest
 from rich.console import Console
 from rich.table import Table
@@ -27,11 +28,11 @@ def text(renderable, width: int = 160) -> str:
 def chief_status(**over) -> ChiefStatus:
     rows = [
         LearnerRow(learner=0, alive=True, t=1500, env_steps=1500, last_reward=812.5, mean_reward=701.25,
-                   episodes=42, updates_per_s=123.4, last_eval=999.5, phase="run").__dict__,
+                   episodes=42, updates_per_s=123.4, last_eval=999.5, phase="run"),
         LearnerRow(learner=1, alive=False, t=1200, env_steps=1200, last_reward=-3.5, mean_reward=None,
-                   episodes=7, updates_per_s=0.0, last_eval=None, phase="wait").__dict__,
+                   episodes=7, updates_per_s=0.0, last_eval=None, phase="wait"),
         LearnerRow(learner=2, alive=True, t=1490, env_steps=1490, last_reward=640.0, mean_reward=655.75,
-                   episodes=40, updates_per_s=98.6, last_eval=870.25, phase="run").__dict__,
+                   episodes=40, updates_per_s=98.6, last_eval=870.25, phase="run"),
     ]
     fields = dict(period=14, t=1500, env_steps=4190, env_steps_budget=10000, beta=0.125, best=2, learners=rows,
                   d_best=0.03416, d_change=0.01234, best_eval=999.5, elapsed_s=3725.0, phase="run")
@@ -108,7 +109,7 @@ def test_missing_values_and_no_best_yet():
 
 
 def test_network_strings_are_not_markup():
-    rows = [dict(chief_status().learners[0], phase="[bold red]x[/]")]
+    rows = [msgspec.structs.replace(chief_status().learners[0], phase="[bold red]x[/]")]
     out = text(render(chief_status(learners=rows), None, "r[b]1", ENDPOINT))
     assert "[bold red]x[/]" in out and "run r[b]1" in out
 

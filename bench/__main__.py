@@ -21,7 +21,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ from pathlib import Path
 import tyro
 
 from bench.learner import ROOT, TightLoop, steal_seconds, system_run
+from proto.runinfo import commit_of
 
 
 @dataclass
@@ -86,11 +86,7 @@ def machine() -> str:
         mem = next(int(x.split()[1]) for x in open("/proc/meminfo") if x.startswith("MemTotal")) / 2**20
     except OSError:
         mem = float("nan")
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                                text=True).stdout.strip() or "?"
-    except OSError:
-        commit = "?"
+    commit = commit_of(ROOT)[:12]
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
     return (f"{cpu}, {os.cpu_count()} cores, {mem:.0f} GiB RAM, {gpu}; Linux {platform.release()}, "
             f"Python {platform.python_version()}, torch {torch.__version__}; commit {commit}")
@@ -251,7 +247,7 @@ def markdown(cfg: BenchConfig, res: dict, elapsed: float) -> str:
                 f"{med(lr['runs']['1 update per time step']['tight']) / train:.2f} | |"]
     else:
         out.append("Not measured: stable-baselines3 is not installed (`pip install -c constraints.txt -e '.[bench]'`, "
-                   "which `bench/run.sh` does).")
+                   "which deploy/setup.sh does).")
     if "replay" in res:
         from bench.replay import replay_markdown
 

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from bench.journal import host_speed
 from bench.replay import ROOT, SHAPES, START_TIMEOUT_S, Client, Floor, Server, cpu_seconds, stop_process
+from proto.runinfo import commit_of
 from proto.waiting import until
 
 ENV = "Hopper-v5"
@@ -37,11 +38,8 @@ BATCH = 100
 
 
 def commit(root: Path) -> str:
-    rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True,
-                         text=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
-                           text=True).stdout.strip()
-    return rev + ("+changes" if dirty else "")
+    full = commit_of(root)
+    return full[:7] + full[40:]  # the short hash, "+changes" kept
 
 
 def insert_cost(procs, logdir: Path, root: Path, messages: int, group: int, bare: bool, tag: str) -> dict:

@@ -51,6 +51,7 @@ from learner.nets import Batch
 from proto import RunConfig
 from proto.config import preset_values
 from proto.envspec import EnvDims
+from proto.runinfo import commit_of
 
 GOAL_RATIO = 1.3
 GOAL_CASES = ("td3", "sac-v1", "sac-v2")  # the goal is for TD3 and SAC; DQN's nets are too small for GEMM to lead
@@ -585,7 +586,7 @@ def machine(threads: int) -> dict:
     return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__,
             "blas": "MKL" if torch.backends.mkl.is_available() else "no MKL",
             "capability": torch.backends.cpu.get_cpu_capability(), "threads": threads,
-            "python": platform.python_version(), "commit": git("rev-parse", "--short", "HEAD").strip() or "?",
+            "python": platform.python_version(), "commit": commit_of()[:12],
             "uncommitted": changed, "loadavg": list(os.getloadavg())}
 
 

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import NoReturn
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
@@ -232,7 +233,9 @@ def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
     refuse_bad_input(cfg)  # bad flags or an unusable env: one clear message, nothing started
     argv, chose_endpoint = place(cfg, argv)
     if cfg.serial:
-        return serial(cfg)
+        _say(f"run {cfg.run}: {cfg.learners} learners and the chief in this process, in lock-step; "
+             f"files in {cfg.run_path()}/")
+        serial(argv)
     run = Run(cfg, argv)
     run.chose_endpoint = chose_endpoint
 
@@ -348,19 +351,14 @@ def link_latest(cfg: RunConfig) -> None:
         _say(f"cannot link {link} to the run ({exc})")
 
 
-def serial(cfg: RunConfig) -> int:
-    """--serial: the whole run in this process (experiments/serial.py); chief.out as a run's."""
-    from experiments.serial import SerialRun
+def serial(argv: list[str]) -> NoReturn:
+    """--serial: the whole run in one process, the lock-step program of experiments/serial.py, which takes
+    this process's place (this module imports nothing of experiments/: that one builds on it)."""
+    import os
 
-    with open(cfg.run_path() / "chief.out", "w") as out:
-        def say(line: str) -> None:
-            print(line, flush=True)
-            out.write(line + "\n")
-            out.flush()
-
-        _say(f"run {cfg.run}: {cfg.learners} learners and the chief in this process, in lock-step; "
-             f"files in {cfg.run_path()}/")
-        return SerialRun(cfg, out=say).run()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, "-m", "experiments.serial", *argv])
 
 
 # Exit codes after which a process is not started again: done (0), bad input (2), or (the chief) a run that

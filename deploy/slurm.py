@@ -47,11 +47,10 @@ if str(ROOT) not in sys.path:
 from deploy import launch  # noqa: E402
 from proto import RunConfig  # noqa: E402
 from proto.events import Events  # noqa: E402
-from proto.runinfo import commit_of, degraded_fields, log_audit  # noqa: E402
+from proto.runinfo import RUN_MARKER, commit_of, degraded_fields, log_audit  # noqa: E402
 from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, fail, parse  # noqa: E402
 
 PROG = "ipe-slurm"
-MARKER = "complete.json"  # what experiments/runner.py counts as a complete run
 PROBE_EVERY_S = 5.0
 
 
@@ -421,7 +420,7 @@ class Record:
         tmp.write_text(json.dumps(record, indent=2) + "\n")
         os.replace(tmp, self.folder / "exit.json")
         if complete:
-            (self.cfg.run_path() / MARKER).write_text(json.dumps(record, indent=2) + "\n")
+            (self.cfg.run_path() / RUN_MARKER).write_text(json.dumps(record, indent=2) + "\n")
 
 
 class SlurmRun(launch.Run):

@@ -28,6 +28,7 @@ from typing import Any
 
 from chief.methods import METHODS
 from proto.config import RunConfig, preset_values
+from proto.runinfo import RUN_MARKER
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -212,7 +213,7 @@ def load_grid(path: str | Path) -> Grid:
     return parse_grid(text, str(p))
 
 
-MARKER = "complete.json"  # a run folder's: written when its run ended with exit 0
+MARKER = RUN_MARKER
 
 
 def marker_of(folder: Path) -> dict | None:

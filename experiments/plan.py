@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from experiments.grid import Grid, load_grid
+from proto.runinfo import RUN_MARKER
 
 ROOT = Path(__file__).resolve().parent.parent
 CORES_HERE = 2
@@ -98,7 +99,7 @@ def plan(path: Path) -> Path:
         lines.append(f"| {env} | {ms[env]:.2f} | {factor:.2f} | " + " | ".join(row) + " |")
     measured = []
     for run in sorted((ROOT / "results" / "ant-1m" / "runs").glob("*")):
-        marker = run / "complete.json"
+        marker = run / RUN_MARKER
         if marker.is_file():
             m = json.loads(marker.read_text())
             measured.append(f"{m['variant']}: {m['wall_s'] / 3600:.1f} h ({m['env_steps']:,} env steps, seed "

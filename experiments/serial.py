@@ -3,22 +3,79 @@ with no transport. Algorithm 1 as printed: at each time step every learner acts 
 every learner updates on D as it is then, and at t = kM the chief's period step runs on that
 instant's reports and snapshots. Unlike the distributed run, no mini-batch is older than its time
 step, no message is in flight and a period's distance reports share one draw of states (eq. 3).
-A run is deterministic; its N learners share one core."""
+A run is deterministic; its N learners share one core. D is the replay server's store (replay/store.py):
+the lock-step run inserts by the server's own code."""
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import sys
+from collections.abc import Callable
+
+import numpy as np
+import torch
 
 from chief.core import ChiefCore, Everyone
 from chief.status import done_line, period_line
-from learner.core import LearnerCore, LocalD, Parts
+from learner.batches import ToBatches
+from learner.core import EpisodeBooks, LearnerCore, Parts
 from learner.device import configure_torch, resolve_device
 from learner.methods import METHODS
 from learner.methods.base import MethodContext
+from learner.nets import Batch
 from learner.shared import SharedPolicy
-from proto import EvalResult, LearnerConfig, PolicyReply, RunConfig
+from proto import EpisodeReward, EvalResult, LearnerConfig, PolicyReply, RejectCounter, RunConfig
+from proto.rows import row_of
 from proto.transport import Handover
+from replay.store import Store
+
+
+class LocalD:
+    """D in the same process as its learners (the lock-step run): the replay server's own store
+    (replay/store.py, in memory), so that a step goes into D by the server's insert path; mini-batches
+    drawn from it as it is, and one draw of its states per instant `clock()`, so that every learner's
+    distance report of a period (eq. 3) is measured on the same states."""
+
+    def __init__(self, cfg: LearnerConfig, parts: Parts, device: torch.device, clock: Callable[[], int]):
+        self.store = Store(cfg, RejectCounter(logging.getLogger("serial")), disk=False)
+        self.buffer = self.store.buffer
+        self.to_batches, self.batch_size, self.clock = ToBatches(device, parts.scale), cfg.batch_size, clock
+        self._states: tuple[int, np.ndarray] | None = None
+
+    def next(self, patience: float | None = None) -> Batch:
+        return next(self.to_batches(**self.buffer.sample(1, self.batch_size)))
+
+    def states(self, batches: int) -> np.ndarray:
+        if self._states is None or self._states[0] != self.clock():
+            self._states = (self.clock(), self.buffer.sample(batches, self.batch_size)["obs"])
+        return self._states[1]
+
+    def store_of(self, i: int, episode: Callable[[int, EpisodeReward], None]) -> LocalStore:
+        return LocalStore(self.store, EpisodeBooks(i), episode)
+
+
+@dataclasses.dataclass
+class LocalStore:
+    """Learner i's inserts into a LocalD; `episode(i, msg)` takes each episodic reward."""
+
+    d: Store
+    books: EpisodeBooks
+    episode: Callable[[int, EpisodeReward], None]
+    env_steps: int = 0
+
+    def store(self, t: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float,
+              terminated: bool, truncated: bool) -> bool:
+        row = row_of(obs, action, float(reward), next_obs, bool(terminated))
+        self.d.insert([(self.books.i, "serial", t, row[None], "")])  # what a group of one step brings the server
+        self.env_steps += 1
+        ended = self.books.add(t, reward, terminated or truncated)
+        if ended is not None:
+            self.episode(self.books.i, ended)
+        return ended is not None
+
+    def flush(self) -> None:
+        """Each insert is in D at once."""
 
 
 class SerialRun:
@@ -86,12 +143,21 @@ class SerialRun:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """`python -m experiments.serial RUN FLAGS` (what deploy/local.sh --serial becomes): the run, its lines
+    on the terminal and in chief.out, as a distributed run's chief writes them."""
     from proto.runtime import parse, setup_logging
 
     cfg = parse(RunConfig, __doc__ or "", argv)
     setup_logging("serial")
+    cfg.run_path().mkdir(parents=True, exist_ok=True)
     cfg.write(cfg.run_path() / "config.json")
-    return SerialRun(cfg, out=lambda line: print(line, flush=True)).run()
+    with open(cfg.run_path() / "chief.out", "w") as out:
+        def say(line: str) -> None:
+            print(line, flush=True)
+            out.write(line + "\n")
+            out.flush()
+
+        return SerialRun(cfg, out=say).run()
 
 
 if __name__ == "__main__":

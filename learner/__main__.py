@@ -24,7 +24,8 @@ from proto.transport import close_session, wait_alive
 
 
 def main(args: list[str] | None = None) -> int:
-    cfg = parse(LearnerConfig, "IPE learner i: its env copy, TD3 with the IPE policy term (eq. 6).", args)
+    cfg = parse(LearnerConfig, "IPE learner i: its env copy and its base algorithm with the IPE term of its method "
+                "(eq. 6, 18, 19).", args)
     log = setup_logging(f"learner{cfg.id}")
     from learner.checks import bad_input
 

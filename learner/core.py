@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from learner.algorithm import build_acting, build_algorithm
-from learner.batches import ToBatches
 from learner.envproc import EnvProcessError, choose_action
 from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
@@ -28,7 +27,6 @@ from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
 from learner.stops import NoBatchYet
 from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
-from replay.buffer import RingBuffer
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -135,51 +133,6 @@ class Parts:
     def close(self) -> None:
         self.env.close()
         self.eval_env.close()
-
-
-class LocalD:
-    """D in the same process as its learners (the lock-step run): the replay server's buffer and sampling
-    stream, mini-batches drawn from it as it is, and one draw of its states per instant `clock()`, so that
-    every learner's distance report of a period (eq. 3) is measured on the same states."""
-
-    def __init__(self, cfg: LearnerConfig, parts: Parts, device: torch.device, clock: Callable[[], int]):
-        self.buffer = RingBuffer.of_run(cfg.capacity, cfg.seed, parts.dims.obs_dim, parts.dims.act_dim)
-        self.to_batches, self.batch_size, self.clock = ToBatches(device, parts.scale), cfg.batch_size, clock
-        self._states: tuple[int, np.ndarray] | None = None
-
-    def next(self, patience: float | None = None) -> Batch:
-        return next(self.to_batches(**self.buffer.sample(1, self.batch_size)))
-
-    def states(self, batches: int) -> np.ndarray:
-        if self._states is None or self._states[0] != self.clock():
-            self._states = (self.clock(), self.buffer.sample(batches, self.batch_size)["obs"])
-        return self._states[1]
-
-    def store_of(self, i: int, episode: Callable[[int, EpisodeReward], None]) -> LocalStore:
-        return LocalStore(self.buffer, EpisodeBooks(i), episode)
-
-
-@dataclasses.dataclass
-class LocalStore:
-    """Learner i's inserts into a LocalD; `episode(i, msg)` takes each episodic reward."""
-
-    buffer: RingBuffer
-    books: EpisodeBooks
-    episode: Callable[[int, EpisodeReward], None]
-    env_steps: int = 0
-
-    def store(self, t: int, obs: np.ndarray, action: np.ndarray, next_obs: np.ndarray, reward: float,
-              terminated: bool, truncated: bool) -> bool:
-        self.buffer.add(np.asarray(obs, np.float32), action, float(reward), np.asarray(next_obs, np.float32),
-                        bool(terminated))
-        self.env_steps += 1
-        ended = self.books.add(t, reward, terminated or truncated)
-        if ended is not None:
-            self.episode(self.books.i, ended)
-        return ended is not None
-
-    def flush(self) -> None:
-        """Each insert is in D at once."""
 
 
 class UpdateStats:

@@ -90,10 +90,6 @@ class GuideInbox:
                 self.cond.notify_all()
 
     # --- for the time-step loop ------------------------------------------------------------------
-    @property
-    def chief_gone(self) -> bool:
-        return self._chief_lost_at is not None
-
     def check_chief(self) -> None:
         """Raise PeerLost once the chief has been gone for --peer-timeout s. While it seems gone, ask
         the network about once a second: after a lapse of this learner's own link the router reports

@@ -94,7 +94,7 @@ class TD3(Checkpointed):
             torch.manual_seed(init_seed)
             self.actor = Actor(obs_dim, act_dim, params.hidden).to(self.device)
             self.critic = twin_q(obs_dim, act_dim, params.hidden, params.batched_critic).to(self.device)
-        self.policy = self.actor  # the algorithm interface's name for phi (learner/algos.py)
+        self.policy = self.actor  # the algorithm interface's name for phi (learner/algorithm.py)
         self.actor_t = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_t = copy.deepcopy(self.critic).requires_grad_(False)
         # The reference pi^b: phi^b of the latest guide (guide 0: the common initialisation).

@@ -1,6 +1,6 @@
 """Checkpoint files, written so that a crash at any instant never leaves one that loads wrong.
 
-A checkpoint is a folder of data files and a `complete.json` marker. Every file is written to a
+A checkpoint is a folder of data files and a `checkpoint.json` marker. Every file is written to a
 temporary name, flushed to disk and renamed into place; the marker (the run's config digest, each
 file's SHA-256, what the checkpoint holds) is written the same way, last. A checkpoint without its
 marker, or whose files do not match it, or written by a run with other flags, is never loaded.
@@ -20,7 +20,7 @@ from typing import Any
 
 from proto.codec import SCHEMA_VERSION
 
-MARKER = "complete.json"
+MARKER = "checkpoint.json"  # not a run folder's complete.json (proto/runinfo.py): a checkpoint's own
 FORMAT = SCHEMA_VERSION  # a checkpoint holds encoded messages: it is read by their version only
 
 

@@ -8,6 +8,10 @@ import json
 import subprocess
 from pathlib import Path
 
+RUN_MARKER = "complete.json"
+"""A run folder's: written when its run ended with exit 0 (experiments/runner.py, deploy/slurm.py); a
+grid counts the run by it (experiments/grid.py)."""
+
 
 def commit_of(root: Path | None = None) -> str:
     """The checkout's commit (with "+changes" when tracked files differ from it), or "unknown"."""

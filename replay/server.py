@@ -1,9 +1,10 @@
-"""The replay-buffer server: ingests every learner's transitions, answers sample queries.
+"""The replay-buffer server: D (replay/store.py) on the wire. It ingests every learner's transitions and
+answers sample queries.
 
-Zenoh callbacks only enqueue (a slow callback stalls the whole Zenoh session); one worker
-thread owns the buffer, so inserts and samples need no lock and keep their arrival order. The worker
-takes what waits in bulk: the groups of transitions of one drain are checked, inserted and logged
-together, so that what a message costs beyond its decoding is paid once per drain.
+Zenoh callbacks only enqueue (a slow callback stalls the whole Zenoh session); one worker thread owns
+D, so inserts and samples need no lock and keep their arrival order. The worker takes what waits in
+bulk: the groups of transitions of one drain are checked, inserted and logged together, so that what a
+message costs beyond its decoding is paid once per drain.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import ctypes
 import logging
 import queue
-import shutil
 import sys
 import threading
 import time
@@ -19,27 +19,20 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
-import numpy as np
 import zenoh
 
-from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleReply, SampleRequest, Transitions
-from proto.codec import DecodeError
-from proto.envspec import dims_of
+from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transitions
 from proto.runtime import EXIT_FAILED, EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
-from replay.buffer import RingBuffer
-from replay.journal import Journal, JournalError
-from replay.journal import folder_of as journal_folder
-from replay.journal import read as read_log
-from replay.snapshot import Snapshots, restore
+from replay.journal import JournalError
+from replay.snapshot import Snapshots
+from replay.store import Pending, Store
 
 log = logging.getLogger("replay")
 MAX_CACHED_REQUESTS = 1024  # distinct (learner, batches, batch_size) requests remembered decoded
 INBOX_MAX = 1 << 16  # messages waiting for the worker thread
 DRAIN_MAX = 256  # messages handled between two rounds of housekeeping (a drain takes milliseconds)
 MAX_CACHED_KEYS = 4096  # transitions keys remembered with the learner id they name
-# What a transitions message brings: learner, incarnation, first t, rows [n, width] in D's layout, its key.
-Pending = tuple[int, str, int, np.ndarray, str]
 # glibc malloc parameters (mallopt(3)): M_TRIM_THRESHOLD, M_MMAP_THRESHOLD.
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 
@@ -108,35 +101,15 @@ class ReplayServer:
         self.cfg = cfg
         self.session = session
         self.keys = Keys(cfg.run)
-        # The layout of D comes from the run's env, not from the first transition that arrives.
-        dims = dims_of(cfg.env)
-        self.buffer = RingBuffer.of_run(cfg.capacity, cfg.seed, dims.obs_dim, dims.act_dim)
         self.rejects = RejectCounter(log)
+        self.d = Store(cfg, self.rejects)
+        self.buffer = self.d.buffer
         # Bounded: a flood makes the Zenoh callbacks wait (back-pressure to the publishers) instead of
         # growing the server's memory without end.
         self.inbox = Inbox(INBOX_MAX)
         self._learner_of_key: dict[str, int | None] = {}
-        # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
-        self.last: dict[int, tuple[str, int]] = {}
-        self.duplicates = 0
-        segment = restore(cfg, self.buffer, self.last) if cfg.resume else None
-        if segment is not None:
-            log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
-                     self.buffer.inserts)
-        self.journal: Journal | None = None
-        self._log_meta = {"digest": cfg.digest(), "width": self.buffer.width, "records": "groups"}
-        if cfg.journal:
-            if cfg.resume:
-                self._replay_log(segment or 0)
-            else:  # a fresh run in a folder that held one: that run's log is not this run's D
-                shutil.rmtree(journal_folder(cfg), ignore_errors=True)
-            self.journal = Journal(journal_folder(cfg), meta=self._log_meta)
-        self.synced: dict[int, tuple[str, int]] = dict(self.last)  # what is on disk (the log's last sync)
-        self.snapshots = Snapshots(cfg, self.buffer, cfg.snapshot_every, self.last, self.journal)
         self.chief = AliveSet(session, self.keys.alive("chief", 0))
         self._chief_gone_since = time.monotonic() + cfg.start_timeout  # the chief's first appearance
-        self.sample_requests = 0
-        self.batches_served = 0
         self.exit_msg: Control | None = None
         self._requests: dict[bytes, SampleRequest] = {}  # valid request bytes -> the decoded request
         self._rate_mark = (time.monotonic(), 0, 0)
@@ -151,16 +124,10 @@ class ReplayServer:
         ]
         self.token = session.liveliness().declare_token(self.keys.alive("replay", 0))
 
-    def _replay_log(self, first_segment: int) -> None:
-        """The inserts the log holds beyond the snapshot, back into D in their order (replay/journal.py)."""
-        t0 = time.monotonic()
-        rec = read_log(journal_folder(self.cfg), self.buffer.width, first_segment, self._log_meta)
-        self.buffer.add_rows(rec.rows)
-        self.last.update(rec.last())
-        if len(rec.ts) or rec.dropped:
-            log.info("resumed %d transitions from the insert log (segments %s) in %.2f s%s", len(rec.ts),
-                     rec.segments, time.monotonic() - t0,
-                     f"; dropped {rec.dropped} cut short or corrupt" if rec.dropped else "")
+    @property
+    def snapshots(self) -> Snapshots:
+        assert self.d.snapshots is not None
+        return self.d.snapshots
 
     # --- handlers, all on the worker thread ------------------------------------------------------
     def _learner_of(self, key: str) -> int | None:
@@ -173,7 +140,7 @@ class ReplayServer:
 
     def _on_transition(self, sample: zenoh.Sample) -> Pending | None:
         """The steps a transitions message brings, in D's row layout, checked but for the values of a
-        group (_insert_groups checks a drain's groups together)."""
+        group (Store.insert checks a drain's groups together)."""
         key = str(sample.key_expr)
         msg = self.rejects.decode(Transitions, sample.payload.to_bytes(), key)
         if msg is None:
@@ -186,53 +153,6 @@ class ReplayServer:
                                 key)
             return None
         return msg.learner, msg.incarnation, msg.t, msg.rows, key
-
-    def _fresh(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> tuple[int, np.ndarray] | None:
-        """Of learner's steps t, t + 1, ... those D does not hold yet (a step of the same incarnation at or
-        below the last taken was sent again after a lapse), with the first one's t; taken as D's now."""
-        last = self.last.get(learner)
-        skip = max(0, last[1] - t + 1) if last is not None and last[0] == incarnation else 0
-        if skip:
-            self.duplicates += min(skip, len(rows))
-            if skip >= len(rows):
-                return None
-            rows, t = rows[skip:], t + skip
-        self.last[learner] = (incarnation, t + len(rows) - 1)
-        return t, rows
-
-    def _insert_groups(self, groups: list[Pending]) -> None:
-        """A drain's steps into D and the log in their order: the value checks run once on all their rows
-        (each message's again only when that fails, to reject the bad ones alone), D takes the rows in one
-        copy and the log in one write, one record a message."""
-        if not groups:
-            return
-        whole = groups[0][3] if len(groups) == 1 else np.concatenate([g[3] for g in groups])
-        rows: np.ndarray | None = whole
-        try:
-            Transitions.check_rows(whole)
-        except DecodeError:
-            good = []
-            for g in groups:
-                try:
-                    Transitions.check_rows(g[3])
-                    good.append(g)
-                except DecodeError as exc:
-                    self.rejects.reject(exc.kind, exc.reason, g[4])
-            groups, rows = good, None
-        records = []
-        for learner, incarnation, t, group_rows, _ in groups:
-            fresh = self._fresh(learner, incarnation, t, group_rows)
-            if fresh is None or len(fresh[1]) != len(group_rows):
-                rows = None  # some were sent again: D takes each message's fresh rows instead
-            if fresh is not None:
-                records.append((learner, fresh[0], incarnation, fresh[1]))
-        if rows is not None:
-            self.buffer.add_rows(rows)
-        else:
-            for rec in records:
-                self.buffer.add_rows(rec[3])
-        if self.journal is not None and records:
-            self.journal.append_many(records)
 
     def _on_query(self, query: zenoh.Query) -> None:
         with query:  # drop() on exit finalises the query, so the querier never hangs
@@ -247,15 +167,11 @@ class ReplayServer:
                     return
                 if len(self._requests) < MAX_CACHED_REQUESTS:
                     self._requests[raw] = req
-            if self.buffer.size == 0:
+            reply = self.d.sample(req)
+            if reply is None:
                 query.reply_err(b"empty")
-                return
-            rows = np.empty((req.batches, req.batch_size, self.buffer.width), np.float32)
-            self.buffer.sample_into(rows.reshape(-1, self.buffer.width))
-            reply = SampleReply(size=self.buffer.size, obs_dim=self.buffer.obs_dim or 0, rows=rows)
-            query.reply(self.keys.replay_sample, reply.encode_sized(rows.nbytes))
-            self.sample_requests += 1
-            self.batches_served += req.batches
+            else:
+                query.reply(self.keys.replay_sample, reply)
 
     def _on_control(self, sample: zenoh.Sample) -> None:
         msg = self.rejects.decode(Control, sample.payload.to_bytes(), str(sample.key_expr))
@@ -264,36 +180,18 @@ class ReplayServer:
 
     # --- status ----------------------------------------------------------------------------------
     def status(self, phase: str = "run") -> ReplayStatus:
-        now = time.monotonic()
+        now, d, b = time.monotonic(), self.d, self.buffer
         t0, n0, s0 = self._rate_mark
         if now - t0 >= 1.0:
-            self.insert_rate = (self.buffer.inserts - n0) / (now - t0)
-            self.sample_rate = (self.batches_served - s0) / (now - t0)
-            self._rate_mark = (now, self.buffer.inserts, self.batches_served)
-        return ReplayStatus(size=self.buffer.size, capacity=self.buffer.capacity, inserts=self.buffer.inserts,
-                            sample_requests=self.sample_requests, batches_served=self.batches_served,
-                            insert_rate=self.insert_rate, sample_rate=self.sample_rate,
-                            rejected=dict(self.rejects.counts), obs_dim=self.buffer.obs_dim or 0,
-                            received={str(i): t for i, (_, t) in self.last.items()},
-                            durable=self._durable_of_current(),
-                            incarnations={str(i): inc for i, (inc, _) in self.last.items()},
-                            duplicates=self.duplicates,
-                            act_dim=self.buffer.act_dim or 0, phase=phase)
-
-    def _durable_of_current(self) -> dict[str, int]:
-        """`durable` as the status says it: per learner, of the incarnation `incarnations` names (the last
-        received). A new incarnation's first steps are not durable just because its predecessor's t
-        was: until the next sync there is nothing of it on disk, and its learner must keep them."""
-        return {str(i): t for i, (inc, t) in self.durable().items() if self.last.get(i, ("", -1))[0] == inc}
-
-    def durable(self) -> dict[int, tuple[str, int]]:
-        """Per learner, the last transition a crash of the server cannot lose: on disk in the log, or in
-        the last complete snapshot without it."""
-        return self.synced if self.journal is not None else self.snapshots.durable()
-
-    def _sync(self, now: float) -> None:
-        if self.journal is not None and self.journal.maybe_sync(now):
-            self.synced = dict(self.last)
+            self.insert_rate = (b.inserts - n0) / (now - t0)
+            self.sample_rate = (d.batches_served - s0) / (now - t0)
+            self._rate_mark = (now, b.inserts, d.batches_served)
+        return ReplayStatus(size=b.size, capacity=b.capacity, inserts=b.inserts, sample_requests=d.sample_requests,
+                            batches_served=d.batches_served, insert_rate=self.insert_rate,
+                            sample_rate=self.sample_rate, rejected=dict(self.rejects.counts),
+                            obs_dim=b.obs_dim or 0, act_dim=b.act_dim or 0, phase=phase,
+                            received={str(i): t for i, (_, t) in d.last.items()}, durable=d.durable_of_current(),
+                            incarnations={str(i): inc for i, (inc, _) in d.last.items()}, duplicates=d.duplicates)
 
     def _handle(self, kind: str, obj: Any) -> None:
         try:
@@ -327,7 +225,7 @@ class ReplayServer:
 
     def _insert(self, groups: list[Pending]) -> None:
         try:
-            self._insert_groups(groups)
+            self.d.insert(groups)
         except JournalError:
             raise  # the server stops on it (serve): the disk, not a message, failed
         except Exception:
@@ -361,7 +259,7 @@ class ReplayServer:
         while not stop.is_set():
             self._drain()
             now = time.monotonic()
-            self._sync(now)
+            self.d.sync(now)
             self.snapshots.maybe()
             if self.exit_msg is None and self._chief_gone_too_long(now):
                 log.error("the chief of run %s has been gone for %.0f s: stopping", self.cfg.run,
@@ -391,9 +289,9 @@ class ReplayServer:
     def close(self, disk_work: Callable[[], AbstractContextManager] = nullcontext) -> None:
         """`disk_work`: what the insert log closes inside (a stopped server's ExitWatchdog.paused)."""
         self.inbox.close()
-        if self.journal is not None:
+        if self.d.journal is not None:
             with disk_work():
-                self.journal.close()
+                self.d.journal.close()
         self.chief.undeclare()
         self.token.undeclare()
         for d in self.decls:

@@ -90,7 +90,7 @@ def test_a_chief_killed_before_its_first_period_step_goes_on_from_the_start(tmp_
     folder = tmp_path / run
     curve = folder / "curve.csv"
     obs.wait(lambda: curve.exists() and len(curve.read_text().splitlines()) >= 3, 240, "two curve rows")
-    marker = json.loads((folder / "checkpoints" / "chief" / "complete.json").read_text())
+    marker = json.loads((folder / "checkpoints" / "chief" / "checkpoint.json").read_text())
     before = curve.read_text().splitlines()
     assert marker["period"] == 0 and not (folder / "periods.jsonl").read_text().strip()
     pid = _one(pids_of(run, endpoint, "-m chief"))
@@ -117,7 +117,7 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     assert code == 130, out[-3000:]
     folder = tmp_path / run
     for name in ("chief", "learner0", "learner1", "replay"):
-        assert (folder / "checkpoints" / name / "complete.json").is_file(), name
+        assert (folder / "checkpoints" / name / "checkpoint.json").is_file(), name
     rows_before = list(csv.DictReader(open(folder / "curve.csv")))
     # The learners come back one by one. Learner 1 here only once learner 0 waits at its first barrier
     # after the checkpoint: the restored chief must wait for it there, not take the period with learner 0
@@ -280,7 +280,7 @@ def _power_cut(tmp_path, endpoint, procs, run: str, budget: int, *extra: str) ->
     procs.append(p)
 
     def checkpointed() -> int:
-        marker = folder / "checkpoints" / "learner0" / "complete.json"
+        marker = folder / "checkpoints" / "learner0" / "checkpoint.json"
         try:
             return int(json.loads(marker.read_text())["t"])
         except (OSError, ValueError, KeyError):
@@ -289,7 +289,7 @@ def _power_cut(tmp_path, endpoint, procs, run: str, budget: int, *extra: str) ->
     poll_until(lambda: checkpointed() >= 1000, 300, "learner 0's checkpoint at t = 1000")
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
-    assert not (folder / "checkpoints" / "replay" / "complete.json").exists()  # D has no snapshot
+    assert not (folder / "checkpoints" / "replay" / "checkpoint.json").exists()  # D has no snapshot
     return args, checkpointed()
 
 
@@ -404,7 +404,7 @@ def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run)
 
     try:
         obs.wait(lambda: any(s.t >= 300 for s in obs.learners.get(2, [])), 240, "learner 2 past t = 300")
-        assert not (folder / "checkpoints" / "learner2" / "complete.json").exists()
+        assert not (folder / "checkpoints" / "learner2" / "checkpoint.json").exists()
         for k, victim in enumerate(plan):
             if k:
                 target = run_steps() + gaps[k - 1]

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from experiments.serial import LocalD
 from learner.acting import TD3Acting
-from learner.core import LearnerCore, LocalD, Parts
+from learner.core import LearnerCore, Parts
 from learner.envproc import ActingSpec, EnvProcess, EnvProcessError
 from learner.methods import METHODS
 from learner.methods.base import MethodContext

@@ -175,11 +175,11 @@ def test_a_drain_inserts_its_groups_in_order_and_rejects_a_bad_one_alone(server)
     srv._drain()
     assert len(srv.inbox) == 0
     assert srv.rejects.counts == {"transitions": 2}
-    assert srv.buffer.inserts == 4 + 5 + 3 and srv.duplicates == 2
-    assert srv.last == {0: ("a", 6), 1: ("b", 4)}
+    assert srv.buffer.inserts == 4 + 5 + 3 and srv.d.duplicates == 2
+    assert srv.d.last == {0: ("a", 6), 1: ("b", 4)}
     want = np.concatenate([a0, b0, a1])
     assert srv.buffer.rows[:12].tobytes() == want.tobytes()
-    srv.journal.sync()
+    srv.d.journal.sync()
     rec = read_log(journal_folder(srv.cfg), srv.buffer.width)
     assert rec.rows.tobytes() == want.tobytes()
     assert rec.learners.tolist() == [0] * 4 + [1] * 5 + [0] * 3
@@ -194,14 +194,14 @@ def test_durable_names_only_the_incarnation_the_status_names(server):
     srv = server
     srv.inbox.put(("t", _sample(_group(srv, 64, 236, "old"), 0)))
     srv._drain()
-    srv._sync(float("inf"))
+    srv.d.sync(float("inf"))
     assert srv.status().durable == {"0": 299} and srv.status().incarnations == {"0": "old"}
     srv.inbox.put(("t", _sample(_group(srv, 32, 1, "new"), 0)))
     srv._drain()
     st = srv.status()
     assert st.incarnations == {"0": "new"} and st.received == {"0": 32}
     assert st.durable == {}  # nothing of "new" is on disk yet
-    srv._sync(float("inf"))
+    srv.d.sync(float("inf"))
     assert srv.status().durable == {"0": 32}
 
 
@@ -215,7 +215,7 @@ def test_a_full_disk_stops_the_server_and_loses_nothing_it_called_durable(small_
         for k in range(10):
             sent.append(_rows(srv, 64, 64 * k))
             _handled(srv, "t", _sample(_group(srv, 64, 64 * k, "a", rows=sent[-1])))
-        srv._sync(float("inf"))
+        srv.d.sync(float("inf"))
         assert srv.status().durable == {"0": 639}
         for k in range(10, 100):  # 90 more groups of 6948 bytes a record: past the 256 KiB
             sent.append(_rows(srv, 64, 64 * k))

@@ -1,6 +1,8 @@
-"""The code's shape, read from its syntax trees: no circle of imports inside a folder (counting imports
-under TYPE_CHECKING), no class too long to hold in one's head, no part built from the object that owns
-it, and no wait on a log line in deploy/ (docs/design.md, "The code")."""
+"""The code's shape, read from its syntax trees: the roles (learner/, chief/, replay/) meet only on the
+wire and import none of each other, and the folders that build on them do so in one direction; no
+circle of imports inside a folder; imports counted wherever they are (inside functions, under
+TYPE_CHECKING); no class too long to hold in one's head, no part built from the object that owns it, and
+no wait on a log line in deploy/ (docs/design.md, "The code")."""
 
 from __future__ import annotations
 
@@ -62,6 +64,49 @@ def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
         if n not in state and (found := visit(n)):
             return found
     return None
+
+
+# What each folder may import of the others: the roles only proto/ (the wire), deploy/ the learner's checks
+# of a run's flags (made before anything starts), experiments/ everything it drives. Nothing else.
+BUILDS_ON = {
+    "proto": set(),
+    "learner": {"proto"},
+    "chief": {"proto"},
+    "replay": {"proto"},
+    "deploy": {"proto", "learner"},
+    "experiments": {"proto", "learner", "chief", "replay", "deploy"},
+}
+
+
+def _folder_imports(folder: str) -> dict[str, set[str]]:
+    """{other folder: the modules of `folder` that import it}, imports anywhere in a module counted."""
+    found: dict[str, set[str]] = {}
+    for name, tree in _modules(folder).items():
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                targets = [node.module]
+            else:
+                continue
+            for t in targets:
+                top = t.split(".")[0]
+                if top in BUILDS_ON and top != folder:
+                    found.setdefault(top, set()).add(name)
+    return found
+
+
+@pytest.mark.parametrize("folder", sorted(BUILDS_ON))
+def test_a_folder_imports_only_what_it_builds_on(folder):
+    wrong = {other: sorted(mods) for other, mods in _folder_imports(folder).items() if other not in BUILDS_ON[folder]}
+    assert not wrong, f"{folder}/ imports {wrong}: the roles meet on the wire; the runners build in one direction"
+
+
+def test_the_folder_rule_sees_an_import_inside_a_function(tmp_path, monkeypatch):
+    (tmp_path / "learner").mkdir()
+    (tmp_path / "learner" / "x.py").write_text("def f():\n    from replay.buffer import RingBuffer\n")
+    monkeypatch.setattr(__import__(__name__), "ROOT", tmp_path)
+    assert _folder_imports("learner") == {"replay": {"learner.x"}}
 
 
 @pytest.mark.parametrize("folder", FOLDERS)

@@ -17,6 +17,7 @@ from chief.logic import period_distances, spread_time_step, stop_time_step
 from chief.methods import ChiefMethod
 from chief.records import RunRecords
 from proto import DistanceReport, Guide, PolicyReply, RunConfig
+from proto.events import said
 
 log = logging.getLogger("chief")
 
@@ -124,7 +125,8 @@ class Periods:
         t_stop = spread_time_step({i: self.learners.view[i].t for i in live}, self.learners.env_steps(),
                                   self.cfg.env_steps)
         if t_stop != self.guide.t_stop:
-            log.info("learners %s run on: t_stop %d -> %d", sorted(live), self.guide.t_stop, t_stop)
+            said(log, "t_stop_spread", "learners {learners} run on: t_stop {old} -> {new}", learners=sorted(live),
+                 old=self.guide.t_stop, new=t_stop)
             self.publish(msgspec.structs.replace(self.guide, t_stop=t_stop), announce=True)
 
     def add(self, i: int, msg: DistanceReport) -> bool:
@@ -157,8 +159,8 @@ class Periods:
         if not waiting_for:
             return True
         if time.monotonic() - self.first_seen[k] > self.cfg.barrier_timeout:
-            log.warning("period %d: no report from %s within %.0f s; going on", k, sorted(waiting_for),
-                        self.cfg.barrier_timeout)
+            said(log, "period_without", "period {period}: no report from {missing} within {timeout:.0f} s; going on",
+                 level=30, period=k, missing=sorted(waiting_for), timeout=self.cfg.barrier_timeout)
             self.expected_back -= waiting_for  # if they come later, they join as late joiners do
             return True
         return False

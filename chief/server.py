@@ -32,7 +32,7 @@ from proto import (
     RunIdentity,
     TrainStats,
 )
-from proto.events import Events
+from proto.events import configure
 from proto.runtime import EXIT_LOST
 from proto.transport import BLOCK, AliveSet
 from proto.waiting import until
@@ -46,7 +46,7 @@ class Chief:
     def __init__(self, cfg: RunConfig, session: zenoh.Session, out=print):
         self.cfg, self.session, self.keys, self.out = cfg, session, Keys(cfg.run), out
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
-        self.events = Events(cfg.run_path(), "chief")
+        self.events = configure(cfg.run_path(), "chief")
         self._guide_bytes: bytes | None = None
         marker = chief_checkpoint.peek(cfg) if cfg.resume else None
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
@@ -69,6 +69,7 @@ class Chief:
             core.curve.resume(chief_checkpoint.curve_rows(cfg.run_path() / "curve.csv"))
             log.info("resumed run %s from its checkpoint at period %d (%s)", cfg.run, marker["period"],
                      marker["written"])
+            self.events.emit("resumed", period=marker["period"], env_steps=marker["env_steps"])
         self._saved_at = time.monotonic()
         self.replay_final: ReplayStatus | None = None  # the replay server's last status, once it is done
         self._identity = RunIdentity(digest=cfg.digest(), config=cfg.run_fields()).encode()
@@ -149,7 +150,9 @@ class Chief:
                           "env_steps_budget": self.cfg.env_steps, "transitions_promised": promised,
                           "transitions_held": held, "transitions_lost": lost, "learners": self.cfg.learners,
                           "learners_finished": finished, "degraded": degraded})
-        self.events.emit("ended", exit=code, reason=reason, degraded=degraded, learners_finished=finished)
+        self.events.emit("ended", exit=code, reason=reason, degraded=degraded, learners_finished=finished,
+                         env_steps=core.learners.env_steps(), budget=self.cfg.env_steps, transitions_lost=lost,
+                         best=core.final_best)
         self.out(line)
         return code
 

@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from proto import RunConfig  # noqa: E402
+from proto import RunConfig, events  # noqa: E402
 from proto.runtime import (  # noqa: E402
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
@@ -236,6 +236,7 @@ def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
         _say(f"run {cfg.run}: {cfg.learners} learners and the chief in this process, in lock-step; "
              f"files in {cfg.run_path()}/")
         serial(argv)
+    events.configure(cfg.run_path(), "launch")
     run = Run(cfg, argv)
     run.chose_endpoint = chose_endpoint
 
@@ -249,6 +250,7 @@ def main(argv: list[str], prog: str = "deploy/local.sh") -> int:
     except Interrupted:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C does not cut the cleanup short
         _say(f"stopping every process of run {cfg.run}")
+        events.emit("stopping", reason="signal")
         run.stop()
         return EXIT_INTERRUPTED
 
@@ -401,6 +403,7 @@ def supervise(run: Run) -> int:
                 role.restart_at = None
                 run.start(role, resume=True)
                 _say(f"{role.name} started again from its checkpoint")
+                events.emit("restarted", role=role.name, restarts=role.restarts)
             elif p is not None and role.restart_at is None and p.poll() is not None:
                 if run.stopped_from_outside(role, p.returncode):
                     raise StoppedOutside(role.name)
@@ -409,9 +412,11 @@ def supervise(run: Run) -> int:
                 kind = "learner" if role.module == "learner" else role.module
                 if p.returncode in FINAL[kind]:
                     continue
+                events.emit("exited", role=role.name, code=p.returncode)
                 if role.restarts >= cfg.restarts:
                     _say(f"{role.name} exited with {p.returncode}; it was started again {role.restarts} times "
                          f"(--restarts {cfg.restarts}): leaving it down")
+                    events.emit("left_down", role=role.name, code=p.returncode)
                     if role is chief:
                         return _finish(run, p.returncode)
                     role.proc = None

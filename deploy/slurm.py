@@ -46,7 +46,7 @@ if str(ROOT) not in sys.path:
 
 from deploy import launch  # noqa: E402
 from proto import RunConfig  # noqa: E402
-from proto.events import Events  # noqa: E402
+from proto.events import Events, configure  # noqa: E402
 from proto.runinfo import RUN_MARKER, commit_of, degraded_fields, log_audit  # noqa: E402
 from proto.runtime import EXIT_BAD_INPUT, EXIT_INTERRUPTED, fail, parse  # noqa: E402
 
@@ -600,7 +600,7 @@ def in_job(argv: list[str]) -> int:
              "--run-dir", cfg.run_dir, *(["--resume"] if resume else []), "--endpoint", cfg.endpoint]
     (cfg.run_path() / "slurm").mkdir(parents=True, exist_ok=True)
     cfg.write(cfg.run_path() / "config.json")
-    events = Events(cfg.run_path(), "slurm")
+    events = configure(cfg.run_path(), "slurm")  # supervise's events too
     record = Record(cfg, job, restarts)
     node_timeout = ns.node_timeout or cfg.peer_timeout + 30.0  # a cut-off learner ends before its successor
     launch.NAME = PROG

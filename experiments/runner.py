@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from experiments.grid import MARKER, Grid, GridError, RunSpec, counts_as_complete, marker_of
+from proto.events import Events
 from proto.runinfo import commit_of, degraded_fields, log_audit
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -122,11 +123,15 @@ class Runner:
     def need(self, spec: RunSpec) -> int:
         return max(1, min(self.cores, spec.variant.updating_learners))
 
-    def say(self, line: str) -> None:
+    def say(self, line: str, event: str | None = None, **fields) -> None:
+        """A line of runner.log (and the terminal's table); with `event`, also an event of the grid
+        (`<out>/events/runner.jsonl`: what tools and tests read)."""
         stamp = time.strftime("%H:%M:%S")
         self.log_lines.append(f"{stamp} {line}")
         with open(self.out / "runner.log", "a") as f:
             f.write(f"{time.strftime('%Y-%m-%d')} {stamp} {line}\n")
+        if event is not None:
+            Events(self.out, "runner").emit(event, **fields)
 
     # --- one run ---------------------------------------------------------------------------------
     def _clear_interrupted(self, spec: RunSpec) -> None:
@@ -150,7 +155,8 @@ class Runner:
             self.say(f"{spec.name}: ended degraded (fewer learners than it asked); running it again afresh")
         resume = self.resumable(spec) and not self.degraded(spec)
         if resume:
-            self.say(f"{spec.name}: an earlier attempt did not complete; going on from its checkpoints")
+            self.say(f"{spec.name}: an earlier attempt did not complete; going on from its checkpoints", "resumed",
+                     run=spec.name)
         else:
             self._clear_interrupted(spec)
         self.folder(spec).mkdir(parents=True, exist_ok=resume)
@@ -164,7 +170,7 @@ class Runner:
         (self.folder(spec) / "attempt.json").write_text(json.dumps(
             {"command": cmd, "port": port, "commit": commit_of(), "started": time.strftime("%Y-%m-%dT%H:%M:%S")},
             indent=2) + "\n")
-        self.say(f"{spec.name}: started (port {port})")
+        self.say(f"{spec.name}: started (port {port})", "started", run=spec.name, port=port)
         return Active(spec, proc, time.monotonic(), cmd, self.need(spec), port)
 
     def finished(self, a: Active, code: int) -> None:
@@ -182,7 +188,8 @@ class Runner:
                 self.say(f"{a.spec.name}: ended degraded in {wall / 60:.1f} min (fewer learners at its end than it "
                          f"asked): not counted as a run of {a.spec.variant.name} (count_degraded = true counts it)")
             else:
-                self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min")
+                self.say(f"{a.spec.name}: complete in {wall / 60:.1f} min", "complete", run=a.spec.name,
+                         wall_s=round(wall, 1))
         elif code == EXIT_LOST:  # the run ended; going on from its checkpoints cannot bring D's loss back
             self.failures[a.spec.name] = self.retries + 1
             self.say(f"{a.spec.name}: D lost transitions (exit {code}, see {folder.relative_to(self.out)}/end.json); "
@@ -235,7 +242,7 @@ class Runner:
         (self.out / "grid.toml").write_text(self.grid.source)
         done = sum(self.complete(s) for s in self.grid.runs())
         self.say(f"grid {self.grid.name}: {len(self.grid.runs())} runs, {done} already complete; "
-                 f"{self.cores} cores, at most {self.jobs} at once")
+                 f"{self.cores} cores, at most {self.jobs} at once", "pass", runs=len(self.grid.runs()), complete=done)
         stop = {"sig": 0}
 
         def handler(signum, _frame):

@@ -136,7 +136,12 @@ class SerialRun:
         for c in cores:
             c.end_of_share(wait=0.0)
         self._tell_chief("done")
-        code, _ = chief.conclude()
+        code, reason = chief.conclude()
+        finished = sorted(i for i, v in chief.learners.view.items() if v.done)
+        chief.records.end({"exit": code, "reason": reason, "env_steps": chief.learners.env_steps(),
+                           "env_steps_budget": self.cfg.env_steps, "learners": self.cfg.learners,
+                           "learners_finished": finished, "degraded": len(finished) < self.cfg.learners,
+                           "serial": True})
         self.out(done_line(chief) + " (serial)")
         chief.close()
         return code

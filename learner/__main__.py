@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from proto import Keys, LearnerConfig
-from proto.events import Events
+from proto.events import configure, said
 from proto.runtime import (
     EXIT_BAD_INPUT,
     EXIT_INTERRUPTED,
@@ -29,7 +29,7 @@ def main(args: list[str] | None = None) -> int:
     log = setup_logging(f"learner{cfg.id}")
     from learner.checks import bad_input
 
-    events = Events(cfg.run_path(), f"learner{cfg.id}")
+    events = configure(cfg.run_path(), f"learner{cfg.id}")
     events.emit("started", **placement())
     why = bad_input(cfg)  # before anything is started; on a Slurm node, the node's own device
     if why is not None:
@@ -58,7 +58,8 @@ def main(args: list[str] | None = None) -> int:
     token = None
     try:
         refuse_if_alive(session, keys.alive("learner", cfg.id), f"learner {cfg.id} of run {cfg.run}")
-        log.info("waiting up to %.0f s for the chief of run %s", cfg.peer_timeout, cfg.run)
+        said(log, "waiting_for_chief", "waiting up to {timeout:.0f} s for the chief of run {run}",
+             timeout=cfg.peer_timeout, run=cfg.run)
         if not wait_alive(session, keys.alive("chief", 0), cfg.peer_timeout, stop):
             if stop.is_set():
                 return EXIT_INTERRUPTED
@@ -87,7 +88,7 @@ def main(args: list[str] | None = None) -> int:
         log.info("done at t = %d (%d env steps, %d updates, %.1f updates/s since the first update, %.1f s waiting "
                  "at period barriers)", learner.t, learner.experience.env_steps, learner.algo.updates,
                  learner.mean_update_rate(), learner.barrier_s)
-        events.emit("done", t=learner.t, env_steps=learner.experience.env_steps)
+        events.emit("done", t=learner.t, env_steps=learner.experience.env_steps, updates=learner.algo.updates)
         return EXIT_OK
     finally:
         if token is not None:

@@ -33,6 +33,7 @@ from learner.shared import ZenohSharedPolicy
 from learner.status import Rates, StatusReporter
 from learner.stops import PeerLost, Stopped
 from proto import Guide, Keys, LearnerConfig, RejectCounter, params_digest
+from proto.events import said
 from proto.transport import BLOCK
 
 log = logging.getLogger("learner")
@@ -202,8 +203,7 @@ class Learner:
         """This learner's latest checkpoint into its parts; the guide it held. A restored learner is a new
         incarnation: its env steps count from 0, and `resumed_at` tells the chief from which t its
         predecessors' steps run."""
-        state = learner_checkpoint.load(self.cfg)
-        if state is None:
+        if (state := learner_checkpoint.load(self.cfg)) is None:
             return None
         g = learner_checkpoint.restore(state, self.core, self.experience, self.evals)
         self.resumed_at = self.core.t
@@ -310,10 +310,11 @@ class Learner:
             self.evals.index = (cfg.learners * core.t) // cfg.eval_every  # a late joiner's next one
             self.evals.resume()  # a restored learner: what its checkpoint had in flight
         self.phase = "run"
-        log.info("%s %d of run %s (%s, %s) on %s: t_stop %d, %d update opportunities per time step",
-                 self.method.role, self.i, cfg.run, cfg.algo, cfg.method, cfg.env, core.t_stop, core.n_updates)
+        said(log, "role", "{role} {i} of run {run} ({algo}, {method}) on {env}: t_stop {t_stop}, {updates} updates/t",
+             role=self.method.role, i=self.i, run=cfg.run, algo=cfg.algo, method=cfg.method, env=cfg.env,
+             t_stop=core.t_stop, updates=core.n_updates)
         if core.t == 0 and not self.resumed:  # runs of a seed share phi^init (Alg. 1, line 1): checkable
-            log.info("phi^init %s", params_digest(numpy_params(core.algo)))
+            said(log, "phi_init", "phi^init {phi}", phi=params_digest(numpy_params(core.algo)))
         try:
             # A resumed learner's first updates sample D: what its checkpoint kept goes back in first
             # (D may have come back without it, or empty: learner/experience.py).
@@ -328,7 +329,7 @@ class Learner:
                 self.status.maybe(force=True)
                 if not self._more_to_do():
                     return
-                log.info("t_stop moved to %d: going on from t = %d", core.t_stop, core.t)
+                said(log, "t_stop_moved", "t_stop moved to {t_stop}: going on from {t}", t_stop=core.t_stop, t=core.t)
                 self.phase = "run"
         except Stopped:
             return

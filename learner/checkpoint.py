@@ -18,8 +18,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from proto import Guide, checkpoint
-from proto.events import Events
+from proto import Guide, checkpoint, events
 
 if TYPE_CHECKING:
     from learner.core import LearnerCore
@@ -47,7 +46,7 @@ def save(cfg: LearnerConfig, core: LearnerCore, experience: Experience, evals: E
     out = checkpoint.save(folder_of(cfg), {"state.pt": lambda f: f.write(data)},
                           {"role": "learner", "learner": cfg.id, "t": core.t, "period": core.t // cfg.period},
                           cfg.digest())
-    Events(cfg.run_path(), f"learner{cfg.id}").emit("checkpoint", t=core.t, seconds=round(time.monotonic() - t0, 3))
+    events.emit("checkpoint", t=core.t, seconds=round(time.monotonic() - t0, 3))
     return out
 
 
@@ -58,7 +57,7 @@ def load(cfg: LearnerConfig) -> dict | None:
         return None
     checkpoint.load_marker(folder, cfg.digest())
     state = torch.load(folder / "state.pt", weights_only=False)
-    Events(cfg.run_path(), f"learner{cfg.id}").emit("resumed", t=int(state["t"]) if "t" in state else None)
+    events.emit("resumed", t=int(state["t"]))
     return state
 
 

@@ -27,6 +27,7 @@ from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
 from learner.stops import NoBatchYet
 from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
+from proto.events import said
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -305,8 +306,8 @@ class LearnerCore:
         if g.t > self.t:
             # The run went on without this learner (its link lapsed past the lease, or it missed the
             # barrier's timeout): it takes the run's clock from the guide and goes on from there.
-            log.warning("behind the run: guide %d is for t = %d, this learner is at t = %d; going on from t = %d",
-                        g.period, g.t, self.t, g.t)
+            said(log, "behind", "behind the run: guide {period} is for t = {guide_t}, this learner is at t = {t}; "
+                 "going on from there", level=30, period=g.period, guide_t=g.t, t=self.t)
             self.t = g.t
         self.algo.set_reference(torch_params(g.params))
         self.beta, self.best, self.t_stop = g.beta, g.best, g.t_stop

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from learner.child import child_setup, start_child, stop_child
+from proto.events import said
 from proto.waiting import until
 
 log = logging.getLogger("learner")
@@ -109,8 +110,8 @@ class Evaluator:
 
     def _died(self) -> None:
         if not self.dead:
-            log.warning("the evaluation process ended (exit code %s); %d evaluations go inline",
-                        self.proc.exitcode, len(self.owed))
+            said(log, "evals_inline", "the evaluation process ended (exit code {exit}); {owed} evaluations go inline",
+                 level=30, exit=self.proc.exitcode, owed=len(self.owed))
         self.dead = True
 
     def poll(self) -> list[EvalDone]:
@@ -224,7 +225,8 @@ class Evaluations:
             self.publisher.put(payload)
             self._recent.append(payload)
         for job in jobs:
-            log.info("evaluation %d of t = %d was in flight at the checkpoint: evaluating it again", job.index, job.t)
+            said(log, "eval_in_flight", "evaluation {index} of t = {t} was in flight at the checkpoint: evaluating it "
+                 "again", index=job.index, t=job.t)
             self._submit(job)
 
     def due(self, t: int) -> bool:

@@ -29,7 +29,7 @@ import zenoh
 
 from learner.core import EpisodeBooks
 from learner.stops import PeerLost, Stopped
-from proto import Keys, RejectCounter, ReplayStatus, Transitions
+from proto import Keys, RejectCounter, ReplayStatus, Transitions, events
 from proto.rows import row_of
 from proto.transport import BLOCK, PeerWatch
 from proto.waiting import condition_pause, until
@@ -163,6 +163,7 @@ class Experience:
         if st is not None and holds is not None and holds != self.incarnation:
             self.predecessor = (holds, st.received.get(str(self.i), -1))
             log.info("D holds this learner's transitions up to t = %d of incarnation %s", self.predecessor[1], holds)
+            events.emit("held", t=self.predecessor[1], incarnation=holds)
         for inc, kept in self.inherited:
             if holds is not None and holds != inc:
                 log.info("not sending %d transitions of incarnation %s again: the server holds a later one's",
@@ -172,6 +173,7 @@ class Experience:
             lacked = self._send_again(kept, received)
             log.info("sent again %d transitions of the checkpoint's incarnation %s the restored D lacks "
                      "(after t = %d)", lacked, inc, received)
+            events.emit("sent_again", transitions=lacked, incarnation=inc, after=received, of="checkpoint")
         self.inherited = []
 
     def resend(self, timeout: float, stop: threading.Event) -> None:
@@ -181,6 +183,7 @@ class Experience:
         lacked = self._send_again(self.kept, received)
         if lacked:
             log.info("sent again %d transitions the replay server had not taken (after t = %d)", lacked, received)
+            events.emit("sent_again", transitions=lacked, incarnation=self.incarnation, after=received, of="lapse")
 
     def _send_again(self, kept, received: int) -> int:
         """The kept groups that end after t = `received`, in order; how many of their transitions the

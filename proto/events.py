@@ -57,3 +57,25 @@ def read(folder: Path | str, role: str | None = None) -> list[dict]:
             except ValueError:
                 continue
     return out
+
+
+_PROCESS = Events(None, "")
+
+
+def configure(folder: Path | str | None, role: str) -> Events:
+    """This process's events go to `<folder>/events/<role>.jsonl` from now on (each process's main, once)."""
+    global _PROCESS
+    _PROCESS = Events(folder, role)
+    return _PROCESS
+
+
+def emit(event: str, **fields) -> None:
+    """An event of this process (`configure`d by its main; nowhere before that)."""
+    _PROCESS.emit(event, **fields)
+
+
+def said(log, event: str, line: str, level: int = 20, **fields) -> None:
+    """One happening, told twice: to people, `line` with its {field}s filled in (`log` at `level`, INFO by
+    default), and to tools, the event with its fields."""
+    log.log(level, line.format(**fields))
+    _PROCESS.emit(event, **fields)

@@ -41,21 +41,16 @@ def degraded_fields(folder: Path) -> dict:
 
 
 def log_audit(folder: Path) -> dict:
-    """What a reader needs to check a run's loss and pairing claims, kept from its logs (which are not
-    committed): the replay server's count of D at the exit ("expecting N transitions, have M") and each
-    learner's phi^init digest (runs of one seed start from the same one)."""
-    replay = [line.split(" INFO ", 1)[-1].strip()
-              for p in sorted(folder.glob("replay*.log")) for line in _lines(p) if "expecting" in line]
+    """What a reader needs to check a run's loss and pairing claims, kept from its events (which, like
+    its logs, are not committed): the replay server's count of D at the exit ("expecting N transitions,
+    have M") and each learner's phi^init digest (runs of one seed start from the same one)."""
+    from proto.events import read
+
+    replay = [f"exit requested ({e['reason']}); expecting {e['expected']} transitions, have {e['have']}"
+              for e in read(folder, "replay") if e["event"] == "exit_requested"]
     phi: dict[str, list[str]] = {}
-    for p in sorted(folder.glob("learner*.log")):
-        got = [line.rsplit(" ", 1)[-1].strip() for line in _lines(p) if " phi^init " in line]
+    for p in sorted((Path(folder) / "events").glob("learner*.jsonl")):
+        got = [e["phi"] for e in read(folder, p.stem) if e["event"] == "phi_init"]
         if got:
             phi[p.stem.removeprefix("learner")] = got
     return {"replay_summary": replay, "phi_init": phi}
-
-
-def _lines(path: Path) -> list[str]:
-    try:
-        return path.read_text(errors="replace").splitlines()
-    except OSError:
-        return []

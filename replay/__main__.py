@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from proto import RunConfig
+from proto import RunConfig, events
 from proto.runtime import (
     EXIT_INTERRUPTED,
     EXIT_TRANSPORT,
@@ -19,6 +19,7 @@ from proto.transport import TransportError, close_session, open_session
 def main(args: list[str] | None = None) -> int:
     cfg = parse(RunConfig, "IPE replay-buffer server: the shared buffer D of a run.", args)
     log = setup_logging("replay")
+    events.configure(cfg.run_path(), "replay")
     stop = stop_event()
     try:
         session = open_session(cfg, hub=True, role="replay")

@@ -22,6 +22,7 @@ from typing import Any
 import zenoh
 
 from proto import Control, Keys, RejectCounter, ReplayStatus, RunConfig, SampleRequest, Transitions
+from proto.events import said
 from proto.runtime import EXIT_FAILED, EXIT_LOST, EXIT_PEER_MISSING
 from proto.transport import BLOCK, AliveSet
 from replay.journal import JournalError
@@ -268,8 +269,8 @@ class ReplayServer:
                 return EXIT_PEER_MISSING
             if self.exit_msg is not None and drain_deadline is None:
                 drain_deadline = now + 10.0
-                log.info("exit requested (%s); expecting %d transitions, have %d", self.exit_msg.reason,
-                         self.exit_msg.expected_transitions, self.buffer.inserts)
+                said(log, "exit_requested", "exit requested ({reason}); expecting {expected} transitions, have {have}",
+                     reason=self.exit_msg.reason, expected=self.exit_msg.expected_transitions, have=self.buffer.inserts)
             if (self.exit_msg is not None and drain_deadline is not None and not self.inbox
                     and (self.buffer.inserts >= self.exit_msg.expected_transitions or now > drain_deadline)):
                 break
@@ -278,11 +279,12 @@ class ReplayServer:
                 next_status = now + self.cfg.status_period
         final = self.status(phase="done")
         self.status_pub.put(final.encode())
-        log.info("final: size %d, inserts %d, batches served %d, rejected %s", final.size, final.inserts,
-                 final.batches_served, final.rejected)
+        said(log, "final", "final: size {size}, inserts {inserts}, batches served {batches_served}, rejected "
+             "{rejected}",
+             size=final.size, inserts=final.inserts, batches_served=final.batches_served, rejected=final.rejected)
         if self.exit_msg is not None and self.buffer.inserts < self.exit_msg.expected_transitions:
-            log.error("only %d of %d promised transitions arrived", self.buffer.inserts,
-                      self.exit_msg.expected_transitions)
+            said(log, "short", "only {have} of {expected} promised transitions arrived", level=40,
+                 have=self.buffer.inserts, expected=self.exit_msg.expected_transitions)
             return EXIT_LOST
         return 0
 

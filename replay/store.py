@@ -17,6 +17,7 @@ import numpy as np
 from proto import RejectCounter, RunConfig, SampleReply, SampleRequest, Transitions
 from proto.codec import DecodeError
 from proto.envspec import dims_of
+from proto.events import said
 from replay.buffer import RingBuffer
 from replay.journal import Journal
 from replay.journal import folder_of as journal_folder
@@ -52,8 +53,8 @@ class Store:
         cfg = self.cfg
         segment = restore(cfg, self.buffer, self.last) if cfg.resume else None
         if segment is not None:
-            log.info("resumed D from its snapshot: %d transitions (%d inserted in all)", self.buffer.size,
-                     self.buffer.inserts)
+            said(log, "resumed_snapshot", "resumed D from its snapshot: {size} transitions ({inserts} inserted in all)",
+                 size=self.buffer.size, inserts=self.buffer.inserts)
         self._log_meta = {"digest": cfg.digest(), "width": self.buffer.width, "records": "groups"}
         if cfg.journal:
             if cfg.resume:
@@ -70,9 +71,9 @@ class Store:
         self.buffer.add_rows(rec.rows)
         self.last.update(rec.last())
         if len(rec.ts) or rec.dropped:
-            log.info("resumed %d transitions from the insert log (segments %s) in %.2f s%s", len(rec.ts),
-                     rec.segments, time.monotonic() - t0,
-                     f"; dropped {rec.dropped} cut short or corrupt" if rec.dropped else "")
+            said(log, "resumed_log", "resumed {transitions} transitions from the insert log (segments {segments}) in "
+                 "{seconds:.2f} s; dropped {dropped} cut short or corrupt", transitions=len(rec.ts),
+                 segments=rec.segments, seconds=time.monotonic() - t0, dropped=rec.dropped)
 
     def _fresh(self, learner: int, incarnation: str, t: int, rows: np.ndarray) -> tuple[int, np.ndarray] | None:
         """Of learner's steps t, t + 1, ... those D does not hold yet (a step of the same incarnation at or

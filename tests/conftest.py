@@ -318,3 +318,18 @@ def curve_is_continuous(folder, budget: int) -> None:
     assert steps == sorted(set(steps)) and steps[-1] == budget, steps
     periods = [json.loads(line)["period"] for line in open(folder / "periods.jsonl")]
     assert periods == sorted(set(periods)), periods
+
+
+def events(folder, role: str, name: str | None = None) -> list[dict]:
+    """The events `role` (chief, replay, launch, learner<i>, slurm) wrote into the run folder, of `name` only
+    if given (proto/events.py): what the tests read instead of log lines."""
+    from proto.events import read
+
+    return [e for e in read(folder, role) if name is None or e["event"] == name]
+
+
+def end_of(folder) -> dict:
+    """The run's end.json: how it ended, its env steps against the budget, the transitions D holds."""
+    import json
+
+    return json.loads((Path(folder) / "end.json").read_text())

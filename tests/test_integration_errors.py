@@ -8,7 +8,7 @@ import socket
 import numpy as np
 import pytest
 import torch
-from conftest import Observer, finish, local_sh, module
+from conftest import Observer, events, finish, local_sh, module
 
 from proto import EpisodeReward, Guide, Keys, SampleReply, SampleRequest, Transitions
 from proto.rows import RowLayout
@@ -73,15 +73,15 @@ def test_learner_without_replay_server(endpoint):
     assert "replay server" in out
 
 
-def test_learner_whose_chief_never_appears(endpoint, procs):
-    replay = module("replay", ["--run", "nochief", "--endpoint", endpoint])
+def test_learner_whose_chief_never_appears(tmp_path, endpoint, procs):
+    replay = module("replay", ["--run", "nochief", "--endpoint", endpoint, "--run-dir", str(tmp_path)])
     procs.append(replay)
     p = module("learner", ["--run", "nochief", "--env", "InvertedPendulum-v5", "--endpoint", endpoint,
-                           "--peer-timeout", "3"])
+                           "--peer-timeout", "3", "--run-dir", str(tmp_path)])
     procs.append(p)
     rc, out = finish(p, timeout=60)
     assert rc == EXIT_PEER_MISSING, out
-    assert "waiting up to 3 s for the chief" in out
+    assert [e["timeout"] for e in events(tmp_path / "nochief", "learner0", "waiting_for_chief")] == [3.0]
     assert "the chief of run nochief did not appear within 3 s" in out
 
 

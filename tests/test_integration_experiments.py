@@ -10,7 +10,7 @@ import signal
 import subprocess
 
 import pytest
-from conftest import PY, ROOT, finish, pids_of, poll_until
+from conftest import PY, ROOT, events, finish, pids_of, poll_until
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
 
@@ -47,10 +47,8 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     assert len({m["phi_init"]["0"][0] for m in markers.values()}) == 3
     ports = [json.loads((out / "runs" / n / "attempt.json").read_text())["port"] for n in names]
     assert len(set(ports)) == 3
-    log = (out / "runner.log").read_text().splitlines()
-    started = [k for k, line in enumerate(log) if "started" in line]
-    completed = [k for k, line in enumerate(log) if "complete in" in line]
-    assert started[1] < completed[0], "the first two runs did not run side by side"
+    order = [e["event"] for e in events(out, "runner") if e["event"] in ("started", "complete")]
+    assert order[:3] == ["started", "started", "complete"], f"the first two runs did not run side by side: {order}"
     rows = (out / "runs" / names[2] / "curve.csv").read_text().splitlines()
     assert [r.split(",")[1] for r in rows[1:]] == ["300", "600", "900", "1200"]
 
@@ -88,7 +86,7 @@ def test_the_runner_runs_two_at_a_time_skips_complete_runs_and_restarts_interrup
     # The first attempt had ended without a checkpoint to go on from: moved aside, started afresh. The
     # one stopped mid-run went on from its checkpoints, to one curve without a gap.
     assert len(list((out / "attempts").iterdir())) == 1
-    assert (out / "runner.log").read_text().count(f"{names[1]}: an earlier attempt did not complete; going on") == 1
+    assert [e["run"] for e in events(out, "runner", "resumed")] == [names[1]]
     rows = (out / "runs" / names[1] / "curve.csv").read_text().splitlines()
     assert [r.split(",")[1] for r in rows[1:]] == ["300", "600", "900", "1200"]
-    assert "grid tiny: 3 runs, 2 already complete" in (out / "runner.log").read_text()
+    assert [(e["runs"], e["complete"]) for e in events(out, "runner", "pass")][-1] == (3, 2)

@@ -7,7 +7,6 @@ import csv
 import json
 import os
 import random
-import re
 import shutil
 import signal
 import subprocess
@@ -17,7 +16,9 @@ import pytest
 from conftest import (
     SMALL_RUN,
     curve_is_continuous,
+    end_of,
     evaluator_pid,
+    events,
     finish,
     learner_pid,
     local_sh,
@@ -41,6 +42,12 @@ CHECKPOINTS = ["--checkpoint-steps", "200", "--snapshot-every", "2"]
 STOPPED = 15.0
 
 
+def _restarted_after_kill(folder) -> set[str]:
+    """The roles the launcher saw die of SIGKILL (exit -9) and started again from their checkpoints."""
+    killed = {e["role"] for e in events(folder, "launch", "exited") if e["code"] == -9}
+    return killed & {e["role"] for e in events(folder, "launch", "restarted")}
+
+
 def _one(pids: list[int]) -> int:
     assert len(pids) == 1, pids
     return pids[0]
@@ -59,26 +66,24 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
         wait_gone(pid, 10)
     code, out = finish(p, timeout=600)
     assert code == 0, out[-4000:]
-    for name, _, _ in victims:
-        assert f"{name} exited with -9; starting it again from its checkpoint" in out, out[-4000:]
+    folder = tmp_path / run
+    assert _restarted_after_kill(folder) >= {name for name, _, _ in victims}, out[-4000:]
     # t_stop shares what is left among the running learners rounded up (chief/logic.py), so after the
     # restarts the run may end up to n - 1 steps past its budget; never short of it.
-    done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+    done = end_of(folder)["env_steps"]
     assert budget <= done < budget + n, out[-2000:]
-    curve_is_continuous(tmp_path / run, done)
+    curve_is_continuous(folder, done)
     # The restarted chief took up the run where its checkpoint left it, and the learner its own.
-    assert "resumed run it-faults from its checkpoint" in (tmp_path / run / "chief.log").read_text()
-    learner1_log = (tmp_path / run / "learner1.log").read_text()
-    assert "resumed from its checkpoint at t = " in learner1_log
+    assert events(folder, "chief", "resumed")
+    assert events(folder, "learner1", "resumed")
     # Before its first transition it asked the server how far D holds its predecessor's: the chief counts
     # that one's steps up to there, those after its last status included (LearnerStatus.held_t).
-    assert re.search(r"D holds this learner's transitions up to t = \d+ of incarnation \w+", learner1_log)
-    replay_log = (tmp_path / run / "replay.log").read_text()
-    assert "resumed D from its snapshot" in replay_log
+    assert events(folder, "learner1", "held")
+    assert events(folder, "replay", "resumed_snapshot")
     # The loss bound: none. What the killed server had taken after its last snapshot, the learners still
     # held and sent again to the restarted one (learner/experience.py); D ends with every env step.
-    assert re.findall(r"final: size \d+, inserts (\d+)", replay_log)[-1] == str(done), replay_log[-2000:]
-    assert "promised transitions arrived" not in replay_log
+    assert events(folder, "replay", "final")[-1]["inserts"] == done
+    assert not events(folder, "replay", "short")
 
 
 def test_a_chief_killed_before_its_first_period_step_goes_on_from_the_start(tmp_path, endpoint, observed_run):
@@ -98,9 +103,9 @@ def test_a_chief_killed_before_its_first_period_step_goes_on_from_the_start(tmp_
     wait_gone(pid, 10)
     code, out = finish(p, timeout=600)
     assert code == 0, out[-4000:]
-    assert "chief exited with -9; starting it again from its checkpoint" in out, out[-4000:]
-    assert "resumed run it-early-chief from its checkpoint at period 0" in (folder / "chief.log").read_text()
-    done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+    assert "chief" in _restarted_after_kill(folder), out[-4000:]
+    assert [e["period"] for e in events(folder, "chief", "resumed")] == [0]
+    done = end_of(folder)["env_steps"]
     assert budget <= done < budget + n, out[-2000:]
     curve_is_continuous(folder, done)
     assert curve.read_text().splitlines()[:len(before)] == before
@@ -126,7 +131,7 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
             "--run-dir", str(tmp_path), *SMALL_RUN, *CHECKPOINTS, "--resume"]
     again = local_sh([*base, "--local-learners", "1"])
     procs.append(again)
-    stopped_at = int(re.findall(r"checkpoint at t = (\d+)", (folder / "learner0.log").read_text())[-1])
+    stopped_at = events(folder, "learner0", "checkpoint")[-1]["t"]
     period = int(SMALL_RUN[SMALL_RUN.index("--period") + 1])
     barrier = (stopped_at // period + 1) * period
     obs = observer_factory(run, endpoint)
@@ -137,8 +142,8 @@ def test_a_run_stopped_with_ctrl_c_resumes_and_finishes_without_counting_a_step_
     assert code == 0, out[-3000:]
     late_code, late_out = finish(late, timeout=60)
     assert late_code == 0, late_out[-3000:]
-    assert "behind the run" not in late_out, late_out[-3000:]
-    assert f"done: {budget} of {budget} env steps" in out
+    assert not events(folder, "learner1", "behind"), late_out[-3000:]
+    assert end_of(folder)["env_steps"] == budget
     curve_is_continuous(folder, budget)
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert rows[:len(rows_before)] == rows_before  # the rows written before the stop stay as they were
@@ -187,8 +192,7 @@ def test_a_stop_while_evaluations_are_in_flight_loses_no_curve_row(tmp_path, end
     assert code == 0, out[-3000:]
     curve_is_continuous(folder, budget)
     assert [int(r["env_steps"]) for r in csv.DictReader(open(folder / "curve.csv"))] == [300, 600, 900, 1200, 1500]
-    log = (folder / "learner0.log").read_text()
-    in_flight = [(int(k), int(t)) for k, t in re.findall(r"evaluation (\d+) of t = (\d+) was in flight", log)]
+    in_flight = [(e["index"], e["t"]) for e in events(folder, "learner0", "eval_in_flight")]
     assert len(in_flight) >= 2 and in_flight == [(k, 300 * k) for k in range(1, len(in_flight) + 1)], in_flight
 
 
@@ -226,7 +230,7 @@ def test_every_wait_ends_on_sigterm(endpoint, procs, tmp_path, observer_factory)
     obs = observer_factory("it-term", endpoint)  # waits for the replay server, the run's router
     lonely = module("learner", [*base, "--id", "1"])
     procs.append(lonely)
-    _wait_log(lonely, "waiting up to")
+    poll_until(lambda: events(tmp_path / "it-term", "learner1", "waiting_for_chief"), 60, "learner 1 waiting")
     assert _exits_within(lonely, STOPPED) < STOPPED  # waiting for a chief that is not there
 
     chief = module("chief", base)
@@ -240,19 +244,6 @@ def test_every_wait_ends_on_sigterm(endpoint, procs, tmp_path, observer_factory)
     assert _exits_within(learner, STOPPED) < STOPPED  # waiting for guide 0
     assert _exits_within(chief, STOPPED) < STOPPED  # waiting for its second learner (--start-timeout)
     assert _exits_within(replay, STOPPED) < STOPPED
-
-
-def _wait_log(p, needle: str, timeout: float = 60.0) -> None:
-    """Read the process's output until `needle` appears (its stdout is a pipe)."""
-    deadline = time.monotonic() + timeout
-    assert p.stdout is not None
-    while time.monotonic() < deadline:
-        line = p.stdout.readline()
-        if needle in line:
-            return
-        if not line and p.poll() is not None:
-            break
-    raise AssertionError(f"{needle!r} never appeared")
 
 
 def test_a_learner_at_the_barrier_ends_on_sigterm(tmp_path, endpoint, observed_run):
@@ -305,19 +296,16 @@ def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path
     procs.append(again)
     code, out = finish(again, timeout=600)
     assert code == 0, out[-3000:]
-    log = (folder / "learner0.log").read_text()
-    assert f"resumed from its checkpoint at t = {at}" in log
-    sent = re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation \w+ the restored D lacks "
-                      r"\(after t = -1\)", log)
-    assert sent == [str(at)], sent  # transitions 0 .. at-1, each once
-    final_t = int(re.findall(r"done at t = (\d+)", log)[-1])
-    replay_log = (folder / "replay.log").read_text()
-    size = int(re.findall(r"final: size (\d+)", replay_log)[-1])
+    assert [e["t"] for e in events(folder, "learner0", "resumed")] == [at]
+    sent = [(e["transitions"], e["after"]) for e in events(folder, "learner0", "sent_again") if e["of"] == "checkpoint"]
+    assert sent == [(at, -1)], sent  # transitions 0 .. at-1, each once
+    final_t = events(folder, "learner0", "done")[-1]["t"]
+    size = events(folder, "replay", "final")[-1]["size"]
     assert size == final_t, (size, final_t)
     # What the chief tells the buffer to expect is that history too: the first process's steps after its
     # checkpoint, taken again by the second, are not owed twice (the buffer would wait and exit 1).
-    expected = int(re.findall(r"expecting (\d+) transitions", replay_log)[-1])
-    assert expected == final_t and "promised transitions arrived" not in replay_log, replay_log[-2000:]
+    expected = events(folder, "replay", "exit_requested")[-1]["expected"]
+    assert expected == final_t and not events(folder, "replay", "short")
 
 
 def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpoint, procs):
@@ -332,19 +320,17 @@ def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpo
     procs.append(again)
     code, out = finish(again, timeout=600)
     assert code == 0, out[-3000:]
-    replay_log = (folder / "replay.log").read_text()
-    recovered = int(re.findall(r"resumed (\d+) transitions from the insert log", replay_log)[0])
+    recovered = events(folder, "replay", "resumed_log")[0]["transitions"]
     assert recovered > 0
-    log = (folder / "learner0.log").read_text()
     # The checkpoint's transitions the log lacked (those of its last second before the checkpoint, if
     # the kill came within a second of it), and no more.
-    resent = [int(n) for n in re.findall(r"sent again (\d+) transitions of the checkpoint's incarnation", log)]
+    resent = [e["transitions"] for e in events(folder, "learner0", "sent_again") if e["of"] == "checkpoint"]
     assert sum(resent) == max(0, at - recovered), (resent, at, recovered)
-    final_t = int(re.findall(r"done at t = (\d+)", log)[-1])
+    final_t = events(folder, "learner0", "done")[-1]["t"]
     # D holds the final history and the killed process's steps after its checkpoint that reached the log
     # (real transitions, taken again by its successor; the budget counts them once).
-    assert int(re.findall(r"final: size (\d+)", replay_log)[-1]) == final_t + max(0, recovered - at)
-    assert "promised transitions arrived" not in replay_log
+    assert events(folder, "replay", "final")[-1]["size"] == final_t + max(0, recovered - at)
+    assert not events(folder, "replay", "short")
     assert json.loads((folder / "end.json").read_text())["transitions_lost"] == 0
 
 
@@ -366,7 +352,7 @@ def test_a_run_whose_d_lost_transitions_says_so(tmp_path, endpoint, procs):
     assert end["exit"] == 5 and end["env_steps"] >= budget
     assert end["transitions_lost"] > 0
     assert end["transitions_lost"] == end["transitions_promised"] - end["transitions_held"]
-    assert f"D lost {end['transitions_lost']} of {end['transitions_promised']} promised transitions" in out
+    assert events(folder, "chief", "ended")[-1]["transitions_lost"] == end["transitions_lost"]
 
 
 CHAOS_SEED = int(os.environ.get("IPE_CHAOS_SEED", "20261218"))
@@ -415,16 +401,15 @@ def test_a_seeded_chaos_of_kills_loses_nothing(tmp_path, endpoint, observed_run)
             schedule.append(f"{victim} at {time.strftime('%H:%M:%S')}")
         code, out = finish(p, timeout=900)
         assert code == 0, out[-4000:]
-        for victim in set(plan):
-            assert f"{victim} exited with -9; starting it again from its checkpoint" in out
-        done = int(re.findall(rf"done: (\d+) of {budget} env steps", out)[-1])
+        assert _restarted_after_kill(folder) >= set(plan)
+        done = end_of(folder)["env_steps"]
         assert budget <= done < budget + n, out[-2000:]
         curve_is_continuous(folder, done)
         for log in [*folder.glob("*.log"), *folder.glob("*.out")]:
             assert "Traceback" not in log.read_text(), f"{log.name}:\n{log.read_text()[-3000:]}"
         end = json.loads((folder / "end.json").read_text())
         assert end["transitions_lost"] == 0 and end["transitions_held"] >= end["transitions_promised"], end
-        assert "promised transitions arrived" not in (folder / "replay.log").read_text()
+        assert not events(folder, "replay", "short")
     except AssertionError as exc:
         raise AssertionError(f"chaos seed {CHAOS_SEED} (IPE_CHAOS_SEED), plan {plan}, gaps "
                              f"{[round(g, 1) for g in gaps]}, done so far {schedule}: {exc}") from exc

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import signal
 from collections import Counter
 
 import msgpack
 import numpy as np
 import pytest
-from conftest import child_pid, finish, learner_pid
+from conftest import child_pid, events, finish, learner_pid
 
 from chief.logic import period_distances, update_beta
 from proto import (
@@ -223,8 +222,7 @@ def test_ten_thousand_hostile_payloads(tmp_path, endpoint, observed_run):
     assert code == 0, out[-3000:]
     assert _counted(obs) == expect
     # Nothing hostile entered D: its inserts are the learners' own transitions.
-    replay_log = (tmp_path / run / "replay.log").read_text()
-    inserts = int(re.search(r"final: size \d+, inserts (\d+)", replay_log).group(1))
+    inserts = events(tmp_path / run, "replay", "final")[-1]["inserts"]
     assert inserts == sum(obs.learners[i][-1].transitions_sent for i in range(N)) >= 12000
     # beta and b: every period step follows eq. (2) and (3) from the recorded reports of learners 0..N-1.
     rows = [json.loads(line) for line in (tmp_path / run / "periods.jsonl").read_text().splitlines()]

@@ -6,20 +6,15 @@ from __future__ import annotations
 import csv
 import json
 import os
-import re
 import signal
 import threading
 
 import pytest
-from conftest import child_pid, finish, learner_pid, local_sh
+from conftest import child_pid, end_of, events, finish, learner_pid, local_sh
 
 from proto import DistanceReport, Keys, PolicyReply, RejectCounter, params_digest
 
 pytestmark = pytest.mark.slow  # a real run or more: left out of the quick loop (pytest -m "not slow")
-
-
-def log_of(folder, i: int) -> str:
-    return (folder / f"learner{i}.log").read_text()
 
 
 def test_reload_copies_phi_b_into_every_other_learner_bit_for_bit(tmp_path, observed_run):
@@ -31,21 +26,21 @@ def test_reload_copies_phi_b_into_every_other_learner_bit_for_bit(tmp_path, obse
         guides = dict(obs.guides)
     periods = budget // n // m
     assert sorted(k for k in guides if k > 0) == list(range(1, periods + 1))
-    logs = {i: log_of(tmp_path / run, i) for i in range(n)}
-    chief_log = (tmp_path / run / "chief.log").read_text()
+    folder = tmp_path / run
+    chosen = {e["period"]: (e["best"], e["phi"]) for e in events(folder, "chief", "phi_b")}
     for k in range(1, periods + 1):
         g = guides[k]
         assert 0 <= g.best < n
         assert g.beta == 1.0, "reload has no augmented loss: beta stays at its initial value"
         want = params_digest(g.params)
-        assert f"period {k}: phi^b from learner {g.best} (phi {want})" in chief_log
+        assert chosen[k] == (g.best, want)
         for i in range(n):
-            lines = re.findall(rf"period {k}: policy reloaded from learner (\d+) \(phi (\w+)\)", logs[i])
+            got = [(e["source"], e["phi"]) for e in events(folder, f"learner{i}", "reloaded") if e["period"] == k]
             if i == g.best:
-                assert lines == [], f"the best learner {i} reloaded its own policy in period {k}"
+                assert got == [], f"the best learner {i} reloaded its own policy in period {k}"
             else:
                 # The policy the learner holds after the reload, hashed there: phi^b exactly.
-                assert lines == [(str(g.best), want)], (k, i, lines)
+                assert got == [(g.best, want)], (k, i, got)
 
 
 def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
@@ -68,9 +63,9 @@ def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
     # The reported policy is the best learner's: the E_r rule over the learners' last episodes.
     means = {r.learner: r.mean_reward for r in final.learners}
     assert final.best == max(means, key=lambda i: (means[i], -i))
-    assert f"best learner {final.best}" in out
+    assert events(tmp_path / run, "chief", "ended")[-1]["best"] == final.best
     for i in range(n):
-        assert "policy reloaded" not in log_of(tmp_path / run, i)
+        assert not events(tmp_path / run, f"learner{i}", "reloaded")
 
 
 def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_run):
@@ -117,20 +112,20 @@ def test_drl_actors_act_with_the_learners_published_policy(tmp_path, observed_ru
     folder = tmp_path / run
     checked = 0
     for i in range(1, n):
-        log = log_of(folder, i)
-        assert f"actor {i} of run {run}" in log
-        for t, pt, digest in re.findall(r"t = (\d+): acting with learner 0's policy of t = (\d+) \(phi (\w+)\)", log):
-            t, pt = int(t), int(pt)
+        assert [e["role"] for e in events(folder, f"learner{i}", "role")] == ["actor"]
+        for e in events(folder, f"learner{i}", "acting_with"):
+            t, pt, digest = e["t"], e["policy_t"], e["phi"]
             # --actor-sync 1: the policy of t - 1 or later (learner 0 never waits for its actors: on a
             # loaded machine it can be ahead of one, whose policy is then from its own future).
             assert t - 1 <= pt, (i, t, pt)
             if pt in published:
                 assert published[pt] == digest, (i, t, pt)
                 checked += 1
-        assert "0 updates" in log.splitlines()[-1] or re.search(r"done at t = \d+ \(\d+ env steps, 0 updates", log)
+        assert [e["updates"] for e in events(folder, f"learner{i}", "done")] == [0]
     assert checked >= 8, f"only {checked} actor policies matched against the learner's publications"
     assert len(set(published.values())) > 5, "the learner's policy should change as it learns"
-    assert re.search(r"done at t = 500 \(500 env steps, [1-9]\d* updates", log_of(folder, 0))
+    (done,) = events(folder, "learner0", "done")
+    assert done["t"] == 500 and done["env_steps"] == 500 and done["updates"] > 0
     # One policy, evaluated once: the curve holds learner 0's evaluations only.
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert rows and all(r["learner0"] and not r["learner1"] and not r["learner2"] for r in rows)
@@ -147,9 +142,9 @@ def test_single_is_one_learner_counting_its_own_steps(tmp_path, endpoint, procs)
     folder = tmp_path / run
     assert json.loads((folder / "config.json").read_text())["learners"] == 1
     assert not (folder / "learner1.log").exists()
-    assert "done: 600 of 600 env steps" in out
+    assert end_of(folder)["env_steps"] == 600
     # N = 1: environment steps = t, and 1 update per time step from T_initial on (600 - 50 + 1).
-    assert "done at t = 600 (600 env steps, 551 updates" in log_of(folder, 0)
+    assert [(e["t"], e["env_steps"], e["updates"]) for e in events(folder, "learner0", "done")] == [(600, 600, 551)]
     rows = list(csv.DictReader(open(folder / "curve.csv")))
     assert [int(r["env_steps"]) for r in rows] == [300, 600]
 
@@ -226,11 +221,11 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
     # successor went on from its checkpoint 400 steps behind its predecessor, and its t_stop came from
     # where it went on: the steps after 2500 are taken twice, and the budget counts them (not 400 more).
     assert budget <= obs.chief[-1].env_steps < budget + n, obs.chief[-1]
-    chief_log = (tmp_path / run / "chief.log").read_text()
+    spread = [(e["learners"], e["old"], e["new"]) for e in events(tmp_path / run, "chief", "t_stop_spread")]
     if method == "single":
-        assert re.search(r"learners \[0\] run on: t_stop \d+ -> 2\d\d\d", chief_log), chief_log[-2000:]
+        assert any(who == [0] and 2000 <= new < 3000 for who, _, new in spread), spread
     else:
         # learner 0, waiting at its t_stop, was given learner 1's share and took it
-        assert re.search(rf"learners \[0\] run on: t_stop {t_stop} -> \d+", chief_log), chief_log[-2000:]
-        assert re.search(rf"t_stop moved to \d+: going on from t = {t_stop}", log_of(tmp_path / run, 0))
+        assert any(who == [0] and old == t_stop for who, old, _ in spread), spread
+        assert any(e["t"] == t_stop for e in events(tmp_path / run, "learner0", "t_stop_moved"))
         assert last(0).t > t_stop

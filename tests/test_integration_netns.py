@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import PY, ROOT, SMALL_RUN, finish, poll_until
+from conftest import PY, ROOT, SMALL_RUN, events, finish, poll_until
 
 pytestmark = pytest.mark.slow
 
@@ -94,15 +94,15 @@ def test_learners_in_other_namespaces_through_link_cuts(tmp_path, hosts):
         time.sleep(5)  # the cut itself
         _ip("-n", names["r"], "link", "set", f"{tag}ra", "up")
         poll_until(lambda: len(_periods(periods)) >= cut_at + 5, 120, "5 periods after the short cut")
-        chief_log = (logs / "chief.log").read_text()
-        assert "within 60 s; going on" not in chief_log, chief_log[-3000:]
-        assert "learner 0 is gone" not in chief_log
+        folder = tmp_path / run
+        assert not events(folder, "chief", "period_without"), (logs / "chief.log").read_text()[-3000:]
+        assert not [e for e in events(folder, "chief", "learner_gone") if e["learner"] == 0]
         assert all(both(r) for r in _periods(periods)[cut_at + 2:]), "learner 0 left the periods after the short cut"
 
         # 2. Learner 1's link down past the lease: the run goes on without it, then takes it back.
         cut_at = len(_periods(periods))
         _ip("-n", names["r"], "link", "set", f"{tag}rb", "down")
-        poll_until(lambda: "learner 1 is gone" in (logs / "chief.log").read_text(), 3 * LEASE_S,
+        poll_until(lambda: any(e["learner"] == 1 for e in events(folder, "chief", "learner_gone")), 3 * LEASE_S,
               "the chief to see learner 1 go after the lease")
         poll_until(lambda: any(set(r["reports"]) == {"0"} for r in _periods(periods)[cut_at:]), 120,
               "a period closed without learner 1")

@@ -11,7 +11,7 @@ import shutil
 import subprocess
 
 import pytest
-from conftest import ROOT, SMALL_RUN, finish
+from conftest import ROOT, SMALL_RUN, end_of, finish
 
 pytestmark = pytest.mark.slow  # real runs: left out of the quick loop (pytest -m "not slow")
 
@@ -76,7 +76,7 @@ def test_a_method_added_by_the_documented_steps_runs(checkout, tmp_path, mode):
                          stderr=subprocess.STDOUT, text=True, start_new_session=True)
     code, out = finish(p, timeout=400)
     assert code == 0, out[-3000:]
-    assert "done: 1500 of 1500 env steps" in out
+    assert end_of(tmp_path / "toy")["env_steps"] == 1500
     rows = [json.loads(line) for line in (tmp_path / "toy" / "periods.jsonl").read_text().splitlines()]
     assert len(rows) == 1500 // 2 // 50  # a period step at every kM from T_initial = M on
     # b as the toy method draws it, not by the E_r rule; beta by eq. (2) as IPE's.

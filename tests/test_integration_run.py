@@ -10,7 +10,7 @@ import signal
 import subprocess
 
 import pytest
-from conftest import ROOT, children, evaluator_pid, finish, learner_pid, pids_of, wait_gone
+from conftest import ROOT, children, end_of, evaluator_pid, events, finish, learner_pid, pids_of, wait_gone
 
 from chief.logic import update_beta
 from learner.experience import GROUP_MAX
@@ -70,7 +70,7 @@ def test_local_run_to_completion(tmp_path, observed_run):
         assert float(r["max_return"]) == max(float(r["learner0"]), float(r["learner1"]))
     periods_logged = [json.loads(line) for line in open(folder / "periods.jsonl")]
     assert [r["period"] for r in periods_logged] == list(range(1, budget // n // 50 + 1))
-    assert "done: 3000 of 3000 env steps" in out
+    assert end_of(folder)["env_steps"] == 3000
 
     # TensorBoard: tensorboard's own reader finds the chief's scalars, on the environment-step axis.
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -196,7 +196,7 @@ def test_asynchronous_mode_runs_to_its_budget(observed_run):
     assert final.inserts == final.size == obs.chief[-1].env_steps and final.rejected == {}
 
 
-def test_interrupt_stops_every_process(endpoint, observed_run):
+def test_interrupt_stops_every_process(tmp_path, endpoint, observed_run):
     run = "it-sigint"
     p, obs = observed_run(run, 2, 1_000_000)
     obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
@@ -204,7 +204,7 @@ def test_interrupt_stops_every_process(endpoint, observed_run):
     os.kill(p.pid, signal.SIGINT)  # what Ctrl-C sends to local.sh
     code, out = finish(p, timeout=60)
     assert code == 130, out[-2000:]
-    assert "stopping every process" in out
+    assert events(tmp_path / run, "launch", "stopping")
     assert not pids_of(run, endpoint, "-m "), "a process of the run outlived local.sh"
 
 
@@ -221,7 +221,7 @@ def test_a_dead_evaluation_process_loses_no_evaluation(tmp_path, endpoint, obser
     rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
     assert [int(r["env_steps"]) for r in rows] == [1000, 2000, 3000]
     assert all(r["learner0"] != "" and r["learner1"] != "" for r in rows), rows
-    assert "evaluations go inline" in (tmp_path / run / "learner1.log").read_text()
+    assert events(tmp_path / run, "learner1", "evals_inline")
 
 
 def test_no_period_step_before_t_initial(tmp_path, observed_run):

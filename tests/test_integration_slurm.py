@@ -71,8 +71,17 @@ def ev(folder: Path, role: str, name: str | None = None) -> list[dict]:
     return [e for e in run_events.read(folder, role) if name is None or e["event"] == name]
 
 
-def wait_for(cluster: Cluster, pred, timeout: float, what: str, every: float = 0.5) -> None:
-    cluster.wait(pred, timeout, what, every=every)
+def wait_for(cluster: Cluster, pred, timeout: float, what: str, every: float = 0.5, folder: Path | None = None) -> None:
+    """Until `pred()`, at most `timeout` s; on a timeout, what the run folder's job and processes said."""
+    try:
+        cluster.wait(pred, timeout, what, every=every)
+    except AssertionError as exc:
+        if folder is None:
+            raise
+        told = [f"{e['role']} {e['event']} {dict((k, v) for k, v in e.items() if k not in ('role', 'event'))}"
+                for e in run_events.read(folder)]
+        outs = "".join(p.read_text()[-3000:] for p in sorted((folder / "slurm").glob("job-*.out")))
+        raise AssertionError(f"{exc}\nevents:\n" + "\n".join(told[-60:]) + f"\njob output:\n{outs}") from None
 
 
 def attempt(folder: Path, restart: int) -> dict | None:
@@ -122,7 +131,7 @@ def test_a_time_limit_checkpoints_every_process_and_the_requeued_job_goes_on(tmp
     assert p.returncode == 0, p.stderr
     job = job_of(folder)
     # Slurm signals the batch shell 30-60 s into the job.
-    wait_for(cluster, lambda: ev(folder, "slurm", "requeued"), 240, "the time limit's requeue")
+    wait_for(cluster, lambda: ev(folder, "slurm", "requeued"), 240, "the time limit's requeue", folder=folder)
     limit = ev(folder, "slurm", "time_limit")[0]["at"]
     stopped = stops(folder, n)
     assert all(len(ts) == 1 for ts in stopped.values()), stopped
@@ -136,8 +145,8 @@ def test_a_time_limit_checkpoints_every_process_and_the_requeued_job_goes_on(tmp
     rows_before = len((folder / "curve.csv").read_text().splitlines())
     # An administrator gives the requeued job more time (else it would meet its limit again), and no hold.
     release(cluster, job, "TimeLimit=15")
-    wait_for(cluster, lambda: all(len(ev(folder, name, "running")) == 2 for name in learners_of(folder, n)), 180,
-             "every learner's first step after the requeue")
+    wait_for(cluster, lambda: all(len(ev(folder, name, "running")) >= 2 for name in learners_of(folder, n)), 180,
+             "every learner's first step after the requeue", folder=folder)
     # Every learner went on from its stop checkpoint: no step lost, none taken twice.
     assert resumes(folder, n) == stopped
     wait_for(cluster, lambda: len((folder / "curve.csv").read_text().splitlines()) > rows_before, 180,

@@ -4,7 +4,7 @@ distributed learners do (the recorded random phase of tests/test_integration_rec
 from __future__ import annotations
 
 import pytest
-from conftest import SMALL_RUN, finish, local_sh
+from conftest import SMALL_RUN, end_of, finish, local_sh
 from test_integration_recorded import RECORDED, T_INITIAL, Step, _digest
 
 from experiments.serial import SerialRun
@@ -43,7 +43,8 @@ def test_a_serial_run_is_the_same_run_every_time(tmp_path):
     for run in ("one", "two"):
         code, out = finish(local_sh([*args, "--run", run, "--run-dir", str(tmp_path)]), timeout=300)
         assert code == 0, out[-3000:]
-        assert "done: 1500 of 1500 env steps" in out and "(serial)" in out
+        end = end_of(tmp_path / run)
+        assert end["env_steps"] == 1500 and end["serial"] and end["exit"] == 0
         files.append({f: (tmp_path / run / f).read_text() for f in ("curve.csv", "periods.jsonl", "chief.out")})
     assert files[0]["curve.csv"] == files[1]["curve.csv"]
     assert files[0]["periods.jsonl"] == files[1]["periods.jsonl"]

@@ -7,6 +7,7 @@ import logging
 
 from chief.methods.base import ChiefMethod
 from proto import params_digest
+from proto.events import said
 
 log = logging.getLogger("chief")
 
@@ -15,4 +16,6 @@ class Reload(ChiefMethod):
     periods = True
 
     def on_best(self, period: int, best: int, params: dict) -> None:
-        log.info("period %d: phi^b from learner %d (phi %s)", period, best, params_digest(params))
+        digest = params_digest(params)
+        said(log, "phi_b", "period {period}: phi^b from learner {best} (phi {phi})", period=period, best=best,
+             phi=digest)

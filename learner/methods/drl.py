@@ -8,6 +8,7 @@ import logging
 from learner.methods.base import LearnerMethod, MethodContext
 from learner.nets import numpy_params, torch_params
 from proto import params_digest
+from proto.events import said
 
 log = logging.getLogger("learner")
 
@@ -45,8 +46,9 @@ class DRL(LearnerMethod):
             ctx.algo.load_policy(torch_params(pol.params), reset_optimizer=False)
             self._loaded_t = pol.t
             if t % ctx.cfg.period == 0:  # now and then, what it acts with (tests/test_integration_methods.py)
-                log.info("t = %d: acting with learner 0's policy of t = %d (phi %s)", t, pol.t,
-                         params_digest(numpy_params(ctx.algo)))
+                digest = params_digest(numpy_params(ctx.algo))
+                said(log, "acting_with", "t = {t}: acting with learner 0's policy of t = {policy_t} (phi {phi})",
+                     t=t, policy_t=pol.t, phi=digest)
 
     def after_step(self, t: int) -> None:
         ctx = self.ctx

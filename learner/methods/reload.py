@@ -8,6 +8,7 @@ import logging
 from learner.methods.base import LearnerMethod
 from learner.nets import numpy_params, torch_params
 from proto import Guide, params_digest
+from proto.events import said
 
 log = logging.getLogger("learner")
 
@@ -20,5 +21,6 @@ class Reload(LearnerMethod):
         if guide.period > 0 and 0 <= guide.best != ctx.i:
             ctx.algo.load_policy(torch_params(guide.params), reset_optimizer=ctx.cfg.reload_reset_optimizer)
             ctx.snapshot()  # what it holds now: phi^b, bit for bit
-            log.info("period %d: policy reloaded from learner %d (phi %s)", guide.period, guide.best,
-                     params_digest(numpy_params(ctx.algo)))
+            digest = params_digest(numpy_params(ctx.algo))
+            said(log, "reloaded", "period {period}: policy reloaded from learner {source} (phi {phi})",
+                 period=guide.period, source=guide.best, phi=digest)

@@ -233,6 +233,11 @@ class Cluster:
         out = self.run("sinfo", "-h", "-N", "-o", "%N %t").stdout
         return [line.split()[0] for line in out.splitlines() if line.split()[1] == "idle"]
 
+    def completing(self) -> list[str]:
+        """Nodes still cleaning up after a job (sinfo's state "comp")."""
+        out = self.run("sinfo", "-h", "-N", "-o", "%N %t").stdout
+        return sorted({line.split()[0] for line in out.splitlines() if line.split()[1].startswith("comp")})
+
     def job_state(self, job: str) -> str | None:
         """squeue's state of `job` (PENDING, RUNNING, ...), or None once it left the queue."""
         out = self.run("squeue", "-h", "-j", job, "-o", "%T", check=False).stdout.strip()

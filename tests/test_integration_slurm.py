@@ -91,8 +91,10 @@ def attempt(folder: Path, restart: int) -> dict | None:
 
 
 def release(cluster: Cluster, job: str, *more: str) -> None:
-    """A requeued job starts now, not after Slurm's two minutes' hold."""
+    """A requeued job starts now, not after Slurm's two minutes' hold, once its last attempt has left its
+    nodes (what the hold leaves time for: a new attempt's steps would otherwise wait for the old ones')."""
     cluster.wait(lambda: cluster.job_state(job) == "PENDING", 120, f"job {job} back in the queue")
+    cluster.wait(lambda: not cluster.completing(), 120, f"job {job}'s last attempt off its nodes")
     cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now", *more)
 
 

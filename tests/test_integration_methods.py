@@ -160,15 +160,15 @@ def test_single_refuses_more_than_one_learner(tmp_path, endpoint):
 # The survivor race (docs/design.md, "Budget"): a learner reaches its t_stop just as another dies short
 # of its own. The one at its t_stop waits for the chief's word, and the chief gives the dead learner's
 # share to those still there: the run spends its budget every time. Per method: its N, budget, and
-# extra flags (ipe: a period of 500, so that 400 steps of the last partial period run after the last
+# extra flags (ipe: a period of 1000, so that 900 steps of the last partial period run after the last
 # guide; single: its learner is the victim, started again from its checkpoint). Learners act in an env
 # process, so that freezing that process holds a learner back with its Zenoh session alive (no lease
 # runs out, however slow the machine).
 RACE = {
     "eso": (2, 6000, ["--restarts", "0"]),
     "drl": (2, 6000, ["--restarts", "0"]),
-    "ipe": (2, 5800, ["--restarts", "0", "--period", "500"]),
-    "single": (1, 3000, ["--restarts", "1", "--checkpoint-steps", "500"]),
+    "ipe": (2, 5800, ["--restarts", "0", "--period", "1000"]),
+    "single": (1, 3000, ["--restarts", "1", "--checkpoint-steps", "1000"]),
 }
 
 
@@ -185,41 +185,54 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
         st = last(i)
         return st is not None and st.t >= t
 
+    def env_of(i: int) -> int:
+        obs.wait(lambda: at_least(i, 1), 240, f"learner {i} at t = 1")
+        return child_pid(learner_pid(run, endpoint, i), "ipe-env")
+
     if method == "single":
-        # Frozen past its checkpoint at 2500 and killed short of its t_stop: at a few hundred steps a
-        # second it would reach t_stop between two statuses if it were killed at a t seen closer to it.
-        obs.wait(lambda: at_least(0, 1), 240, "learner 0 at t = 1")
+        # Frozen past its checkpoint at 2000 and killed short of its t_stop: a status every 0.2 s at most a
+        # few hundred steps apart, against the 1000 steps left after 2000.
+        held = env_of(0)
         victim = learner_pid(run, endpoint, 0)
-        held = child_pid(victim, "ipe-env")
-        obs.wait(lambda: at_least(0, 2600), 240, "learner 0 at t = 2600")
+        obs.wait(lambda: at_least(0, 2001), 240, "learner 0 at t = 2001")
         os.kill(held, signal.SIGSTOP)
         assert last(0).phase != "done"
         os.kill(victim, signal.SIGKILL)
         os.kill(held, signal.SIGKILL)
     else:
-        obs.wait(lambda: at_least(1, 300), 240, "learner 1 at t = 300")
+        envs = {i: env_of(i) for i in range(n)}
         victim = learner_pid(run, endpoint, 1)
-        held = child_pid(victim, "ipe-env")
-        if method == "eso":
-            # eso's learners never wait for each other, so either may lead: learner 1 is frozen 600 steps
-            # short of its t_stop, however the two are scheduled, and learner 0 goes on to its own.
-            obs.wait(lambda: at_least(1, t_stop - 600), 300, f"learner 1 at t = {t_stop - 600}")
+        if method == "ipe":
+            # Learner 1 must be held past the last guide before t_stop (guide 2, t = 2000) with learner 0
+            # free. A barrier holds a learner while the other is frozen short of it, so the two leapfrog:
+            # the one waiting at guide k is frozen (its env, its process still waiting) and the other
+            # thawed, which completes the barrier and goes on to guide k + 1, where it waits in turn.
+            # Only the first freeze, at t >= 1 and 1000 steps short of guide 1, is a matter of timing.
+            m, guides = 1000, (t_stop - 1) // 1000
+            held, runner = (1, 0) if guides % 2 == 0 else (0, 1)  # learner 1 is the last one held
+            os.kill(envs[held], signal.SIGSTOP)
+            for k in range(1, guides + 1):
+                obs.wait(lambda r=runner, k=k: last(r).phase == "wait" and last(r).t == k * m, 120,
+                         f"learner {runner} waiting at guide {k}")
+                os.kill(envs[runner], signal.SIGSTOP)
+                os.kill(envs[held], signal.SIGCONT)
+                held, runner = runner, held
+            assert held == 1
         else:
-            # ipe: past the last guide before t_stop (guide 5, t = 2500); drl: learner 1 acts a step behind
-            # learner 0's policy, 150 steps before t_stop.
-            near = 2500 + 1 if method == "ipe" else t_stop - 150
-            obs.wait(lambda: at_least(0, near), 300, f"learner 0 at t = {near}")
-        os.kill(held, signal.SIGSTOP)  # learner 1 frozen short of its t_stop, its session alive
+            # eso's learners never wait for each other, and drl's learner 0 never waits for its actors:
+            # learner 1, frozen thousands of steps short of its t_stop, is held there; learner 0 goes on.
+            obs.wait(lambda: at_least(1, 300), 240, "learner 1 at t = 300")
+            os.kill(envs[1], signal.SIGSTOP)
         obs.wait(lambda: last(0).phase == "done", 120, "learner 0 at its t_stop")
         assert last(0).t == t_stop and last(1).t < t_stop and last(1).phase != "done"
         os.kill(victim, signal.SIGKILL)
-        os.kill(held, signal.SIGKILL)
+        os.kill(envs[1], signal.SIGKILL)
     code, out = finish(p, timeout=300)
     assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "the run ended with ... env steps"
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     # Spent once: t_stop is rounded up per learner, so at most n - 1 steps past the budget. single's
-    # successor went on from its checkpoint 400 steps behind its predecessor, and its t_stop came from
-    # where it went on: the steps after 2500 are taken twice, and the budget counts them (not 400 more).
+    # successor went on from its checkpoint at 2000, behind its predecessor, and its t_stop came from
+    # where it went on: the steps after 2000 are taken twice, and the budget counts them.
     assert budget <= obs.chief[-1].env_steps < budget + n, obs.chief[-1]
     spread = [(e["learners"], e["old"], e["new"]) for e in events(tmp_path / run, "chief", "t_stop_spread")]
     if method == "single":

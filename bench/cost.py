@@ -9,7 +9,8 @@ same messages, and the same figures for an earlier commit's server in the same r
   over the window divided by the requests answered. The bare queryable (--role floor) answers each with a
   pre-encoded reply of the same shape.
 * **before**: `--before REV` runs that commit's server and clients (a git worktree) in the same run, so
-  that before and after share the host's state; their inserts are single Transitions, all it knew.
+  that before and after share the host's state, every row of it (its single inserts are the message of
+  its protocol: `transition` before version 2).
 
 The insert log is on (the server's default), in a fresh run folder per row. The host's speed is checked
 before and after (bench/journal.py's fixed numpy loop) and a run whose two checks differ by more than
@@ -152,8 +153,8 @@ def run(before: str | None, messages: int, groups: tuple[int, ...], repeat: int,
         names = {name: commit(root) for name, root in trees.items()}
         plan: list[tuple[str, str, int, bool]] = []  # (kind, code, group or batches, bare)
         for name in trees:
-            plan += [("insert", name, g, False) for g in ((0,) if name == "before" else groups)]
-            plan += [("sample", name, k, False) for k in (samples if name == "after" else (1,))]
+            plan += [("insert", name, g, False) for g in groups]
+            plan += [("sample", name, k, False) for k in samples]
         plan += [("insert", "bare", g, True) for g in groups] + [("sample", "bare", k, True) for k in samples]
         try:
             for r in range(repeat):  # interleaved, so that a slow spell of the host hits every row alike
@@ -202,7 +203,8 @@ def markdown(res: dict) -> str:
            "|---|---|---|---:|---:|---:|---:|"]
     for r in sorted(s, key=lambda r: (r["kind"], r["group"], ["before", "after", "bare"].index(r["code"]))):
         if r["kind"] == "insert":
-            what = f"{r['group']} transitions (Transitions)" if r["group"] else "1 transition (Transitions of one)"
+            what = (f"{r['group']} transitions (Transitions)" if r["group"] else
+                    "1 transition (Transition, v1)" if r["code"] == "before" else "1 transition (Transitions of one)")
             per_t = f"{r['cpu_us_per_transition']:.2f}"
             rate = f"{r['transitions_per_s']:,.0f} transitions/s"
         else:

@@ -41,7 +41,7 @@ import numpy as np
 import zenoh
 
 from bench.learner import cpu_ticks, free_port
-from proto import Keys, ReplayStatus
+from proto import SCHEMA_VERSION, Keys, ReplayStatus
 from proto.transport import close_session, open_session, wait_alive
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -156,6 +156,24 @@ class Client:
             stop_process(self.p)
 
 
+def status_of_any_version(payload: bytes) -> ReplayStatus | None:
+    """A replay server's status, of this protocol version or of an earlier commit's (`bench.cost --before`
+    runs an older server: its status has the same fields under another `v`)."""
+    try:
+        return ReplayStatus.decode(payload)
+    except ValueError:
+        pass
+    import msgpack
+
+    try:
+        body = msgpack.unpackb(payload, raw=False)
+        known = set(ReplayStatus.__struct_fields__) | {"kind"}
+        body = {k: v for k, v in body.items() if k in known} | {"v": SCHEMA_VERSION}
+        return ReplayStatus.decode(msgpack.packb(body, use_bin_type=True))
+    except (ValueError, TypeError, AttributeError):
+        return None
+
+
 class Server:
     """A real replay-server process on its own port, plus this process's client session watching it."""
 
@@ -192,9 +210,8 @@ class Server:
             raise
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            st = ReplayStatus.decode(sample.payload.to_bytes())
-        except ValueError:
+        st = status_of_any_version(sample.payload.to_bytes())
+        if st is None:
             return
         with self.cond:
             self.status, self.status_at = st, time.time()

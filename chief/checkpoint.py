@@ -2,9 +2,9 @@
 step's state with the current guide and phi^b, what it knows of each learner, the run's clock;
 docs/design.md, "Checkpoints").
 
-The curve is not in it: curve.csv is written row by row and synced, and a restored chief takes its
-rows as written. periods.jsonl is cut back to the checkpoint's period, whose successors the restored
-chief takes again.
+The curve's rows are not in it: curve.csv is written row by row and synced, and a restored chief
+takes its rows as written; the evaluation results held for rows not written yet are (Curve.state_dict).
+periods.jsonl is cut back to the checkpoint's period, whose successors the restored chief takes again.
 """
 
 from __future__ import annotations

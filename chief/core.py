@@ -163,7 +163,8 @@ class ChiefCore:
     # --- its checkpoint's part --------------------------------------------------------------------
     def state_dict(self) -> dict:
         return {**self.periods.state_dict(), "phase": self.phase, "run_s": self.run_seconds(),
-                "running": sorted(self.running_at_save), "learners": self.learners.state_dict()}
+                "running": sorted(self.running_at_save), "learners": self.learners.state_dict(),
+                "curve": self.curve.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         self.periods.load_state_dict(state)
@@ -172,6 +173,7 @@ class ChiefCore:
         if self.phase == "run":  # guide 0 is out: the run goes on (learners ask for the restored guide)
             self.t0_run = time.monotonic()
         self.learners.load_state_dict(state["learners"])
+        self.curve.load_state_dict(state["curve"])
         # The learners that were running: a resumed run waits for them (Periods.expected_back).
         running = state["running"]
         self.running_at_save = set(running)

@@ -11,7 +11,7 @@ from typing import Any
 
 import zenoh
 
-from proto import DistanceReport, EpisodeReward, EvalResult, Keys, LearnerStatus, RejectCounter, TrainStats
+from proto import DistanceReport, EpisodeReward, EvalResult, Keys, LearnerStatus, RejectCounter, Steps, TrainStats
 
 log = logging.getLogger("chief")
 INBOX_MAX = 1 << 16  # messages waiting for the chief's thread
@@ -31,7 +31,7 @@ class Inbox:
     def subscribe(self, session: zenoh.Session, keys: Keys) -> list[Any]:
         return [session.declare_subscriber(key("*"), self._enqueue(kind)) for kind, key in (
             (EpisodeReward, keys.episode), (DistanceReport, keys.report), (EvalResult, keys.evaluation),
-            (LearnerStatus, keys.learner_status), (TrainStats, keys.train_stats))]
+            (LearnerStatus, keys.learner_status), (Steps, keys.steps), (TrainStats, keys.train_stats))]
 
     def _enqueue(self, kind: type) -> Callable[[zenoh.Sample], None]:
         put = self.queue.put

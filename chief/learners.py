@@ -7,7 +7,7 @@ import collections
 from dataclasses import dataclass, field
 
 from chief.logic import committed_steps, select_best
-from proto import DistanceReport, EpisodeReward, LearnerStatus
+from proto import DistanceReport, EpisodeReward, LearnerStatus, Steps
 
 
 @dataclass
@@ -17,7 +17,9 @@ class LearnerView:
     recent: collections.deque
     episodes: int = 0
     last_reward: float | None = None
-    status: LearnerStatus | None = None
+    status: LearnerStatus | None = None  # for the watcher only: nothing below reads it
+    # Per incarnation: its newest Steps (the highest seq): the accounting is these alone.
+    accounts: dict[str, Steps] = field(default_factory=dict)
     # Per process incarnation (a learner restarted with the same id is a new one): steps and transitions.
     steps: dict[str, int] = field(default_factory=dict)
     sent: dict[str, int] = field(default_factory=dict)
@@ -32,6 +34,9 @@ class LearnerView:
     caps: dict[str, int] = field(default_factory=dict)
     t: int = 0  # the newest incarnation's time step, as last heard
     ever_alive: bool = False
+    # Its token came and no word of the process that holds it yet: that may be one the chief has not
+    # heard of (a restarted learner), behind where the newest it knows was (Curve waits for its word).
+    awaiting_word: bool = False
     evals: dict[int, float] = field(default_factory=dict)
 
     @property
@@ -39,8 +44,41 @@ class LearnerView:
         return sum(self.steps.values())
 
     @property
+    def account(self) -> Steps | None:
+        """The newest incarnation's newest Steps (None before any came)."""
+        return self.accounts.get(self.newest) if self.newest is not None else None
+
+    @property
     def done(self) -> bool:
-        return self.status is not None and self.status.phase == "done"
+        a = self.account
+        return a is not None and a.done
+
+    @property
+    def eval_index(self) -> int:
+        a = self.account
+        return a.eval_index if a is not None else 0
+
+    @property
+    def eval_from(self) -> int:
+        a = self.account
+        return a.eval_from if a is not None else 0
+
+    def apply(self, msg: Steps) -> bool:
+        """Take one Steps; False (and nothing changed) for one of a seq already taken: a duplicate, or
+        one overtaken by a later one of the same incarnation."""
+        old = self.accounts.get(msg.incarnation)
+        if old is not None and msg.seq <= old.seq:
+            return False
+        self.accounts[msg.incarnation] = msg
+        if msg.incarnation == self.newest:
+            self.awaiting_word = False
+        self.count(msg.incarnation, msg.env_steps, msg.t)
+        if msg.resumed_at >= 0:
+            self.resumed(msg.incarnation, msg.resumed_at, msg.resumed_from, msg.resumed_from_start)
+        if msg.held_t >= 0:
+            self.held(msg.held_incarnation, msg.held_t)
+        self.sent[msg.incarnation] = max(self.sent.get(msg.incarnation, 0), msg.transitions_sent)
+        return True
 
     def count(self, incarnation: str, env_steps: int, t: int) -> None:
         if env_steps >= self.steps.get(incarnation, 0):  # the newest word of it (statuses can cross reports)
@@ -53,20 +91,28 @@ class LearnerView:
 
     @property
     def newest(self) -> str | None:
-        """The incarnation heard of last: the process of this learner that runs now, if any does."""
-        return next(reversed(self.starts), None)
+        """The process of this learner that runs now, if any does: of those whose Steps came, the one born
+        last (a first word of a dead one can come after its successor's, across a lapse); the first heard
+        of wins a tie. Before any Steps, the incarnation heard of last (in a report)."""
+        if not self.accounts:
+            return next(reversed(self.starts), None)
+        return max(enumerate(self.accounts.values()), key=lambda ia: (ia[1].born, ia[0]))[1].incarnation
 
-    def resumed(self, incarnation: str, at: int) -> None:
-        """Incarnation went on from its checkpoint at time step `at`: the steps its predecessors took up to
-        `at` that the chief never heard of (taken after their last word) are counted, once."""
+    def resumed(self, incarnation: str, at: int, writer: str, writer_start: int) -> None:
+        """Incarnation went on from the checkpoint at time step `at` that `writer` wrote, which began taking
+        steps at `writer_start`: the writer took every step from there to `at`, also those the chief never
+        heard of (after its last word, or all of them: a restored chief may never have heard of it), counted
+        once."""
         if incarnation in self.credited:
             return
         self.credited.add(incarnation)
-        before = [inc for inc in self.starts if inc != incarnation]
-        if not before:
+        if not writer or writer == incarnation:
             return
-        writer = max(before, key=lambda inc: self.starts[inc] + self.steps[inc])  # the checkpoint's
+        if writer not in self.starts:  # before every one heard of: `newest` is the last one
+            self.starts = {writer: writer_start, **self.starts}
+            self.steps.setdefault(writer, 0)
         self._took_up_to(writer, at)
+        before = [inc for inc in self.starts if inc != incarnation]
         for inc in before:
             # D owes none of its steps from `at` on. The checkpoint's incarnation owes those before it
             # (what it had not sent is in the checkpoint, which the successor sends); one that died before
@@ -113,7 +159,8 @@ class LearnerView:
                 "steps": self.steps, "sent": self.sent, "starts": self.starts, "credited": sorted(self.credited),
                 "caps": self.caps,
                 "t": self.t, "ever_alive": self.ever_alive, "evals": {str(k): r for k, r in self.evals.items()},
-                "status": self.status.encode().hex() if self.status is not None else None}
+                "status": self.status.encode().hex() if self.status is not None else None,
+                "accounts": {inc: a.encode().hex() for inc, a in self.accounts.items()}}
 
     def load_state_dict(self, s: dict) -> None:
         self.recent.extend(s["recent"])
@@ -126,6 +173,7 @@ class LearnerView:
         self.caps = dict(s["caps"])
         self.evals = {int(k): r for k, r in s["evals"].items()}
         self.status = LearnerStatus.decode(bytes.fromhex(s["status"])) if s["status"] else None
+        self.accounts = {inc: Steps.decode(bytes.fromhex(h)) for inc, h in s["accounts"].items()}
 
 
 class Learners:
@@ -157,14 +205,12 @@ class Learners:
         v.last_reward = msg.reward
 
     def status(self, i: int, msg: LearnerStatus) -> None:
-        v = self.view[i]
-        v.status = msg
-        v.count(msg.incarnation, msg.env_steps, msg.t)
-        if msg.resumed_at >= 0:
-            v.resumed(msg.incarnation, msg.resumed_at)
-        if msg.held_t >= 0:
-            v.held(msg.held_incarnation, msg.held_t)
-        v.sent[msg.incarnation] = max(v.sent.get(msg.incarnation, 0), msg.transitions_sent)
+        """What the watcher shows of learner i (the chief's status); no count reads it."""
+        self.view[i].status = msg
+
+    def steps(self, i: int, msg: Steps) -> bool:
+        """Learner i's step accounting (LearnerView.apply); the chief acknowledges msg.seq either way."""
+        return self.view[i].apply(msg)
 
     # --- environment steps -------------------------------------------------------------------------
     def env_steps(self) -> int:
@@ -184,8 +230,7 @@ class Learners:
         live = self.live()
         total = 0
         for i, v in self.view.items():
-            st = v.status
-            running = st.incarnation if i in live and st is not None and st.phase != "done" else None
+            running = v.newest if i in live and v.account is not None and not v.done else None
             total += v.steps_at(t, running)
         return total
 

@@ -23,6 +23,7 @@ from proto import (
     Control,
     DistanceReport,
     EpisodeReward,
+    EvalAck,
     EvalResult,
     Guide,
     Keys,
@@ -30,6 +31,8 @@ from proto import (
     ReplayStatus,
     RunConfig,
     RunIdentity,
+    Steps,
+    StepsAck,
     TrainStats,
 )
 from proto.events import configure
@@ -60,8 +63,8 @@ class Chief:
                               resume_at=marker["env_steps"] if marker else None)
         core = self.core
         self.inbox.handlers.update({EpisodeReward: core.learners.episode, DistanceReport: core.report,
-                                    LearnerStatus: core.learners.status, EvalResult: core.curve.add,
-                                    TrainStats: core.train_stats})
+                                    LearnerStatus: core.learners.status, EvalResult: self._on_eval,
+                                    Steps: self._on_steps, TrainStats: core.train_stats})
         if marker is not None:
             chief_checkpoint.restore(cfg, core)
             if core.periods.guide is not None:
@@ -71,6 +74,7 @@ class Chief:
                      marker["written"])
             self.events.emit("resumed", period=marker["period"], env_steps=marker["env_steps"])
         self._saved_at = time.monotonic()
+        self._to_ack: list[EvalAck] = []
         self.replay_final: ReplayStatus | None = None  # the replay server's last status, once it is done
         self._identity = RunIdentity(digest=cfg.digest(), config=cfg.run_fields()).encode()
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
@@ -87,7 +91,21 @@ class Chief:
     def _on_alive(self, i: int, up: bool) -> None:
         if up:
             self.core.learners.view[i].ever_alive = True
+            self.core.learners.view[i].awaiting_word = True
         self.events.emit("learner_joined" if up else "learner_gone", learner=i)
+
+    def _on_steps(self, i: int, msg: Steps) -> None:
+        """A learner's step accounting, taken (once: LearnerView.apply), then acknowledged: a duplicate or
+        an overtaken one too, so that its sender stops."""
+        self.core.learners.steps(i, msg)
+        ack = StepsAck(learner=i, incarnation=msg.incarnation, seq=msg.seq)
+        self.session.put(self.keys.steps_ack(i), ack.encode(), congestion_control=BLOCK)
+
+    def _on_eval(self, i: int, msg: EvalResult) -> None:
+        """An evaluation result: acknowledged once it is safe, at the next checkpoint (`save`, which the
+        loop makes at once while results wait for their row) or in a written row."""
+        self.core.curve.add(i, msg)
+        self._to_ack.append(EvalAck(learner=i, index=msg.index))
 
     def _on_guide_query(self, query: zenoh.Query) -> None:
         with query:
@@ -165,6 +183,10 @@ class Chief:
             self.core.running_at_save = self.core.learners.running() | self.core.periods.expected_back
         chief_checkpoint.save(self.cfg, self.core)
         self._saved_at = time.monotonic()
+        self.core.curve.unsaved = 0
+        for ack in self._to_ack:  # every result taken is in this checkpoint or in a row written
+            self.session.put(self.keys.eval_ack(ack.learner), ack.encode(), congestion_control=BLOCK)
+        self._to_ack.clear()
 
     def _save_before_rows(self) -> None:
         """A checkpoint before curve rows go out: a restored chief then knows every incarnation that they
@@ -181,6 +203,8 @@ class Chief:
         while not stop.is_set():
             self.drain(0.02)
             core.curve.write(before=self._save_before_rows)
+            if core.curve.unsaved:  # results held for later rows: in the checkpoint at once
+                self._save_before_rows()
             if time.monotonic() >= next_refresh:  # liveliness asked again (AliveSet.refresh)
                 core.learners.alive.refresh()
                 next_refresh = time.monotonic() + REFRESH_S

@@ -25,7 +25,18 @@ from learner.methods import METHODS
 from learner.methods.base import MethodContext
 from learner.nets import Batch
 from learner.shared import SharedPolicy
-from proto import EpisodeReward, EvalResult, LearnerConfig, PolicyReply, RejectCounter, RunConfig
+from learner.steps import StepsSender
+from proto import (
+    EpisodeReward,
+    EvalAck,
+    EvalResult,
+    LearnerConfig,
+    PolicyReply,
+    RejectCounter,
+    RunConfig,
+    Steps,
+    StepsAck,
+)
 from proto.rows import row_of
 from proto.transport import Handover
 from replay.store import Store
@@ -94,20 +105,35 @@ class SerialRun:
         for i, (lcfg, p) in enumerate(zip(configs, parts, strict=True)):
             snap = lambda i=i: self.snapshots.__setitem__(i, self.cores[i].policy_reply())  # noqa: E731
             method = METHODS[cfg.method](MethodContext(i, lcfg, p.algo, shared, snap))
-            evals = p.evaluations(lcfg, method.evaluates(), Handover(EvalResult, chief.curve.add, i), None)
+            evals = p.evaluations(lcfg, method.evaluates(), Handover(EvalResult, self._eval, i), None)
             self.cores.append(LearnerCore(lcfg, p, method, self.d.store_of(i, chief.learners.episode), self.d,
                                           evals, device, snapshot=snap))
             snap()
         self.obs = [c.reset() for c in self.cores]
+        self.accounts = [StepsSender(Handover(Steps, self._steps, i).put, i, "serial", 0.0)
+                         for i in range(cfg.learners)]
 
     def _take(self, guide) -> None:
         for c in self.cores:
             c.take(guide)
 
     def _tell_chief(self, phase: str) -> None:
-        """Each learner's status, as the distributed learners send theirs (the chief counts steps by them)."""
+        """Each learner's status and step account, as the distributed learners send theirs (the chief
+        counts steps by the accounts: learner/steps.py, its sender, acknowledged at once here)."""
         for i, c in enumerate(self.cores):
             self.chief.learners.status(i, c.status(phase, "serial"))
+            self.accounts[i].note(c.account(phase == "done", c.d.env_steps))
+            self.accounts[i].maybe()
+
+    def _eval(self, i: int, msg: EvalResult) -> None:
+        self.chief.curve.add(i, msg)
+        evals = self.cores[i].evals
+        if evals is not None:  # held for good here at once: nothing to keep for a chief's return
+            evals.on_ack(EvalAck(learner=i, index=msg.index))
+
+    def _steps(self, i: int, msg: Steps) -> None:
+        self.chief.learners.steps(i, msg)
+        self.accounts[i].on_ack(StepsAck(learner=i, incarnation=msg.incarnation, seq=msg.seq))
 
     def _period_end(self, k: int) -> None:
         for i, c in enumerate(self.cores):

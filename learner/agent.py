@@ -31,6 +31,7 @@ from learner.nets import numpy_params
 from learner.seeds import LearnerSeeds
 from learner.shared import ZenohSharedPolicy
 from learner.status import Rates, StatusReporter
+from learner.steps import StepsSender
 from learner.stops import PeerLost, Stopped
 from proto import Guide, Keys, LearnerConfig, RejectCounter, params_digest
 from proto.events import said
@@ -49,7 +50,7 @@ class Links:
             return session.declare_publisher(key, congestion_control=BLOCK)
 
         self.report, self.evaluation = pub(keys.report(i)), pub(keys.evaluation(i))
-        self.status, self.stats = pub(keys.learner_status(i)), pub(keys.train_stats(i))
+        self.status, self.stats, self.steps = pub(keys.learner_status(i)), pub(keys.train_stats(i)), pub(keys.steps(i))
         self.policy_key = keys.policy(i)
         self.policy_reply = b""
         self.policy = session.declare_queryable(self.policy_key, self._on_policy_query)
@@ -166,8 +167,7 @@ class Learner:
 
         self.incarnation = uuid.uuid4().hex[:12]
         self.phase = "wait"
-        self.resumed_at = -1  # the t of the checkpoint this process went on from
-        self._chief_returns_seen = 0
+        self.resume_point = (-1, "", -1)  # the t of the checkpoint it went on from, its writer and where that began
         self.barrier_s = 0.0  # time spent waiting for guides at period ends (reported at the end)
 
         self.guides = GuideInbox(session, self.keys, cfg.learners, cfg.period, cfg.peer_timeout, shapes, self.stop)
@@ -189,11 +189,13 @@ class Learner:
                                 snapshot=self.snapshot_policy)
         self.algo, self.method, self.evals = algo, method, evals
         self.status = StatusReporter(cfg.status_period, self._send_status)
+        self.steps = StepsSender(self.links.steps.put, self.i, self.incarnation, cfg.status_period)
+        self.guides.on_acks(self.i, self.steps.on_ack, self.evals.on_ack if self.evals is not None else None)
         self.rates = Rates()
         self.snapshot_policy()
         # --resume: go on from this learner's checkpoint, its guide applied once the chief is heard.
         self.restored: Guide | None = self._resume() if cfg.resume else None
-        self.resumed = self.resumed_at >= 0
+        self.resumed = self.resume_point[0] >= 0
 
     @property
     def t(self) -> int:
@@ -201,12 +203,12 @@ class Learner:
 
     def _resume(self) -> Guide | None:
         """This learner's latest checkpoint into its parts; the guide it held. A restored learner is a new
-        incarnation: its env steps count from 0, and `resumed_at` tells the chief from which t its
+        incarnation: its env steps count from 0, and `resume_point` tells the chief from which t its
         predecessors' steps run."""
         if (state := learner_checkpoint.load(self.cfg)) is None:
             return None
         g = learner_checkpoint.restore(state, self.core, self.experience, self.evals)
-        self.resumed_at = self.core.t
+        self.resume_point = (self.core.t, *state["writer"])
         log.info("resumed from its checkpoint at t = %d", self.core.t)
         return g
 
@@ -237,7 +239,8 @@ class Learner:
         """t = kM: phi^i's snapshot and the period's statistics; the report, and with the barrier the wait
         for guide k (docs/design.md, "The period protocol")."""
         report = self.core.period_end(k, self.incarnation)
-        self._publish_stats()
+        if (stats := self.core.train_stats(self.incarnation, self.rates.updates_per_s)) is not None:
+            self.links.stats.put(stats.encode())  # the means of the update's values since the last ones
         if report is None:
             return
         payload = report.encode()
@@ -245,18 +248,25 @@ class Learner:
         if self.cfg.barrier:
             t0 = time.monotonic()
             self.phase = "wait"
-            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=self.status.maybe,
+            self.guides.wait_for(k, self.cfg.barrier_timeout, tick=self.report,
                                  resend=lambda: self.links.report.put(payload))
             self.phase = "run"
             self.barrier_s += time.monotonic() - t0
             self._apply_newest()
 
     # --- status ----------------------------------------------------------------------------------
-    def _publish_stats(self) -> None:
-        """The means of the update's values since the last call (nothing if no update ran)."""
-        stats = self.core.train_stats(self.incarnation, self.rates.updates_per_s)
-        if stats is not None:
-            self.links.stats.put(stats.encode())
+    def report(self, force: bool = False) -> None:
+        """The step account as it changes (learner/steps.py), the status every --status-period s; both, and
+        the evaluations, again to a chief back from a restart or a lapse (it may lack them)."""
+        if self.guides.chief_came_back():
+            self.steps.unack()
+            if self.evals is not None:
+                self.evals.publish_again()
+        self.status.maybe(force)  # first: it publishes the evaluations finished, which the account counts
+        held = self.experience.predecessor or ("", -1)
+        self.steps.note(self.core.account(self.phase == "done", self.experience.transitions_sent,
+                                          self.resume_point, held))
+        self.steps.maybe()
 
     def _send_status(self) -> None:
         """The status message; results of finished evaluations are published on the way."""
@@ -266,11 +276,9 @@ class Learner:
         xp, g = self.experience, self.guides
         rejected = {**g.rejects.counts, **self.rejects.counts, **xp.rejects.counts,
                     **{f"sample/{k}": n for k, n in self.sampler.rejects.counts.items()}}
-        held = xp.predecessor or ("", -1)
         self.links.status.put(self.core.status(
             self.phase, self.incarnation, updates_per_s=self.rates.updates_per_s, steps_per_s=self.rates.steps_per_s,
-            transitions_sent=xp.transitions_sent, rejected=rejected, resumed_at=self.resumed_at,
-            held_incarnation=held[0], held_t=held[1]).encode())
+            transitions_sent=xp.transitions_sent, rejected=rejected).encode())
 
     def mean_update_rate(self) -> float:
         return self.core.stats.rate(self.algo.updates)
@@ -279,7 +287,7 @@ class Learner:
     def save(self) -> None:
         """This learner's checkpoint, at its current time step (learner/checkpoint.py)."""
         t0 = time.monotonic()
-        learner_checkpoint.save(self.cfg, self.core, self.experience, self.evals)
+        learner_checkpoint.save(self.cfg, self.core, self.experience, self.evals, self.incarnation)
         log.info("checkpoint at t = %d in %.2f s", self.core.t, time.monotonic() - t0)
 
     def _time_step(self, obs):
@@ -296,11 +304,7 @@ class Learner:
         if t % cfg.checkpoint_steps == 0 or t == cfg.first_period * cfg.period:
             self.save()
         self.guides.check_chief()
-        if self.guides.chief_returns != self._chief_returns_seen:
-            self._chief_returns_seen = self.guides.chief_returns
-            if self.evals is not None:
-                self.evals.publish_again()
-        self.status.maybe()
+        self.report()
         return obs
 
     def run(self, stop: threading.Event) -> None:
@@ -326,7 +330,7 @@ class Learner:
                     return
                 core.end_of_share(wait=cfg.peer_timeout)  # every evaluation owed is published before "done"
                 self.phase = "done"
-                self.status.maybe(force=True)
+                self.report(force=True)
                 if not self._more_to_do():
                     return
                 said(log, "t_stop_moved", "t_stop moved to {t_stop}: going on from {t}", t_stop=core.t_stop, t=core.t)
@@ -342,7 +346,7 @@ class Learner:
         nudged = [time.monotonic()]
 
         def tick() -> None:
-            self.status.maybe()
+            self.report()
             if time.monotonic() - nudged[0] >= NUDGE_S:  # a guide lost in a lapse of the link
                 nudged[0] = time.monotonic()
                 g.ask_current()
@@ -358,12 +362,6 @@ class Learner:
         return core.t < core.t_stop
 
     def close(self) -> None:
-        self.experience.close()
-        self.guides.close()
-        self.shared.close()
-        self.links.close()
-        if self.envproc is not None:
-            self.envproc.close()
-        self.parts.close()
-        if self.evals is not None:
-            self.evals.close()
+        for part in (self.experience, self.guides, self.shared, self.links, self.envproc, self.parts, self.evals):
+            if part is not None:
+                part.close()

@@ -31,10 +31,13 @@ def folder_of(cfg: LearnerConfig) -> Path:
     return cfg.run_path() / "checkpoints" / f"learner{cfg.id}"
 
 
-def save(cfg: LearnerConfig, core: LearnerCore, experience: Experience, evals: Evaluations | None) -> Path:
-    """Learner i's checkpoint at its current time step (taken at a period end, after its guide)."""
+def save(cfg: LearnerConfig, core: LearnerCore, experience: Experience, evals: Evaluations | None,
+         incarnation: str) -> Path:
+    """Learner i's checkpoint at its current time step (taken at a period end, after its guide), with the
+    process that wrote it and the t it began at: the successor tells the chief whose steps it vouches for."""
     state = {
         **core.state_dict(),
+        "writer": [incarnation, core.t - core.d.env_steps],
         "guide": core.guide.encode() if core.guide is not None else None,
         "experience": experience.state_dict(),
         "evaluations": evals.state_dict() if evals is not None else None,

@@ -25,6 +25,7 @@ from learner.envs import action_scale, env_dims, make_env
 from learner.evaluator import Evaluations
 from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
+from learner.steps import Account
 from learner.stops import NoBatchYet
 from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
 from proto.events import said
@@ -342,9 +343,16 @@ class LearnerCore:
                              updates=self.algo.updates, last_reward=self.d.books.last_reward,
                              guide_period=self.guide.period if self.guide is not None else -1,
                              last_eval=evals.last if evals else None, evals=evals.published if evals else 0,
-                             eval_index=evals.published_index if evals else 0,
                              update_s=self.stats.update_s, phase=phase, incarnation=incarnation,
                              **{"updates_per_s": 0.0, "steps_per_s": 0.0, "transitions_sent": self.d.env_steps, **more})
+
+    def account(self, done: bool, transitions_sent: int, resumed: tuple[int, str, int] = (-1, "", -1),
+                held: tuple[str, int] = ("", -1)) -> Account:
+        """What its Steps say now (learner/steps.py); `resumed` (its checkpoint's t, writer and the t the
+        writer began at), `held`: a resumed process's."""
+        evals = self.evals
+        return Account(self.t, self.d.env_steps, transitions_sent, evals.published_index if evals else 0,
+                       evals.begins_after if evals else 0, done, *resumed, *held)
 
     def train_stats(self, incarnation: str, updates_per_s: float = 0.0) -> TrainStats | None:
         """The means of the update's values since the last call (None if no update ran)."""

@@ -21,7 +21,6 @@ from proto.events import said
 from proto.waiting import until
 
 log = logging.getLogger("learner")
-RESEND_EVALS = 4
 
 
 @dataclass
@@ -170,13 +169,14 @@ class Evaluations:
         self.index = 0
         self.published = 0
         self.published_index = 0  # the newest index published, by this process or a predecessor it resumed
+        self.begins_after = 0  # this process publishes the indices after this one, in order (`resume`)
         self.last: float | None = None  # the last published mean return
         self._jobs: dict[int, EvalJob] = {}  # evaluations in flight: their phi travels with the result
-        # The last results sent: published again when the chief comes back (what it missed while it was
-        # gone would leave a gap in the curve; it ignores what it already has).
-        self._recent: collections.deque[bytes] = collections.deque(maxlen=RESEND_EVALS)
+        # The results sent that the chief has not acknowledged (EvalAck: it holds them for good), by index:
+        # published again when the chief comes back, whatever it missed while it was gone or lost in a crash.
+        self.unacked: dict[int, bytes] = {}
         self.process = process
-        self._restored: tuple[list[EvalJob], list[bytes]] = ([], [])  # load_state_dict's, until resume()
+        self._restored: tuple[list[EvalJob], list[tuple[int, bytes]]] = ([], [])  # load_state_dict's, until resume()
 
     def publish(self, done: EvalDone) -> None:
         from proto import EvalResult
@@ -187,7 +187,7 @@ class Evaluations:
                              mean_return=mean, returns=done.returns, params=job.params if job else {},
                              seed=job.seed if job else 0).encode()
         self.publisher.put(payload)
-        self._recent.append(payload)
+        self.unacked[done.index] = payload
         self.last = mean
         self.published += 1
         self.published_index = max(self.published_index, done.index)
@@ -195,11 +195,15 @@ class Evaluations:
                  len(done.returns))
 
     def publish_again(self) -> None:
-        """The chief is back after it was gone: the last results again."""
-        for payload in self._recent:
+        """The chief is back after it was gone: every result it has not acknowledged, again."""
+        for _, payload in sorted(self.unacked.items()):  # in index order, as the chief's rows go
             self.publisher.put(payload)
-        if self._recent:
-            log.info("the chief is back: sent the last %d evaluation results again", len(self._recent))
+        if self.unacked:
+            log.info("the chief is back: sent %d evaluation results again", len(self.unacked))
+
+    def on_ack(self, ack) -> None:
+        """The chief's EvalAck (on Zenoh's thread): that result is safe."""
+        self.unacked.pop(ack.index, None)
 
     def state_dict(self) -> dict:
         """What a checkpoint keeps: the counters, the evaluations in flight (their phi and seeds: a
@@ -207,23 +211,24 @@ class Evaluations:
         (the chief may have stopped before it wrote their row)."""
         return {"index": self.index, "last": self.last, "in_flight": [dataclasses.asdict(j) for j in
                                                                         self._jobs.values()],
-                "recent": list(self._recent), "published_index": self.published_index}
+                "unacked": list(self.unacked.items()), "published_index": self.published_index}
 
     def load_state_dict(self, state: dict) -> None:
 
         self.index, self.last = state["index"], state["last"]
-        recent = list(state["recent"])
-        self._restored = ([EvalJob(**j) for j in state["in_flight"]], recent)
+        self._restored = ([EvalJob(**j) for j in state["in_flight"]], [(int(k), v) for k, v in state["unacked"]])
         self.published_index = state["published_index"]
 
     def resume(self) -> None:
-        """A restored learner, once its chief is there: the last results again and the evaluations that
-        were in flight at the checkpoint, of the same phi and seeds (the chief ignores indices it has)."""
-        jobs, recent = self._restored
+        """A restored learner, once its chief is there: the results its checkpoint had not seen
+        acknowledged, again, and the evaluations that were in flight at the checkpoint, of the same phi and
+        seeds (the chief ignores indices it has)."""
+        jobs, unacked = self._restored
         self._restored = ([], [])
-        for payload in recent:
+        self.begins_after = min([j.index for j in jobs], default=self.index + 1) - 1
+        for index, payload in sorted(unacked):
             self.publisher.put(payload)
-            self._recent.append(payload)
+            self.unacked[index] = payload
         for job in jobs:
             said(log, "eval_in_flight", "evaluation {index} of t = {t} was in flight at the checkpoint: evaluating it "
                  "again", index=job.index, t=job.t)

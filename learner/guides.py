@@ -1,4 +1,5 @@
-"""What a learner hears from its chief: guides, the exit message, and whether the chief is alive.
+"""What a learner hears from its chief: guides, the exit message, the acknowledgements of its step
+account, and whether the chief is alive.
 
 Guide k = (k, b, beta, phi^b, t_stop) arrives on a Zenoh thread; the callback only checks and hands it
 over under a condition, and the time-step loop takes the newest one between time steps (`take`), or
@@ -15,7 +16,7 @@ from collections.abc import Callable
 import zenoh
 
 from learner.stops import PeerLost
-from proto import Control, Guide, Keys, RejectCounter, layout_mismatch
+from proto import Control, EvalAck, Guide, Keys, RejectCounter, StepsAck, layout_mismatch
 from proto.transport import token_present
 from proto.waiting import condition_pause, until
 
@@ -41,6 +42,7 @@ class GuideInbox:
         self.stop = stop  # a signal: every wait here ends within POLL_S s
         self._chief_lost_at: float | None = None
         self.chief_returns = 0  # how often the chief came back after it was gone (a restart, a lapse)
+        self._returns_seen = 0
         self._asked_at = 0.0
         self.decls = [
             session.declare_subscriber(keys.guide, self._on_guide),
@@ -89,7 +91,26 @@ class GuideInbox:
             with self.cond:
                 self.cond.notify_all()
 
+    def on_acks(self, i: int, steps: Callable[[StepsAck], None], evals: Callable[[EvalAck], None] | None) -> None:
+        """Hand learner i's acknowledgements, of its Steps (learner/steps.py) and of its evaluation results
+        (learner/evaluator.py), to those who wait for them, on Zenoh's thread."""
+        def taker(kind: type, take: Callable) -> Callable[[zenoh.Sample], None]:
+            def on(sample: zenoh.Sample) -> None:
+                ack = self.rejects.decode(kind, sample.payload.to_bytes(), str(sample.key_expr))
+                if ack is not None and ack.learner == i:
+                    take(ack)
+            return on
+
+        self.decls.append(self.session.declare_subscriber(self.keys.steps_ack(i), taker(StepsAck, steps)))
+        if evals is not None:
+            self.decls.append(self.session.declare_subscriber(self.keys.eval_ack(i), taker(EvalAck, evals)))
+
     # --- for the time-step loop ------------------------------------------------------------------
+    def chief_came_back(self) -> bool:
+        """True once for each return of the chief (a restart, a lapse of the link) since the last call."""
+        seen, self._returns_seen = self._returns_seen, self.chief_returns
+        return seen != self.chief_returns
+
     def check_chief(self) -> None:
         """Raise PeerLost once the chief has been gone for --peer-timeout s. While it seems gone, ask
         the network about once a second: after a lapse of this learner's own link the router reports

@@ -9,6 +9,7 @@ from proto.messages import (
     Control,
     DistanceReport,
     EpisodeReward,
+    EvalAck,
     EvalResult,
     Guide,
     LearnerRow,
@@ -18,6 +19,8 @@ from proto.messages import (
     RunIdentity,
     SampleReply,
     SampleRequest,
+    Steps,
+    StepsAck,
     TrainStats,
     Transitions,
 )
@@ -26,9 +29,9 @@ IS_IPE_PROTO = True  # lets a test tell this package from the third-party `proto
 
 __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
-    "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalResult",
+    "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalAck", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
-    "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "TrainStats", "Transitions",
+    "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "Steps", "StepsAck", "TrainStats", "Transitions",
     "layout_mismatch",
     "params_digest",
     "IS_IPE_PROTO", "policyfile",

@@ -17,7 +17,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar
 import msgspec
 import numpy as np
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """2: msgspec Structs; unknown fields refused; the legacy `transition` message gone (1: until then)."""
 FLOAT_MAX = float(np.finfo(np.float32).max)
 # Every number of the protocol fits a float32: D stores transitions as float32, where a reward of 1e300
@@ -99,7 +99,7 @@ class Message(msgspec.Struct, tag_field="kind", kw_only=True, forbid_unknown_fie
     """Base of every wire message: `encode()` to bytes, `decode(bytes)` back, checked."""
 
     KIND: ClassVar[str] = ""  # the message's tag, its "kind" on the wire (set below each definition)
-    v: Literal[2] = 2  # SCHEMA_VERSION
+    v: Literal[3] = 3  # SCHEMA_VERSION
 
     def encode(self) -> bytes:
         return _ENCODER.encode(self)

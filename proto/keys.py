@@ -42,6 +42,10 @@ class Keys:
     def learner_status(self, i: int | str = "*") -> str:
         return f"{self.prefix}/learner/{i}/status"
 
+    def steps(self, i: int | str = "*") -> str:
+        """Its step accounting (Steps), acknowledged on `steps_ack(i)`."""
+        return f"{self.prefix}/learner/{i}/steps"
+
     def train_stats(self, i: int | str = "*") -> str:
         return f"{self.prefix}/learner/{i}/stats"
 
@@ -61,6 +65,12 @@ class Keys:
     @property
     def chief_status(self) -> str:
         return f"{self.prefix}/chief/status"
+
+    def eval_ack(self, i: int | str) -> str:
+        return f"{self.prefix}/chief/eval_ack/{i}"
+
+    def steps_ack(self, i: int | str) -> str:
+        return f"{self.prefix}/chief/steps_ack/{i}"
 
     @property
     def control(self) -> str:

@@ -1,7 +1,7 @@
 """The run's messages, one definition each: a msgspec Struct whose types say what a field may hold, and
 where types cannot say it, its `check()` (proto/codec.py decodes them; proto/README.md describes them).
 
-Every message is a msgpack map {"kind": KIND, "v": 2, <field>: <value>, ...}; arrays travel as
+Every message is a msgpack map {"kind": KIND, "v": 3, <field>: <value>, ...}; arrays travel as
 {"dtype", "shape", "data"}. The rows of D have one layout, proto/rows.py's.
 """
 
@@ -144,7 +144,8 @@ class EvalResult(Message, tag="eval"):
 
 
 class LearnerStatus(Message, tag="learner_status"):
-    """Periodic status of one learner: what the watcher shows."""
+    """Periodic status of one learner: what the watcher shows. Nothing of the run's accounting (the
+    budget, t_stop, the curve) reads it: that is `Steps`."""
 
     learner: int
     t: int
@@ -160,24 +161,74 @@ class LearnerStatus(Message, tag="learner_status"):
     phase: Text = "run"
     """'wait' (at the barrier or start), 'run', 'done'."""
     incarnation: Text = ""
-    """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
     rejected: Counts = msgspec.field(default_factory=dict)
     """Malformed messages this learner dropped, per kind."""
     evals: int = 0
     """Evaluation results this process has published (results sent again not counted)."""
-    eval_index: int = 0
+    update_s: Finite = 0.0
+    """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
+
+
+Seq = Annotated[int, msgspec.Meta(ge=1)]
+
+
+class Steps(Message, tag="steps"):
+    """One learner process's step accounting (docs/design.md, "Accounting"): what the budget, t_stop and
+    the curve's environment steps are worked out from. Each is the whole of it, not a change: a later
+    `seq` of one incarnation replaces an earlier one, so a duplicate or a late one changes nothing. Sent
+    when it changes (at once for a change of phase, evaluation or resume point; at most every
+    --status-period s while only t moves) and again until the chief's `StepsAck` of its seq arrives."""
+
+    learner: int
+    incarnation: Text
+    """Random id of the learner process: a restarted learner's steps add to its predecessor's."""
+    seq: Seq
+    born: Finite
+    """When this process started (wall clock, s since the epoch): of a learner's processes, the one born
+    last is the one that runs now. The learners' hosts must agree on the time to within a restart (NTP)."""
+    t: int
+    env_steps: Count
+    """Environment steps this process has taken (it starts at 0, at whatever t it starts)."""
+    transitions_sent: Count
+    eval_index: Count = 0
     """The index of the newest evaluation result this learner has published (0: none), kept across its
     restarts. Results go out in index order: a chief that holds this one holds every one it announces, and
     waits for it before it writes the curve's last rows."""
-    update_s: Finite = 0.0
-    """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
+    eval_from: Count = 0
+    """This process publishes the evaluations after this index, in index order (those up to it are its
+    predecessors' or nobody's): a row waits for each of them."""
+    done: bool = False
+    """At its t_stop, its evaluations published: it waits for the chief's word."""
     resumed_at: int = -1
-    """The t of the checkpoint this process went on from (-1: none): its predecessors took every step up to
-    it, also those the chief had not heard of when they ended."""
+    """The t of the checkpoint this process went on from (-1: none)."""
+    resumed_from: Text = ""
+    resumed_from_start: int = -1
+    """The incarnation that wrote that checkpoint, and the t it began at: it took every step from there up
+    to `resumed_at`, also those the chief had not heard of when it ended."""
     held_incarnation: Text = ""
     held_t: int = -1
     """A resumed process: the incarnation of this learner whose transitions D held last when it resumed
     (before it sent any), and the last t of it there (-1: none). That one took every step up to it."""
+
+    def check(self) -> None:
+        if self.t < self.env_steps:
+            raise DecodeError(self.KIND, f"env_steps {self.env_steps} above t {self.t}")
+
+
+class EvalAck(Message, tag="eval_ack"):
+    """The chief holds learner `learner`'s evaluation result `index` for good (in curve.csv or in its
+    checkpoint): the learner stops keeping it to send again."""
+
+    learner: int
+    index: Count
+
+
+class StepsAck(Message, tag="steps_ack"):
+    """The chief has learner `learner`'s `Steps` of `incarnation` up to `seq`: it stops sending them."""
+
+    learner: int
+    incarnation: Text
+    seq: Seq
 
 
 class TrainStats(Message, tag="train_stats"):

@@ -77,7 +77,7 @@ def test_killing_each_role_in_turn_the_run_still_spends_its_budget(tmp_path, end
     assert events(folder, "chief", "resumed")
     assert events(folder, "learner1", "resumed")
     # Before its first transition it asked the server how far D holds its predecessor's: the chief counts
-    # that one's steps up to there, those after its last status included (LearnerStatus.held_t).
+    # that one's steps up to there, those after its last status included (Steps.held_t).
     assert events(folder, "learner1", "held")
     assert events(folder, "replay", "resumed_snapshot")
     # The loss bound: none. What the killed server had taken after its last snapshot, the learners still

@@ -53,10 +53,14 @@ def test_a_checkpoint_of_another_protocol_version_is_refused_by_name(tmp_path):
     format in its marker, is refused with its version named, not half read."""
     folder = checkpoint.save(tmp_path / "ck", {"a.txt": _write("one")}, {"t": 1}, "d1")
     marker = json.loads((folder / checkpoint.MARKER).read_text())
-    assert marker["format"] == checkpoint.FORMAT == 2
+    assert marker["format"] == checkpoint.FORMAT == 3
     del marker["format"]
     (folder / checkpoint.MARKER).write_text(json.dumps(marker))
-    with pytest.raises(checkpoint.CheckpointError, match="format 1 .protocol version 1.; this version reads format 2"):
+    with pytest.raises(checkpoint.CheckpointError, match="format 1 .protocol version 1.; this version reads format 3"):
+        checkpoint.load_marker(folder, "d1")
+    marker["format"] = 2  # version 2: the step accounting rode on the learners' statuses
+    (folder / checkpoint.MARKER).write_text(json.dumps(marker))
+    with pytest.raises(checkpoint.CheckpointError, match="format 2 .protocol version 2.; this version reads format 3"):
         checkpoint.load_marker(folder, "d1")
 
 

@@ -226,16 +226,16 @@ def test_a_learner_resumed_from_its_checkpoint_adds_the_steps_its_predecessor_to
     v = LearnerView(recent=collections.deque(maxlen=10))
     v.count("old", 433, 433)  # the last the chief heard of the first process
     v.count("new", 0, 439)  # its successor went on from its checkpoint at t = 439
-    v.resumed("new", 439)
+    v.resumed("new", 439, "old", 0)
     v.count("new", 161, 600)
     assert v.env_steps == 600 and v.steps_at(600, "new") == 600
-    v.resumed("new", 439)  # once
+    v.resumed("new", 439, "old", 0)  # once
     assert v.env_steps == 600
     # A successor that went on from an older checkpoint redoes steps: they count as steps taken again.
     w = LearnerView(recent=collections.deque(maxlen=10))
     w.count("old", 433, 433)
     w.count("new", 0, 400)
-    w.resumed("new", 400)
+    w.resumed("new", 400, "old", 0)
     w.count("new", 200, 600)
     assert w.env_steps == 633
 
@@ -247,12 +247,12 @@ def test_the_steps_d_holds_of_a_killed_learner_past_the_chief_last_word_count_on
 
     # A's last status was at t = 433; it took 12 steps more (to t = 445, all in D) and was killed. Its
     # successor B went on from A's checkpoint at t = 400 and, before its first transition, heard from
-    # the server that D holds A's up to t = 445 (LearnerStatus.held_t).
+    # the server that D holds A's up to t = 445 (Steps.held_t).
     v = LearnerView(recent=collections.deque(maxlen=10))
     v.count("A", 433, 433)
     v.sent["A"] = 433
     v.count("B", 0, 400)
-    v.resumed("B", 400)
+    v.resumed("B", 400, "A", 0)
     assert v.env_steps == 433 and v.promised() == 400
     v.held("A", 445)
     assert v.env_steps == 445 and v.promised() == 445
@@ -266,7 +266,7 @@ def test_the_steps_d_holds_of_a_killed_learner_past_the_chief_last_word_count_on
     w.count("A", 433, 433)
     w.sent["A"] = 433
     w.count("B", 0, 400)
-    w.resumed("B", 400)
+    w.resumed("B", 400, "A", 0)
     w.held("A", 390)
     assert w.env_steps == 433 and w.promised() == 400
     # An incarnation the chief never heard of has no start to count from.
@@ -286,11 +286,11 @@ def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_c
     v.count("A", 53169, 53169)
     v.sent["A"] = 53169
     v.count("B", 71512 - 53169, 71512)
-    v.resumed("B", 53169)
+    v.resumed("B", 53169, "A", 0)
     v.sent["B"] = 71512 - 53169
     assert v.promised() == 71512  # nothing rewound yet: every transition sent is owed
     v.count("C", 0, 70000)
-    v.resumed("C", 70000)
+    v.resumed("C", 70000, "B", 53169)
     v.count("C", 30000, 100000)
     v.sent["C"] = 30000  # new transitions only: the resent ones are B's
     # B's 1,512 transitions from t = 70000 on are taken again by C: D owes one per time step, 100000.
@@ -304,10 +304,10 @@ def test_the_transitions_promised_to_d_stop_where_a_successor_went_on_from_its_c
     w.count("A", 500, 500)
     w.sent["A"] = 500
     w.count("B", 300, 700)
-    w.resumed("B", 400)
+    w.resumed("B", 400, "A", 0)
     w.sent["B"] = 300
     w.count("C", 0, 350)
-    w.resumed("C", 350)  # A's to 349 stand; B (from 400) is redone entirely
+    w.resumed("C", 350, "A", 0)  # A's to 349 stand; B (from 400) is redone entirely
     w.sent["C"] = 0
     assert w.caps == {"A": 350, "B": 0} and w.promised() == 350
 
@@ -333,7 +333,7 @@ def test_an_incarnation_killed_before_any_checkpoint_owes_what_it_sent(a_took, a
     v.count("B", b_took, b_took)
     v.sent["B"] = b_took - 5
     v.count("C", 0, 2000)
-    v.resumed("C", 2000)
+    v.resumed("C", 2000, "B", 0)
     v.held("B", b_held)
     assert v.caps == {"A": a_sent, "B": b_held} and v.steps == {"A": a_took, "B": b_held, "C": 0}
     v.count("C", c_took, 2000 + c_took)
@@ -354,10 +354,10 @@ def test_a_restored_chief_keeps_what_d_owes_of_incarnations_a_successor_went_on_
     v.sent["A"] = 433
     v.count("B", 100, 500)
     v.sent["B"] = 100
-    v.resumed("B", 400)
+    v.resumed("B", 400, "A", 0)
     assert v.promised() == 500
     w = LearnerView(recent=collections.deque(maxlen=10))
     w.load_state_dict(json.loads(json.dumps(v.state_dict())))  # as the checkpoint's state.json holds it
     assert w.caps == {"A": 400} and w.promised() == 500
-    w.resumed("B", 400)  # credited already: nothing changes
+    w.resumed("B", 400, "A", 0)  # credited already: nothing changes
     assert w.promised() == 500 and w.newest == "B"

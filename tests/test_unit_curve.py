@@ -6,12 +6,16 @@ results again, which its count of results published leaves out."""
 
 from __future__ import annotations
 
+import itertools
 import json
+
+import msgspec
+import pytest
 
 from chief.curve import Curve
 from chief.learners import Learners
 from chief.records import RunRecords
-from proto import EvalResult, LearnerStatus
+from proto import DecodeError, EvalResult, Steps
 
 
 class _Alive:
@@ -36,13 +40,17 @@ def _curve(tmp_path, n: int = 1) -> tuple[Curve, Learners, RunRecords]:
     return Curve(learners, set(range(n)), records), learners, records
 
 
+_SEQ = itertools.count(1)
+
+
 def _status(i: int, t: int, phase: str, evals: int, eval_index: int, inc: str = "a",
-            env_steps: int | None = None) -> LearnerStatus:
-    """`env_steps`: the incarnation's own steps (t when it began at t = 0)."""
+            env_steps: int | None = None, eval_from: int = 0) -> Steps:
+    """Learner i's step account as its sender would send it next (seq rising). `evals`: what the status
+    of the same instant would say it published itself (not part of the account). `env_steps`: the
+    incarnation's own steps (t when it began at t = 0)."""
     steps = t if env_steps is None else env_steps
-    return LearnerStatus(learner=i, t=t, env_steps=steps, episodes=0, updates=0, updates_per_s=0.0,
-                         steps_per_s=0.0, transitions_sent=steps, guide_period=-1, phase=phase, incarnation=inc,
-                         evals=evals, eval_index=eval_index)
+    return Steps(learner=i, incarnation=inc, seq=next(_SEQ), born=0.0, t=t, env_steps=steps, transitions_sent=steps,
+                 eval_index=eval_index, eval_from=eval_from, done=phase == "done")
 
 
 def _eval(i: int, index: int, mean: float, t: int | None = None) -> EvalResult:
@@ -59,7 +67,7 @@ def test_a_final_status_ahead_of_its_evaluation_holds_the_last_row(tmp_path):
     for k in (1, 2, 3):
         curve.add(0, _eval(0, k, 10.0 * k))
     # "done" with evaluation 4 published, its result not here yet: the chief waits for it.
-    learners.status(0, _status(0, 1200, "done", evals=4, eval_index=4))
+    learners.steps(0, _status(0, 1200, "done", evals=4, eval_index=4))
     curve.write()
     assert [r[0] for r in _rows(tmp_path)] == ["1", "2", "3"]
     assert curve.owed() == 1
@@ -75,7 +83,7 @@ def test_a_restored_learners_results_sent_again_do_not_stand_for_a_new_one(tmp_p
     curve, learners, records = _curve(tmp_path)
     for k in (1, 2, 3):
         curve.add(0, _eval(0, k, 10.0 * k))
-    learners.status(0, _status(0, 1200, "done", evals=3, eval_index=4))
+    learners.steps(0, _status(0, 1200, "done", evals=3, eval_index=4))
     assert curve.owed() == 1  # a count would say 3 of 3 are here
     curve.write()
     assert len(_rows(tmp_path)) == 3
@@ -90,7 +98,7 @@ def test_a_restored_chief_counts_the_rows_it_wrote_as_held(tmp_path):
     curve, learners, records = _curve(tmp_path)
     curve.resume([["1", "300", "10.0", "10.0"], ["2", "600", "20.0", "20.0"], ["3", "900", "30.0", "30.0"]])
     learners.view[0].evals = {1: 10.0, 2: 20.0, 3: 30.0}  # as its checkpoint restored them
-    learners.status(0, _status(0, 1200, "done", evals=1, eval_index=4))
+    learners.steps(0, _status(0, 1200, "done", evals=1, eval_index=4))
     assert curve.owed() == 1
     curve.add(0, _eval(0, 3, 30.0))
     curve.write()
@@ -105,14 +113,14 @@ def test_a_restored_chief_counts_the_rows_it_wrote_as_held(tmp_path):
 def test_a_row_waits_for_every_live_learner_and_not_for_one_past_it(tmp_path):
     curve, learners, records = _curve(tmp_path, n=2)
     curve.add(0, _eval(0, 1, 5.0))
-    learners.status(0, _status(0, 300, "run", evals=1, eval_index=1))
-    learners.status(1, _status(1, 200, "run", evals=0, eval_index=0))
+    learners.steps(0, _status(0, 300, "run", evals=1, eval_index=1))
+    learners.steps(1, _status(1, 200, "run", evals=0, eval_index=0))
     curve.write()
     assert _rows(tmp_path) == []  # learner 1 is alive and short of evaluation 1
     curve.add(1, _eval(1, 2, 7.0))  # learner 1 went past 1 (it joined late): row 1 goes without it,
     curve.write()
     assert _rows(tmp_path) == []  # once its status says it is past row 1's t = 300 too
-    learners.status(1, _status(1, 600, "run", evals=1, eval_index=2, env_steps=200))
+    learners.steps(1, _status(1, 600, "run", evals=1, eval_index=2, env_steps=200))
     curve.write()
     assert [r[0] for r in _rows(tmp_path)] == ["1"]
     assert _rows(tmp_path)[0][3:] == ["5.0", ""]
@@ -123,13 +131,15 @@ def test_a_row_waits_for_every_live_learner_and_not_for_one_past_it(tmp_path):
     assert [r[0] for r in _rows(tmp_path)] == ["1", "2"]
 
 
-def test_a_hostile_index_in_a_status_costs_nothing(tmp_path):
+def test_a_hostile_index_in_an_account_costs_nothing(tmp_path):
     curve, learners, _ = _curve(tmp_path)
     curve.add(0, _eval(0, 1, 5.0))
-    learners.status(0, _status(0, 300, "done", evals=1, eval_index=10**18))
+    learners.steps(0, _status(0, 300, "done", evals=1, eval_index=10**18))
     assert curve.owed() == 10**18 - 1  # counted, not enumerated
-    learners.status(0, _status(0, 300, "done", evals=1, eval_index=-7))
+    learners.steps(0, _status(0, 300, "done", evals=1, eval_index=0))
     assert curve.owed() == 0
+    with pytest.raises(DecodeError, match="eval_index"):  # below 0: refused on the wire
+        Steps.decode(msgspec.msgpack.encode({**msgspec.to_builtins(_status(0, 300, "done", 1, 0)), "eval_index": -7}))
 
 
 def test_a_row_waits_until_every_live_learner_has_said_how_far_it_is(tmp_path):
@@ -140,10 +150,10 @@ def test_a_row_waits_until_every_live_learner_has_said_how_far_it_is(tmp_path):
     curve.add(1, _eval(1, 1, 6.0))
     curve.write()
     assert _rows(tmp_path) == []
-    learners.status(0, _status(0, 400, "run", evals=1, eval_index=1))
+    learners.steps(0, _status(0, 400, "run", evals=1, eval_index=1))
     curve.write()
     assert _rows(tmp_path) == []  # learner 1 not heard yet
-    learners.status(1, _status(1, 400, "run", evals=1, eval_index=1))
+    learners.steps(1, _status(1, 400, "run", evals=1, eval_index=1))
     curve.write()
     records.close()
     assert _rows(tmp_path) == [["1", "600", "6.0", "5.0", "6.0"]]  # both at t = 300 of their counts
@@ -154,12 +164,12 @@ def test_a_chief_restored_from_the_save_before_its_rows_counts_no_fewer_steps_th
     # counts them. A chief killed then and restored from a checkpoint older than row 1 would not know c0
     # and write row 2 with fewer steps than row 1 (seen in the seeded chaos test: 3425, then 3334).
     curve, learners, records = _curve(tmp_path, n=2)
-    learners.status(0, _status(0, 0, "run", 0, 0))
-    learners.status(1, _status(1, 0, "run", 0, 0, inc="c0"))
+    learners.steps(0, _status(0, 0, "run", 0, 0))
+    learners.steps(1, _status(1, 0, "run", 0, 0, inc="c0"))
     at_start = json.loads(json.dumps(learners.state_dict()))  # as the checkpoint writes it
-    learners.status(1, _status(1, 500, "run", 0, 0, inc="c0"))
+    learners.steps(1, _status(1, 500, "run", 0, 0, inc="c0"))
     learners.alive.ids = {0}
-    learners.status(0, _status(0, 600, "run", 1, 1))
+    learners.steps(0, _status(0, 600, "run", 1, 1))
     saved: list[dict] = []
     curve.write(before=lambda: saved.append(json.loads(json.dumps(learners.state_dict()))))
     assert saved == [] and _rows(tmp_path) == []  # no row ready: no save
@@ -175,7 +185,7 @@ def test_a_chief_restored_from_the_save_before_its_rows_counts_no_fewer_steps_th
         recs = RunRecords(tmp_path, 2, resume_at=0)
         c = Curve(again, {0, 1}, recs)
         c.resume([["1", "1100", "5.0", "5.0", ""]])
-        again.status(0, _status(0, 667, "run", 2, 2))
+        again.steps(0, _status(0, 667, "run", 2, 2))
         c.add(0, _eval(0, 2, 6.0, t=667))
         c.write()
         recs.close()
@@ -193,14 +203,15 @@ def test_a_row_waits_for_the_status_of_a_learner_that_took_the_runs_clock(tmp_pa
     # step of its own. Its evaluation came before its status after the jump: row 18 counted the 4000
     # time steps it jumped as steps taken (18762 env steps, then 17761 in row 19).
     curve, learners, records = _curve(tmp_path, n=2)
-    learners.status(0, _status(0, 6000, "run", evals=18, eval_index=18))
-    learners.status(1, _status(1, 2450, "run", evals=0, eval_index=0, inc="a"))
-    learners.status(1, _status(1, 2000, "run", evals=0, eval_index=0, inc="b", env_steps=0))
+    # Rows 1-17 are out (learner 0's processes publish after 17 here).
+    learners.steps(0, _status(0, 6000, "run", evals=18, eval_index=18, eval_from=17))
+    learners.steps(1, _status(1, 2450, "run", evals=0, eval_index=0, inc="a"))
+    learners.steps(1, _status(1, 2000, "run", evals=0, eval_index=0, inc="b", env_steps=0, eval_from=17))
     curve.add(0, _eval(0, 18, 5.0, t=6000))
     curve.add(1, _eval(1, 18, 6.0, t=6001))
     curve.write()
     assert _rows(tmp_path) == []  # b's last word is at t = 2000: where it began is not known yet
-    learners.status(1, _status(1, 6001, "run", evals=1, eval_index=18, inc="b", env_steps=1))
+    learners.steps(1, _status(1, 6001, "run", evals=1, eval_index=18, inc="b", env_steps=1, eval_from=17))
     curve.write()
     records.close()
     assert _rows(tmp_path) == [["18", str(6001 + 2450 + 1), "6.0", "5.0", "6.0"]]
@@ -209,21 +220,22 @@ def test_a_row_waits_for_the_status_of_a_learner_that_took_the_runs_clock(tmp_pa
 def test_a_restored_chief_writes_no_row_before_a_learner_it_waits_for_is_back(tmp_path):
     # Seen in the Slurm cancel test (eso, 2 learners): learner 1 was done with evaluations 1-6 and
     # learner 0 held at t = 110 when the job was cancelled. The restored chief got learner 1's results
-    # 3-6 again while learner 0 was not live yet, took it for gone and wrote rows 3-6 without it; rows 1
-    # and 2 followed, from learner 0 alone.
+    # again while learner 0 was not live yet, took it for gone and wrote rows without it; rows 1 and 2
+    # followed, from learner 0 alone. (Since results are kept until the chief acknowledges them, learner
+    # 1 sends all six again.)
     learners = Learners(2, 10, _Alive({1}))
     records = RunRecords(tmp_path, 2)
     awaited = {0}
     curve = Curve(learners, {0, 1}, records, awaited=lambda: set(awaited))
-    learners.status(0, _status(0, 110, "run", evals=0, eval_index=0))  # from the chief's checkpoint
-    learners.status(1, _status(1, 1500, "done", evals=6, eval_index=6))
-    for k in (3, 4, 5, 6):
+    learners.steps(0, _status(0, 110, "run", evals=0, eval_index=0))  # from the chief's checkpoint
+    learners.steps(1, _status(1, 1500, "done", evals=6, eval_index=6))
+    for k in range(1, 7):
         curve.add(1, _eval(1, k, 10.0 * k, t=250 * k))
     curve.write()
     assert _rows(tmp_path) == []  # learner 0 is awaited: rows 3-6 would go without its results
     learners.alive.ids = {0, 1}
     awaited.clear()
-    learners.status(0, _status(0, 250, "run", evals=1, eval_index=1, inc="b", env_steps=140))
+    learners.steps(0, _status(0, 250, "run", evals=1, eval_index=1, inc="b", env_steps=140))
     curve.add(0, _eval(0, 1, 2.0, t=250))
     curve.write()
     assert [r[0] for r in _rows(tmp_path)] == ["1"]
@@ -231,4 +243,4 @@ def test_a_restored_chief_writes_no_row_before_a_learner_it_waits_for_is_back(tm
     learners.alive.ids = {1}
     curve.write()
     records.close()
-    assert [r[0] for r in _rows(tmp_path)] == ["1", "3", "4", "5", "6"]
+    assert [r[0] for r in _rows(tmp_path)] == ["1", "2", "3", "4", "5", "6"]

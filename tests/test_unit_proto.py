@@ -21,6 +21,7 @@ from proto.messages import (
     Control,
     DistanceReport,
     EpisodeReward,
+    EvalAck,
     EvalResult,
     Guide,
     LearnerRow,
@@ -30,6 +31,8 @@ from proto.messages import (
     RunIdentity,
     SampleReply,
     SampleRequest,
+    Steps,
+    StepsAck,
     TrainStats,
     Transitions,
 )
@@ -90,6 +93,10 @@ def samples() -> list[Message]:
         TrainStats(learner=1, t=500, updates=2000, updates_per_s=150.5,
                    means={"loss/critic": 0.25, "loss/policy": -3.5, "q": 3.25, "ipe/distance": 0.04},
                    incarnation="abc"),
+        Steps(learner=2, incarnation="a1", seq=7, born=1.8e9, t=2300, env_steps=300, transitions_sent=290, eval_index=3,
+              done=True, resumed_at=2000, held_incarnation="a0", held_t=2100),
+        StepsAck(learner=2, incarnation="a1", seq=7),
+        EvalAck(learner=1, index=2),
     ]
 
 
@@ -114,7 +121,7 @@ def assert_same(a, b):
 def test_samples_cover_every_message_class():
     in_module = {c for c in Message.__subclasses__() if c.__module__ == pm.__name__}
     assert {type(m) for m in samples()} == in_module
-    assert len(in_module) == 14
+    assert len(in_module) == 17
     assert all(c.KIND == c.__struct_config__.tag for c in in_module)
 
 
@@ -133,7 +140,7 @@ def test_wire_layout():
     body = msgpack.unpackb(EpisodeReward(learner=0, t=1, episode=2, reward=3.0, length=4).encode(), raw=False)
     assert body == {"v": SCHEMA_VERSION, "kind": "episode", "learner": 0, "t": 1, "episode": 2, "reward": 3.0,
                     "length": 4}
-    assert SCHEMA_VERSION == 2
+    assert SCHEMA_VERSION == 3
     arr = msgpack.unpackb(group().encode(), raw=False)["truncated"]
     assert arr == {"dtype": "|b1", "shape": [5], "data": np.zeros(5, bool).tobytes()}
 

@@ -5,6 +5,7 @@ learner (section 3), the budget and t_stop. No process, no network, no torch."""
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import threading
@@ -29,11 +30,11 @@ from proto import (
     EpisodeReward,
     Guide,
     Keys,
-    LearnerStatus,
     PolicyReply,
     RejectCounter,
     ReplayStatus,
     RunConfig,
+    Steps,
 )
 from proto.transport import AliveSet
 
@@ -87,10 +88,13 @@ def learners_of(session: FakeSession, n: int, alive=None, recent_episodes: int =
     return ls
 
 
-def status(i: int, phase: str, t: int = 0, env_steps: int = 0) -> LearnerStatus:
-    return LearnerStatus(learner=i, t=t, env_steps=env_steps, episodes=0, updates=0, updates_per_s=0.0,
-                         steps_per_s=0.0, transitions_sent=env_steps, guide_period=0, phase=phase,
-                         incarnation=f"inc{i}")
+_SEQ = itertools.count(1)
+
+
+def status(i: int, phase: str, t: int = 0, env_steps: int = 0) -> Steps:
+    """Learner i's step account as its sender would send it next (seq rising: each is newer)."""
+    return Steps(learner=i, incarnation=f"inc{i}", seq=next(_SEQ), born=0.0, t=t, env_steps=env_steps,
+                 transitions_sent=env_steps, done=phase == "done")
 
 
 def report(i: int, k: int, distance: float, ref_period: int | None = None, env_steps: int | None = None):
@@ -245,8 +249,8 @@ def test_t_stop_at_a_period_end_shares_what_is_left_among_the_running_learners()
     # (t = 100) learners 0 and 3 report 100 steps each: 3000 - (100 + 150 + 40 + 100) = 2610 left,
     # 1305 each, so t_stop = 100 + 1305.
     h = Harness(n=4, alive=[0, 1, 3])
-    h.learners.status(1, status(1, "done", t=150, env_steps=150))
-    h.learners.status(2, status(2, "run", t=40, env_steps=40))
+    h.learners.steps(1, status(1, "done", t=150, env_steps=150))
+    h.learners.steps(2, status(2, "run", t=40, env_steps=40))
     h.reports(2, {0: 0.1, 3: 0.1})
     h.periods.end(2)
     assert h.guides[-1].t_stop == 2 * M + math.ceil((3000 - 390) / 2)
@@ -255,7 +259,7 @@ def test_t_stop_at_a_period_end_shares_what_is_left_among_the_running_learners()
 def test_t_stop_is_kept_when_no_learner_is_running():
     h = Harness(n=2)
     for i in range(2):
-        h.learners.status(i, status(i, "done", t=M, env_steps=M))
+        h.learners.steps(i, status(i, "done", t=M, env_steps=M))
     assert h.periods.add(0, report(0, 1, 0.1))
     h.periods.end(1)
     assert h.guides[-1].t_stop == 1000  # guide 0's
@@ -290,16 +294,16 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
         learners.view[i].ever_alive = True
     ns = chief_ns(learners, cfg, [])
     assert not ns.core.finished()  # live learners without a status count as running
-    learners.status(0, status(0, "done", t=1500, env_steps=1500))
-    learners.status(1, status(1, "wait", t=1450, env_steps=1450))
+    learners.steps(0, status(0, "done", t=1500, env_steps=1500))
+    learners.steps(1, status(1, "wait", t=1450, env_steps=1450))
     assert not ns.core.finished()  # "wait" is running too
     learners.alive._set(1, False)
     # Learner 1 gone with 50 steps of its share left: learner 0 waits at its t_stop for them, so the
     # run is not over (Periods.top_up gives it the 50), until the budget is spent or no one is left.
     assert not ns.core.finished()
-    learners.status(0, status(0, "done", t=1550, env_steps=1550))
+    learners.steps(0, status(0, "done", t=1550, env_steps=1550))
     assert ns.core.finished()  # learner 0 done again, the budget spent
-    learners.status(0, status(0, "done", t=1520, env_steps=1520))
+    learners.steps(0, status(0, "done", t=1520, env_steps=1520))
     learners.alive._set(0, False)
     assert ns.core.finished()  # short, but no learner is left to spend it
 
@@ -314,8 +318,8 @@ def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
                       loud.append)
     g5 = Guide(period=5, t=5 * M, best=1, beta=2.0, params=params(), t_stop=1500)
     periods.publish(g5)
-    learners.status(0, status(0, "done", t=1500, env_steps=1500))
-    learners.status(1, status(1, "run", t=1450, env_steps=1450))
+    learners.steps(0, status(0, "done", t=1500, env_steps=1500))
+    learners.steps(1, status(1, "run", t=1450, env_steps=1450))
     periods.top_up()
     assert loud == [g5]  # learner 1 still runs: nothing to top up
     learners.alive._set(1, False)
@@ -323,7 +327,7 @@ def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
     assert loud[-1] == msgspec.structs.replace(g5, t_stop=1550)  # the same guide, 50 steps more
     periods.top_up()
     assert len(loud) == 2  # not sent again while learner 0 has not taken it
-    learners.status(0, status(0, "done", t=1550, env_steps=1550))
+    learners.steps(0, status(0, "done", t=1550, env_steps=1550))
     periods.top_up()
     assert len(loud) == 2  # the budget is spent
 
@@ -335,13 +339,13 @@ def test_a_resumed_run_does_not_end_while_its_other_learners_are_coming_back():
     learners = learners_of(FakeSession(), 2, alive=[0])
     for i in range(2):
         learners.view[i].ever_alive = True
-    learners.status(0, status(0, "done", t=1500, env_steps=1500))
+    learners.steps(0, status(0, "done", t=1500, env_steps=1500))
     ns = chief_ns(learners, cfg, [])
     ns.core.periods.expect_back({1})
     assert not ns.core.finished()
     ns.core.periods._restored_at -= 121.0
     assert not ns.core.finished()  # learner 1 given up: learner 0, waiting at its t_stop, takes its share
-    learners.status(0, status(0, "done", t=3000, env_steps=3000))
+    learners.steps(0, status(0, "done", t=3000, env_steps=3000))
     assert ns.core.finished()
 
 
@@ -353,7 +357,7 @@ def test_budget_reached_means_the_counted_env_steps_reach_the_budget(steps, reas
     cfg = cfg_of(2)
     learners = learners_of(FakeSession(), 2)
     for i, n in enumerate(steps):
-        learners.status(i, status(i, "done", t=n, env_steps=n))
+        learners.steps(i, status(i, "done", t=n, env_steps=n))
     controls: list[Control] = []
     assert Chief.finish(chief_ns(learners, cfg, controls)) == code
     assert [(c.command, c.reason, c.expected_transitions) for c in controls] == [("exit", reason, sum(steps))]
@@ -363,7 +367,7 @@ def test_a_run_whose_d_holds_fewer_than_promised_ends_with_5_and_records_the_sho
     cfg = cfg_of(2)
     learners = learners_of(FakeSession(), 2)
     for i in range(2):
-        learners.status(i, status(i, "done", t=1500, env_steps=1500))
+        learners.steps(i, status(i, "done", t=1500, env_steps=1500))
     controls: list[Control] = []
     ends: list[dict] = []
     assert Chief.finish(chief_ns(learners, cfg, controls, held=2990, ends=ends)) == 5
@@ -380,7 +384,7 @@ def test_every_learner_gone_for_the_peer_timeout_ends_with_1_and_says_why():
     cfg = cfg_of(2)
     learners = learners_of(FakeSession(), 2)
     for i in range(2):
-        learners.status(i, status(i, "run", t=1500, env_steps=1500))
+        learners.steps(i, status(i, "run", t=1500, env_steps=1500))
     controls: list[Control] = []
     assert Chief.finish(chief_ns(learners, cfg, controls), gone=True) == 1
     assert [c.reason for c in controls] == ["every learner gone for --peer-timeout"]
@@ -426,8 +430,8 @@ def test_the_chief_waits_for_every_live_learner_that_is_not_done():
     # Learner 3 is gone (no token), learner 2 is done: neither is waited for. Learner 0 ("wait") and
     # learner 1 (no status yet) are.
     h = Harness(n=4, alive=[0, 1, 2])
-    h.learners.status(0, status(0, "wait"))
-    h.learners.status(2, status(2, "done"))
+    h.learners.steps(0, status(0, "wait"))
+    h.learners.steps(2, status(2, "done"))
     assert not h.periods.ready(1)  # no report yet
     h.reports(1, {0: 0.1})
     assert not h.periods.ready(1)
@@ -490,7 +494,7 @@ def test_best_is_chosen_among_the_live_learners_that_reported():
     h.periods.end(1)
     assert h.guides[-1].best == 1
     # A learner that is done but still live (its token up) may still be b.
-    h.learners.status(2, status(2, "done"))
+    h.learners.steps(2, status(2, "done"))
     h.reports(2, {0: 0.1, 2: 0.1})
     h.periods.end(2)
     assert h.guides[-1].best == 2
@@ -571,7 +575,7 @@ def test_without_periods_a_dead_learners_share_goes_to_the_others():
                       loud.append)
     periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1500))
     for i in range(2):
-        learners.status(i, status(i, "run", t=400, env_steps=400))
+        learners.steps(i, status(i, "run", t=400, env_steps=400))
     periods.respread()
     assert len(quiet) == 1 and loud == []  # both running, as at the start: nothing to change
     learners.alive._set(1, False)  # learner 1 dies at t = 400
@@ -602,7 +606,7 @@ def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went
     v = learners.view[0]
     v.count("A", 50212, 50212)
     v.count("B", 0, 50000)
-    v.resumed("B", 50000)
+    v.resumed("B", 50000, "A", 0)
     v.count("B", 21868, 71868)
     periods.respread()
     assert [g.t_stop for g in loud] == [100_000 - 212]  # as the chief knew it then: B runs to 99788
@@ -611,8 +615,8 @@ def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went
     learners.alive._set(0, True)  # C's token: C's first status is still on its way
     periods.respread()
     assert len(loud) == 1 and v.t == 71868
-    learners.status(0, msgspec.structs.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
-                                           resumed_at=70000))
+    learners.steps(0, msgspec.structs.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
+                                           resumed_at=70000, resumed_from="B", resumed_from_start=50000))
     assert v.t == 70000 and v.env_steps == 50212 + 21868
     periods.respread()
     assert [g.t_stop for g in loud] == [99788, 97920]
@@ -637,7 +641,7 @@ def test_a_resumed_chief_without_periods_spreads_t_stop_only_once_its_learners_a
     loud.clear()
     periods.expect_back({0, 1})
     for i in range(2):
-        learners.status(i, status(i, "run", t=400, env_steps=400))
+        learners.steps(i, status(i, "run", t=400, env_steps=400))
     periods.respread()
     assert loud == []  # learner 1 not back yet: no t_stop for learner 0 alone
     learners.alive._set(1, True)

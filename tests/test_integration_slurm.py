@@ -81,7 +81,12 @@ def wait_for(cluster: Cluster, pred, timeout: float, what: str, every: float = 0
         told = [f"{e['role']} {e['event']} {dict((k, v) for k, v in e.items() if k not in ('role', 'event'))}"
                 for e in run_events.read(folder)]
         outs = "".join(p.read_text()[-3000:] for p in sorted((folder / "slurm").glob("job-*.out")))
-        raise AssertionError(f"{exc}\nevents:\n" + "\n".join(told[-60:]) + f"\njob output:\n{outs}") from None
+        # Where a job did not start: Slurm's own view of its jobs and nodes, and its controller's last lines.
+        slurm = "\n".join(cluster.run(*cmd, check=False).stdout[-3000:] for cmd in (
+            ("scontrol", "show", "job"), ("sinfo", "-N", "-o", "%N %T %E")))
+        ctld = (cluster.folder / "slurmctld.log").read_text()[-4000:]
+        raise AssertionError(f"{exc}\nevents:\n" + "\n".join(told[-60:]) + f"\njob output:\n{outs}"
+                             f"\nslurm:\n{slurm}\nslurmctld.log:\n{ctld}") from None
 
 
 def attempt(folder: Path, restart: int) -> dict | None:
@@ -96,6 +101,8 @@ def release(cluster: Cluster, job: str, *more: str) -> None:
     cluster.wait(lambda: cluster.job_state(job) == "PENDING", 120, f"job {job} back in the queue")
     cluster.wait(lambda: not cluster.completing(), 120, f"job {job}'s last attempt off its nodes")
     cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now", *more)
+    # A launch that failed on a loaded node leaves the job held ("launch failed requeued held"): released.
+    cluster.run("scontrol", "release", job, check=False)
 
 
 def learners_of(folder: Path, n: int) -> list[str]:

@@ -5,7 +5,8 @@ crashes and restores, and a network that delays, reorders, duplicates and loses 
 from one publisher on one key (as Zenoh delivers them while a link holds), in any order across
 publishers and keys, a lost message being one a lapse took, and what a killed process had sent
 either delivered or lost before its token goes (Zenoh keeps nothing of a session that ended; a process
-cut off but alive, which would speak again later, is fenced by its runner and is not in this model). After every event the invariants hold:
+cut off but alive, which would speak again later, is fenced by its runner and is not in this model).
+After every event the invariants hold:
 
 - no step counted twice or invented: what the chief counts of each learner process is at most the
   steps that process took;

@@ -20,7 +20,7 @@ from chief.logic import stop_time_step
 from chief.methods import METHODS
 from chief.periods import Periods
 from chief.records import RunRecords
-from proto import DistanceReport, Guide, PolicyReply, RunConfig, TrainStats
+from proto import Budget, DistanceReport, Guide, PolicyReply, RunConfig, TrainStats
 
 log = logging.getLogger("chief")
 
@@ -46,17 +46,19 @@ class Everyone:
 
 class ChiefCore:
     def __init__(self, cfg: RunConfig, alive, fetch_policy: Callable[[int, int | None], PolicyReply | None],
-                 send: Callable[[Guide, bool], None], resume_at: int | None = None):
+                 send: Callable[[Guide], None], send_budget: Callable[[Budget], None],
+                 before_budget: Callable[[], None] = lambda: None, resume_at: int | None = None):
         """`alive`: the live learner ids (`snapshot()`, `refresh()`; proto/transport.py AliveSet);
-        `fetch_policy(i, period)`: learner i's snapshot; `send(guide, announce)`: a guide out (announce:
-        on the wire for every method); `resume_at`: a restored chief's environment steps."""
+        `fetch_policy(i, period)`: learner i's snapshot; `send(guide)`, `send_budget(budget)`: out to the
+        learners, `before_budget()` first (chief/periods.py); `resume_at`: a restored chief's environment
+        steps."""
         self.cfg = cfg
         self.method = METHODS[cfg.method]()
         self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=resume_at)
         self.learners = Learners(cfg.learners, cfg.recent_episodes, alive)
         self.exports = Exports(cfg)
-        self.periods = Periods(cfg, self.learners, self.method, self.records, fetch_policy,
-                               lambda g: send(g, False), lambda g: send(g, True))
+        self.periods = Periods(cfg, self.learners, self.method, self.records, fetch_policy, send, send_budget,
+                               before_budget)
         self.curve = Curve(self.learners, self.method.evaluators(cfg.learners), self.records, self.exports,
                            awaited=self.periods.awaited)
         self.fetch_policy = fetch_policy
@@ -96,7 +98,9 @@ class ChiefCore:
         if pol is None:
             raise ChiefError("no learner answered a policy query")
         t_stop = stop_time_step(0, 0, self.cfg.env_steps, len(live))
-        self.periods.publish(Guide(period=0, t=0, best=-1, beta=self.periods.beta, params=pol.params, t_stop=t_stop))
+        budget = self.periods.set_t_stop(t_stop)
+        self.periods.publish(Guide(period=0, t=0, best=-1, beta=self.periods.beta, params=pol.params,
+                                   budget_seq=budget.seq))
         self.phase = "run"
         self.t0_run = time.monotonic()
         log.info("run %s started: %d learners, %d env steps, t_stop %d", self.cfg.run, len(live),

@@ -1,7 +1,7 @@
 """The chief's period step (section 3.1; docs/design.md, "The period protocol"): once period k's
 distance reports are in, D_best and D_change by eq. (3), beta by the method (eq. 2 for IPE), b by the
-mean of the last E_r episodic rewards, phi^b fetched from learner b, and guide k published with the
-time step at which the learners stop (the budget, shared among those running)."""
+mean of the last E_r episodic rewards, phi^b fetched from learner b, and guide k published after the
+budget: the time step at which the learners stop, shared among those running."""
 
 from __future__ import annotations
 
@@ -10,13 +10,11 @@ import logging
 import time
 from collections.abc import Callable
 
-import msgspec
-
 from chief.learners import Learners
 from chief.logic import period_distances, spread_time_step, stop_time_step
 from chief.methods import ChiefMethod
 from chief.records import RunRecords
-from proto import DistanceReport, Guide, PolicyReply, RunConfig
+from proto import Budget, DistanceReport, Guide, PolicyReply, RunConfig
 from proto.events import said
 
 log = logging.getLogger("chief")
@@ -25,14 +23,18 @@ log = logging.getLogger("chief")
 class Periods:
     def __init__(self, cfg: RunConfig, learners: Learners, method: ChiefMethod, records: RunRecords,
                  fetch_policy: Callable[[int, int | None], PolicyReply | None], send: Callable[[Guide], None],
-                 announce: Callable[[Guide], None] | None = None):
+                 send_budget: Callable[[Budget], None], before_budget: Callable[[], None] = lambda: None):
+        """`send`: a guide out (on the wire, or only kept for queries: ChiefMethod.periods); `send_budget`:
+        a budget on the wire; `before_budget()`: called before a new one goes (the chief's checkpoint, so
+        that a chief restored later counts its seq on from the last one sent)."""
         self.cfg = cfg
         self.learners = learners
         self.method = method
         self.records = records
         self.fetch_policy = fetch_policy  # (learner, period or None) -> its snapshot, or None
-        self.send = send  # puts a guide on the wire (or only keeps it for queries: ChiefMethod.periods)
-        self.announce = announce or send  # on the wire whatever the method (respread)
+        self.send = send
+        self.send_budget, self.before_budget = send_budget, before_budget
+        self.budget: Budget | None = None
         self.reports: dict[int, dict[int, DistanceReport]] = collections.defaultdict(dict)
         self.first_seen: dict[int, float] = {}
         self.beta = cfg.beta_init
@@ -76,23 +78,33 @@ class Periods:
     def state_dict(self) -> dict:
         """Its part of the chief's checkpoint: the period step's state and the guide out now."""
         return {"period": self.period, "beta": self.beta, "best": self.best, "d_best": self.d_best,
-                "d_change": self.d_change, "guide": self.guide.encode().hex() if self.guide is not None else None}
+                "d_change": self.d_change, "guide": self.guide.encode().hex() if self.guide is not None else None,
+                "budget": self.budget.encode().hex() if self.budget is not None else None}
 
     def load_state_dict(self, state: dict) -> None:
         self.period, self.beta, self.best, self.d_best, self.d_change = (
             state[k] for k in ("period", "beta", "best", "d_best", "d_change"))
-        if state.get("guide"):
+        if state["guide"]:
             self.guide = Guide.decode(bytes.fromhex(state["guide"]))
+        if state["budget"]:
+            self.budget = Budget.decode(bytes.fromhex(state["budget"]))
 
-    def publish(self, g: Guide, announce: bool = False) -> None:
+    def publish(self, g: Guide) -> None:
         self.guide = g
-        (self.announce if announce else self.send)(g)
+        self.send(g)
+
+    def set_t_stop(self, t_stop: int) -> Budget:
+        """The budget in force: a new one (the next seq) if t_stop moved."""
+        if self.budget is None or self.budget.t_stop != t_stop:
+            self.before_budget()
+            self.budget = Budget(t_stop=t_stop, seq=self.budget.seq + 1 if self.budget is not None else 1)
+            self.send_budget(self.budget)
+        return self.budget
 
     def respread(self) -> None:
         """eso and drl have no period step to move t_stop: whenever the running learners change (one
-        died, finished, or came back), guide 0 goes out again with the t_stop at which the learners
-        still here spend what is left of the budget, so a dead learner's share is spent by the others
-        (learners take a guide of the same period with another t_stop)."""
+        died, finished, or came back), a budget goes out with the t_stop at which the learners still
+        here spend what is left, so a dead learner's share is spent by the others."""
         if self.awaiting_return():
             return  # a resumed run's learners come back one by one: spread over all of them
         running = self.learners.running()
@@ -100,7 +112,7 @@ class Periods:
         # resumed from a checkpoint says where it went on from (its liveliness token, which made it
         # running, came before it, while the chief still knew only its predecessor's t).
         key = {i: self.learners.view[i].newest for i in running}
-        if key == self._running or self.guide is None:
+        if key == self._running or self.budget is None:
             return
         self._running = key
         if running:
@@ -108,26 +120,26 @@ class Periods:
 
     def top_up(self) -> None:
         """Every method: no learner runs, some wait at their t_stop, and the budget is not spent (a
-        learner died after the last t_stop was set): the guide again, with the t_stop at which those
+        learner died after the last t_stop was set): a budget with the t_stop at which those
         waiting spend the rest (a learner at its t_stop waits for the chief's word: docs/design.md)."""
-        if (self.guide is None or self.learners.running() or self.learners.env_steps() >= self.cfg.env_steps
+        if (self.budget is None or self.learners.running() or self.learners.env_steps() >= self.cfg.env_steps
                 or self.awaiting_return()):
             return
         self._spread()
 
     def _spread(self) -> None:
-        """Guide again with the t_stop at which every live learner, running or waiting at its t_stop,
-        spends its part of what is left from where it is (the guide goes to all of them)."""
-        assert self.guide is not None
+        """A budget with the t_stop at which every live learner, running or waiting at its t_stop, spends
+        its part of what is left from where it is."""
+        assert self.budget is not None
         live = self.learners.live()
         if not live:
             return
         t_stop = spread_time_step({i: self.learners.view[i].t for i in live}, self.learners.env_steps(),
                                   self.cfg.env_steps)
-        if t_stop != self.guide.t_stop:
+        if t_stop != self.budget.t_stop:
             said(log, "t_stop_spread", "learners {learners} run on: t_stop {old} -> {new}", learners=sorted(live),
-                 old=self.guide.t_stop, new=t_stop)
-            self.publish(msgspec.structs.replace(self.guide, t_stop=t_stop), announce=True)
+                 old=self.budget.t_stop, new=t_stop)
+            self.set_t_stop(t_stop)
 
     def add(self, i: int, msg: DistanceReport) -> bool:
         """Keep learner i's report; False for one of a period that has ended (sent again by the
@@ -201,9 +213,10 @@ class Periods:
         running = self.learners.running()
         t_stop = stop_time_step(k * cfg.period, self.learners.steps_at_period_end(period_reports, running),
                                 cfg.env_steps, max(len(running), 1))
-        if self.guide is not None and not running:
-            t_stop = self.guide.t_stop
-        self.publish(Guide(period=k, t=k * cfg.period, best=b, beta=self.beta, params=params, t_stop=t_stop,
+        if self.budget is not None and not running:
+            t_stop = self.budget.t_stop
+        budget = self.set_t_stop(t_stop)
+        self.publish(Guide(period=k, t=k * cfg.period, best=b, beta=self.beta, params=params, budget_seq=budget.seq,
                            d_best=self.d_best, d_change=self.d_change))
         self.period = k
         means = {i: v.mean_reward() for i, v in self.learners.view.items()}

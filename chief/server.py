@@ -19,6 +19,7 @@ from chief.inbox import Inbox
 from chief.policies import PolicyFetcher
 from chief.status import chief_status, done_line, period_line
 from proto import (
+    Budget,
     ChiefStatus,
     Control,
     DistanceReport,
@@ -43,6 +44,7 @@ from proto.waiting import until
 log = logging.getLogger("chief")
 REFRESH_S = 2.0  # how often the chief asks the network which learners are alive
 CHECKPOINT_S = 30.0  # eso, drl, single (no periods): how often the chief checkpoints
+BUDGET_RESEND_S = 1.0  # the budget again this often while a live learner does not hold it
 
 
 class Chief:
@@ -51,6 +53,8 @@ class Chief:
         self.stop = threading.Event()  # serve()'s: a signal ends every wait within a second
         self.events = configure(cfg.run_path(), "chief")
         self._guide_bytes: bytes | None = None
+        self._budget_bytes: bytes | None = None
+        self._budget_sent_at = 0.0
         marker = chief_checkpoint.peek(cfg) if cfg.resume else None
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
             chief_checkpoint.cut_periods(cfg.run_path() / "periods.jsonl", marker["period"])
@@ -59,8 +63,8 @@ class Chief:
         alive = AliveSet(session, self.keys.alive_all("learner"), self.inbox.alive)
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, alive.snapshot, self.drain,
                                           lambda: self.core.periods.guide, self.stop)
-        self.core = ChiefCore(cfg, alive, self.fetch_policy, self._send_guide,
-                              resume_at=marker["env_steps"] if marker else None)
+        self.core = ChiefCore(cfg, alive, self.fetch_policy, self._send_guide, self._send_budget,
+                              self._save_before_rows, resume_at=marker["env_steps"] if marker else None)
         core = self.core
         self.inbox.handlers.update({EpisodeReward: core.learners.episode, DistanceReport: core.report,
                                     LearnerStatus: core.learners.status, EvalResult: self._on_eval,
@@ -69,6 +73,8 @@ class Chief:
             chief_checkpoint.restore(cfg, core)
             if core.periods.guide is not None:
                 self._guide_bytes = core.periods.guide.encode()  # queries get it until the next one is out
+            if core.periods.budget is not None:
+                self._budget_bytes = core.periods.budget.encode()
             core.curve.resume(chief_checkpoint.curve_rows(cfg.run_path() / "curve.csv"))
             log.info("resumed run %s from its checkpoint at period %d (%s)", cfg.run, marker["period"],
                      marker["written"])
@@ -78,11 +84,13 @@ class Chief:
         self.replay_final: ReplayStatus | None = None  # the replay server's last status, once it is done
         self._identity = RunIdentity(digest=cfg.digest(), config=cfg.run_fields()).encode()
         self.pub_guide = session.declare_publisher(self.keys.guide, congestion_control=BLOCK)
+        self.pub_budget = session.declare_publisher(self.keys.budget, congestion_control=BLOCK)
         self.pub_status = session.declare_publisher(self.keys.chief_status, congestion_control=BLOCK)
         self.pub_control = session.declare_publisher(self.keys.control, congestion_control=BLOCK)
         self.decls: list[Any] = [
             *self.inbox.subscribe(session, self.keys),
             session.declare_queryable(self.keys.guide, self._on_guide_query),
+            session.declare_queryable(self.keys.budget, self._on_budget_query),
             session.declare_queryable(self.keys.identity, self._on_identity_query),
             session.declare_subscriber(self.keys.replay_status, self._on_replay_status),
         ]
@@ -112,6 +120,11 @@ class Chief:
             if self._guide_bytes is not None:
                 query.reply(self.keys.guide, self._guide_bytes)
 
+    def _on_budget_query(self, query: zenoh.Query) -> None:
+        with query:
+            if self._budget_bytes is not None:
+                query.reply(self.keys.budget, self._budget_bytes)
+
     def _on_replay_status(self, sample: zenoh.Sample) -> None:
         st = self.rejects.decode(ReplayStatus, sample.payload.to_bytes(), str(sample.key_expr))
         if st is not None and st.phase == "done":
@@ -121,12 +134,24 @@ class Chief:
         with query:
             query.reply(self.keys.identity, self._identity)
 
-    def _send_guide(self, g: Guide, announce: bool = False) -> None:
+    def _send_guide(self, g: Guide) -> None:
         self._guide_bytes = g.encode()
-        if self.core.method.periods or announce:
+        if self.core.method.periods:
             self.pub_guide.put(self._guide_bytes)
-        # eso, drl, single: guide 0 (phi^init, t_stop) is the answer to a learner's start query: when
-        # the run starts and how long it runs; it goes out again only with a new t_stop (respread).
+        # eso, drl, single: guide 0 (phi^init) is the answer to a learner's start query, with the budget's.
+
+    def _send_budget(self, b: Budget | None = None) -> None:
+        """A new budget out, or (None) the current one again: until every live learner holds it."""
+        if b is not None:
+            self._budget_bytes = b.encode()
+        if self._budget_bytes is not None:
+            self.pub_budget.put(self._budget_bytes)
+            self._budget_sent_at = time.monotonic()
+
+    def _budget_unheld(self) -> bool:
+        b, view = self.core.periods.budget, self.core.learners.view
+        return b is not None and any((a := view[i].account) is None or a.budget_seq < b.seq
+                                     for i in self.core.learners.live())
 
     # --- the run ---------------------------------------------------------------------------------
     def status(self) -> ChiefStatus:
@@ -202,6 +227,8 @@ class Chief:
         last_running = time.monotonic()
         while not stop.is_set():
             self.drain(0.02)
+            if time.monotonic() - self._budget_sent_at >= BUDGET_RESEND_S and self._budget_unheld():
+                self._send_budget()
             core.curve.write(before=self._save_before_rows)
             if core.curve.unsaved:  # results held for later rows: in the checkpoint at once
                 self._save_before_rows()

@@ -28,7 +28,8 @@ def chief_status(chief: ChiefCore, rejects: RejectCounter) -> ChiefStatus:
                        best=chief.current_best(), learners=rows, d_best=p.d_best, d_change=p.d_change,
                        best_eval=chief.curve.best_eval(), elapsed_s=time.monotonic() - chief.started_at,
                        phase=chief.phase, rejected=dict(rejects.counts),
-                       curve=list(chief.records.recent_curve), betas=list(chief.records.recent_betas))
+                       curve=list(chief.records.recent_curve), betas=list(chief.records.recent_betas),
+                       t_stop=p.budget.t_stop if p.budget is not None else -1)
 
 
 def period_line(row: dict, best_eval: float | None) -> str:

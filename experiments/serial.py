@@ -96,7 +96,7 @@ class SerialRun:
         device = resolve_device(cfg.device)
         self.snapshots: dict[int, PolicyReply] = {}  # what a policy query of learner i answers
         self.chief = chief = ChiefCore(cfg, Everyone(cfg.learners), lambda i, k: self.snapshots.get(i),
-                                       lambda g, announce: self._take(g))
+                                       self._take, self._take_budget)
         configs = [LearnerConfig(**dataclasses.asdict(cfg), id=i) for i in range(cfg.learners)]
         parts = [Parts.build(c, device) for c in configs]
         self.d = LocalD(configs[0], parts[0], device, clock=lambda: self.cores[0].t)
@@ -116,6 +116,10 @@ class SerialRun:
     def _take(self, guide) -> None:
         for c in self.cores:
             c.take(guide)
+
+    def _take_budget(self, budget) -> None:
+        for c in self.cores:
+            c.take_budget(budget)
 
     def _tell_chief(self, phase: str) -> None:
         """Each learner's status and step account, as the distributed learners send theirs (the chief

@@ -231,9 +231,10 @@ class Learner:
         self._apply_newest()
 
     def _apply_newest(self) -> None:
-        g = self.guides.take()
-        if g is not None:
+        if (g := self.guides.take()) is not None:
             self.core.take(g)
+        if (b := self.guides.take_budget()) is not None:
+            self.core.take_budget(b)
 
     def _period_end(self, k: int) -> None:
         """t = kM: phi^i's snapshot and the period's statistics; the report, and with the barrier the wait
@@ -352,7 +353,7 @@ class Learner:
                 g.ask_current()
 
         try:
-            g.wait(lambda: g.newest is not None and g.newest.t_stop > core.t, math.inf, tick)
+            g.wait(lambda: g.budget is not None and g.budget.t_stop > core.t, math.inf, tick)
         except PeerLost as exc:
             log.warning("%s; leaving at t_stop", exc)
             return False

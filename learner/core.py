@@ -15,7 +15,6 @@ import logging
 import time
 from typing import TYPE_CHECKING, Any, Protocol
 
-import msgspec
 import numpy as np
 import torch
 
@@ -27,7 +26,7 @@ from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
 from learner.steps import Account
 from learner.stops import NoBatchYet
-from proto import DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
+from proto import Budget, DistanceReport, EpisodeReward, Guide, LearnerStatus, PolicyReply, TrainStats
 from proto.events import said
 
 if TYPE_CHECKING:
@@ -182,6 +181,7 @@ class LearnerCore:
         self.n_updates = cfg.n_updates if method.updates() else 0
         self.t = 0
         self.beta, self.best, self.t_stop = cfg.beta_init, -1, cfg.time_steps
+        self.budget_seq = 0
         self.guide: Guide | None = None  # the guide applied last
         self.stats = UpdateStats()
 
@@ -297,12 +297,10 @@ class LearnerCore:
                               updates=self.algo.updates, incarnation=incarnation)
 
     def take(self, g: Guide) -> None:
-        """Guide k applied: the reference pi^b, beta, b, t_stop, and the method's word on it."""
+        """Guide k applied: the reference pi^b, beta, b, and the method's word on it (once a guide: Re-TD3
+        copies phi^b once; a guide heard again, from a query or a restored chief, changes nothing)."""
         applied, self.guide = self.guide, g
-        if applied is not None and msgspec.structs.replace(g, t_stop=applied.t_stop).encode() == applied.encode():
-            # The same guide with another t_stop (the chief spreading the rest of the budget): only the
-            # time step to stop at changes; a method acts on a guide once (Re-TD3 copies phi^b once).
-            self.t_stop = g.t_stop
+        if applied is not None and g.period == applied.period and g.encode() == applied.encode():
             return
         if g.t > self.t:
             # The run went on without this learner (its link lapsed past the lease, or it missed the
@@ -311,8 +309,12 @@ class LearnerCore:
                  "going on from there", level=30, period=g.period, guide_t=g.t, t=self.t)
             self.t = g.t
         self.algo.set_reference(torch_params(g.params))
-        self.beta, self.best, self.t_stop = g.beta, g.best, g.t_stop
+        self.beta, self.best = g.beta, g.best
         self.method.on_guide(g)
+
+    def take_budget(self, b: Budget) -> None:
+        """The time step to stop at (the chief spreads what is left of the budget over who runs)."""
+        self.t_stop, self.budget_seq = b.t_stop, b.seq
 
     def join(self, g: Guide) -> None:
         """A learner that joins a running run: the run's clock and phi^b as its policy."""
@@ -352,7 +354,7 @@ class LearnerCore:
         writer began at), `held`: a resumed process's."""
         evals = self.evals
         return Account(self.t, self.d.env_steps, transitions_sent, evals.published_index if evals else 0,
-                       evals.begins_after if evals else 0, done, *resumed, *held)
+                       evals.begins_after if evals else 0, done, *resumed, *held, self.budget_seq)
 
     def train_stats(self, incarnation: str, updates_per_s: float = 0.0) -> TrainStats | None:
         """The means of the update's values since the last call (None if no update ran)."""

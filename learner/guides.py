@@ -1,9 +1,10 @@
 """What a learner hears from its chief: guides, the exit message, the acknowledgements of its step
 account, and whether the chief is alive.
 
-Guide k = (k, b, beta, phi^b, t_stop) arrives on a Zenoh thread; the callback only checks and hands it
-over under a condition, and the time-step loop takes the newest one between time steps (`take`), or
-waits for it at the period barrier (`wait_for`). docs/design.md, "The period protocol".
+Guide k = (k, b, beta, phi^b) and the budget (t_stop) arrive on Zenoh threads; the callbacks only check
+and hand them over under a condition, and the time-step loop takes the newest between time steps
+(`take`, `take_budget`), or waits for them at the period barrier (`wait_for`). docs/design.md, "The
+period protocol".
 """
 
 from __future__ import annotations
@@ -12,11 +13,12 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import zenoh
 
 from learner.stops import PeerLost
-from proto import Control, EvalAck, Guide, Keys, RejectCounter, StepsAck, layout_mismatch
+from proto import Budget, Control, EvalAck, Guide, Keys, RejectCounter, StepsAck, layout_mismatch
 from proto.transport import token_present
 from proto.waiting import condition_pause, until
 
@@ -38,6 +40,8 @@ class GuideInbox:
         self.cond = threading.Condition()  # also woken by the exit message and the chief's departure
         self.newest: Guide | None = None
         self.applied: Guide | None = None
+        self.budget: Budget | None = None  # the newest budget heard (the highest seq)
+        self.budget_applied: Budget | None = None
         self.exit_requested = threading.Event()
         self.stop = stop  # a signal: every wait here ends within POLL_S s
         self._chief_lost_at: float | None = None
@@ -46,6 +50,7 @@ class GuideInbox:
         self._asked_at = 0.0
         self.decls = [
             session.declare_subscriber(keys.guide, self._on_guide),
+            session.declare_subscriber(keys.budget, self._on_budget),
             session.declare_subscriber(keys.control, self._on_control),
             session.liveliness().declare_subscriber(keys.alive("chief", 0), self._on_chief_alive, history=True),
         ]
@@ -69,9 +74,20 @@ class GuideInbox:
                                 f"{g.period * self.period}")
             return
         with self.cond:
-            if self.newest is None or g.period > self.newest.period or (
-                    g.period == self.newest.period and g.t_stop != self.newest.t_stop):
+            if self.newest is None or g.period > self.newest.period:
                 self.newest = g
+                self.cond.notify_all()
+
+    def _on_budget(self, sample: zenoh.Sample) -> None:
+        b = self.rejects.decode(Budget, sample.payload.to_bytes(), str(sample.key_expr))
+        if b is not None:
+            self.offer_budget(b)
+
+    def offer_budget(self, b: Budget) -> None:
+        """The newest budget by seq (the same seq again: a chief that began afresh)."""
+        with self.cond:
+            if self.budget is None or b.seq >= self.budget.seq:
+                self.budget = b
                 self.cond.notify_all()
 
     def _on_control(self, sample: zenoh.Sample) -> None:
@@ -138,6 +154,19 @@ class GuideInbox:
         self.applied = g
         return g
 
+    def take_budget(self) -> Budget | None:
+        """The newest budget if the loop has not applied it yet."""
+        with self.cond:
+            b = self.budget
+        if b is None or b is self.budget_applied:
+            return None
+        self.budget_applied = b
+        return b
+
+    def holds_budget_of(self, g: Guide | None) -> bool:
+        """A budget at least as new as the one guide g was given with."""
+        return g is not None and self.budget is not None and self.budget.seq >= g.budget_seq
+
     def wait(self, ready: Callable[[], bool], timeout: float, tick: Callable[[], None]) -> bool:
         """Wait until `ready()` (checked under the condition), the exit message, or `timeout` s;
         `tick()` at least every POLL_S s (status). False on timeout. Raises PeerLost."""
@@ -170,25 +199,28 @@ class GuideInbox:
                 resend()
                 self.ask_current()
 
-        if not self.wait(lambda: self.newest is not None and self.newest.period >= period, timeout,
-                         tick_and_nudge):
+        if not self.wait(lambda: self.newest is not None and self.newest.period >= period
+                         and self.holds_budget_of(self.newest), timeout, tick_and_nudge):
             log.warning("no guide %d after %.0f s: going on with guide %d", period, timeout,
                         self.newest.period if self.newest else -1)
 
     def ask_current(self, timeout: float = 2.0) -> None:
-        """Ask the chief for its current guide and take it as if it had been published."""
-        for reply in self.session.get(self.keys.guide, timeout=timeout):
-            if reply.ok is not None:
-                g = self.rejects.decode(Guide, reply.ok.payload.to_bytes(), self.keys.guide)
-                if g is not None:
-                    self.offer(g)
+        """Ask the chief for its current guide and budget and take them as if they had been published."""
+        asks: tuple[tuple[str, type, Callable[[Any], None]], ...] = (
+            (self.keys.guide, Guide, self.offer), (self.keys.budget, Budget, self.offer_budget))
+        for key, kind, offer in asks:
+            for reply in self.session.get(key, timeout=timeout):
+                if reply.ok is not None:
+                    msg = self.rejects.decode(kind, reply.ok.payload.to_bytes(), key)
+                    if msg is not None:
+                        offer(msg)
 
     def fetch_initial(self, timeout: float) -> Guide | None:
-        """Ask the chief for its current guide (a late joiner gets the run's current one)."""
+        """Ask the chief for its current guide and budget (a late joiner gets the run's current ones)."""
         def got() -> bool:
-            if self.newest is None and not self.exit_requested.is_set():
+            if not self.holds_budget_of(self.newest) and not self.exit_requested.is_set():
                 self.ask_current()
-            return self.newest is not None or self.exit_requested.is_set()
+            return self.holds_budget_of(self.newest) or self.exit_requested.is_set()
 
         def pause(seconds: float) -> None:
             self.check_chief()
@@ -196,7 +228,7 @@ class GuideInbox:
                 self.cond.wait(seconds)  # a published guide wakes us earlier
 
         if not until(got, timeout, self.stop, every=POLL_S, pause=pause) and not self.stop.is_set():
-            raise PeerLost(f"the chief of run {self.keys.run} gave no guide within {timeout:.0f} s")
+            raise PeerLost(f"the chief of run {self.keys.run} gave no guide and budget within {timeout:.0f} s")
         return self.newest
 
     def close(self) -> None:

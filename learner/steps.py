@@ -32,11 +32,12 @@ class Account(NamedTuple):
     resumed_from_start: int
     held_incarnation: str
     held_t: int
+    budget_seq: int
 
     def urgent_against(self, old: Account) -> bool:
         """A change the chief must not hear late: anything but the counts moving."""
-        return (self.eval_index, self.eval_from, self.done, self.resumed_at, self.held_t) != (
-            old.eval_index, old.eval_from, old.done, old.resumed_at, old.held_t)
+        return (self.eval_index, self.eval_from, self.done, self.resumed_at, self.held_t, self.budget_seq) != (
+            old.eval_index, old.eval_from, old.done, old.resumed_at, old.held_t, old.budget_seq)
 
 
 class StepsSender:

@@ -5,6 +5,7 @@ from proto.codec import SCHEMA_VERSION, DecodeError, Message, RejectCounter, lay
 from proto.config import DEFAULT_ENDPOINT, LearnerConfig, RunConfig, WatchConfig
 from proto.keys import Keys
 from proto.messages import (
+    Budget,
     ChiefStatus,
     Control,
     DistanceReport,
@@ -29,7 +30,7 @@ IS_IPE_PROTO = True  # lets a test tell this package from the third-party `proto
 
 __all__ = [
     "DEFAULT_ENDPOINT", "LearnerConfig", "RunConfig", "WatchConfig", "Keys", "SCHEMA_VERSION",
-    "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalAck", "EvalResult",
+    "Budget", "ChiefStatus", "Control", "DecodeError", "DistanceReport", "EpisodeReward", "EvalAck", "EvalResult",
     "Guide", "LearnerRow", "LearnerStatus", "Message", "PolicyReply", "RejectCounter",
     "ReplayStatus", "RunIdentity", "SampleReply", "SampleRequest", "Steps", "StepsAck", "TrainStats", "Transitions",
     "layout_mismatch",

@@ -63,6 +63,11 @@ class Keys:
         return f"{self.prefix}/chief/guide"
 
     @property
+    def budget(self) -> str:
+        """Published and queryable: the current Budget."""
+        return f"{self.prefix}/chief/budget"
+
+    @property
     def chief_status(self) -> str:
         return f"{self.prefix}/chief/status"
 

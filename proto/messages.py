@@ -21,6 +21,7 @@ MAX_SAMPLE_TRANSITIONS = 1 << 16
 Params = Annotated[dict[str, np.ndarray], msgspec.Meta(max_length=256)]
 Floats = Annotated[list[Finite], msgspec.Meta(max_length=MAX_ITEMS)]
 Counts = Annotated[dict[Text, int], msgspec.Meta(max_length=MAX_ITEMS)]
+Seq = Annotated[int, msgspec.Meta(ge=1)]
 
 
 def _finite_params(kind: str, params: dict[str, np.ndarray]) -> None:
@@ -169,9 +170,6 @@ class LearnerStatus(Message, tag="learner_status"):
     """Seconds this process has spent inside gradient updates (its share of the wall time: how busy it is)."""
 
 
-Seq = Annotated[int, msgspec.Meta(ge=1)]
-
-
 class Steps(Message, tag="steps"):
     """One learner process's step accounting (docs/design.md, "Accounting"): what the budget, t_stop and
     the curve's environment steps are worked out from. Each is the whole of it, not a change: a later
@@ -209,6 +207,9 @@ class Steps(Message, tag="steps"):
     held_t: int = -1
     """A resumed process: the incarnation of this learner whose transitions D held last when it resumed
     (before it sent any), and the last t of it there (-1: none). That one took every step up to it."""
+    budget_seq: Count = 0
+    """The seq of the newest `budget` it holds (0: none yet): the chief sends the budget again until it is
+    the newest."""
 
     def check(self) -> None:
         if self.t < self.env_steps:
@@ -262,20 +263,30 @@ class PolicyReply(Message, tag="policy"):
 class Guide(Message, tag="guide"):
     """Guide k: the best learner b, beta and phi^b for period k+1 (section 3; docs/design.md, "The period
     protocol", step 4). `best` is -1 for guide 0 (before any selection: phi^b is the common
-    initialisation, Algorithm 1 line 1). `t_stop` is the time step at which learners stop: the chief
-    moves it when learners die so that the run still spends its environment-step budget."""
+    initialisation, Algorithm 1 line 1). The time step to stop at is the `budget`'s: `budget_seq` is the
+    seq of the budget in force from this guide on, which a learner holds before it goes on."""
 
     period: int
     t: int
     best: int
     beta: Finite
     params: Params
-    t_stop: int
+    budget_seq: Seq
     d_best: Finite | None = None
     d_change: Finite | None = None
 
     def check(self) -> None:
         _finite_params(self.KIND, self.params)
+
+
+class Budget(Message, tag="budget"):
+    """The time step at which every learner stops: the chief moves it when the running learners change,
+    so that the run still spends its environment-step budget (docs/design.md, "Budget"). A later `seq`
+    replaces an earlier one; the chief sends it again until every live learner's `steps` says it holds
+    it (`budget_seq`), and answers queries on the same key with it."""
+
+    t_stop: int
+    seq: Seq
 
 
 class Control(Message, tag="control"):
@@ -325,6 +336,8 @@ class ChiefStatus(Message, tag="chief_status"):
     mean return over learners] (what the watcher's charts show)."""
     betas: Annotated[list[Finite], msgspec.Meta(max_length=1024)] = msgspec.field(default_factory=list)
     """beta of the last (up to 60) period steps, oldest first."""
+    t_stop: int = -1
+    """The budget's time step to stop at now (-1 before the run starts)."""
 
 
 class RunIdentity(Message, tag="run_identity"):

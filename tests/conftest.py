@@ -17,7 +17,7 @@ from types import SimpleNamespace
 import pytest
 import zenoh
 
-from proto import ChiefStatus, Guide, Keys, LearnerStatus, RejectCounter, ReplayStatus
+from proto import Budget, ChiefStatus, Guide, Keys, LearnerStatus, RejectCounter, ReplayStatus
 from proto.transport import close_session, open_session
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,7 +68,8 @@ class Observer:
         self.lock = threading.Lock()
         self.changed = threading.Condition(self.lock)  # notified on every message recorded
         self.guides: dict[int, Guide] = {}
-        self.guide_order: list[tuple[int, int]] = []  # (period, t_stop) in arrival order
+        self.guide_order: list[int] = []  # periods in arrival order
+        self.budgets: list[Budget] = []  # in arrival order
         self.chief: list[ChiefStatus] = []
         self.replay: list[ReplayStatus] = []
         self.learners: dict[int, list[LearnerStatus]] = {}
@@ -76,6 +77,7 @@ class Observer:
         s = self.session
         self.decls = [
             s.declare_subscriber(self.keys.guide, self._guide),
+            s.declare_subscriber(self.keys.budget, self._mk(Budget, self.budgets)),
             s.declare_subscriber(self.keys.chief_status, self._mk(ChiefStatus, self.chief)),
             s.declare_subscriber(self.keys.replay_status, self._mk(ReplayStatus, self.replay)),
             s.declare_subscriber(self.keys.learner_status("*"), self._learner),
@@ -86,7 +88,7 @@ class Observer:
         if g is not None:
             with self.lock:
                 self.guides[g.period] = g
-                self.guide_order.append((g.period, g.t_stop))
+                self.guide_order.append(g.period)
                 self.changed.notify_all()
 
     def _mk(self, cls, store):

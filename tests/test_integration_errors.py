@@ -172,10 +172,10 @@ def test_a_bad_guide_does_not_kill_a_learner(observed_run):
     obs.wait(lambda: max(obs.guides, default=-1) >= 2, 120, "guide 2")
     good = obs.guides[max(obs.guides)]
     k = good.period + 1
-    wrong_names = Guide(period=k, t=k * 50, best=0, beta=1.0, params={"bad": np.zeros(3, np.float32)}, t_stop=5)
-    wrong_shapes = Guide(period=k, t=k * 50, best=0, beta=1.0, t_stop=5,
+    wrong_names = Guide(period=k, t=k * 50, best=0, beta=1.0, params={"bad": np.zeros(3, np.float32)}, budget_seq=1)
+    wrong_shapes = Guide(period=k, t=k * 50, best=0, beta=1.0, budget_seq=1,
                          params={n: np.zeros((2, 2), np.float32) for n in good.params})
-    stray = Guide(period=10**6, t=0, best=0, beta=1.0, params=dict(good.params), t_stop=5)
+    stray = Guide(period=10**6, t=0, best=0, beta=1.0, params=dict(good.params), budget_seq=1)
     for g in (wrong_names, wrong_shapes, stray):
         obs.session.put(Keys(run).guide, g.encode(), congestion_control=BLOCK)
     obs.wait(lambda: obs.learners[0][-1].rejected.get("guide") == 3, 60, "the learner to reject 3 guides")

@@ -16,6 +16,7 @@ from conftest import child_pid, events, finish, learner_pid
 
 from chief.logic import period_distances, update_beta
 from proto import (
+    Budget,
     Control,
     DecodeError,
     DistanceReport,
@@ -27,6 +28,7 @@ from proto import (
     Message,
     ReplayStatus,
     SampleRequest,
+    Steps,
     TrainStats,
     Transitions,
 )
@@ -59,7 +61,11 @@ def _valid(kind: type[Message], i: int, rng: np.random.Generator, params: dict) 
     if kind is TrainStats:
         return TrainStats(learner=i, t=5, updates=3, updates_per_s=1.0, means={"loss/critic": 0.5})
     if kind is Guide:
-        return Guide(period=10**6, t=10**6 * M, best=0, beta=1.0, params=params, t_stop=10)
+        return Guide(period=10**6, t=10**6 * M, best=0, beta=1.0, params=params, budget_seq=1)
+    if kind is Budget:
+        return Budget(t_stop=10**9, seq=1)
+    if kind is Steps:
+        return Steps(learner=i, incarnation="fuzz", seq=1, born=0.0, t=5, env_steps=5, transitions_sent=5)
     if kind is Control:
         return Control(command="exit", reason="fuzz")
     if kind is ReplayStatus:
@@ -77,7 +83,7 @@ def _mutate(body: dict, rng: np.random.Generator, kind: type[Message]) -> bytes:
     ints = [k for k in fields if isinstance(body[k], int) and not isinstance(body[k], bool)]
     choice = rng.integers(12)
     if choice == 0:
-        body["v"] = [1, 3, True, 2.0, "2", None][rng.integers(6)]
+        body["v"] = [1, 2, True, 3.0, "3", None][rng.integers(6)]
     elif choice == 1:
         body["kind"] = ["", "guide2", None, 7][rng.integers(4)]
     elif choice == 2:
@@ -124,7 +130,7 @@ def _accepted(kind: type[Message], payload: bytes, key_id: int | None, params: d
         assert isinstance(msg, Guide)
         shapes_ok = set(msg.params) == set(params) and all(msg.params[k].shape == params[k].shape for k in params)
         return -1 <= msg.best < N and shapes_ok and msg.t == msg.period * M
-    if kind in (Control, ReplayStatus):
+    if kind in (Control, ReplayStatus, Budget):
         return True
     learner = msg.learner  # type: ignore[attr-defined]
     if kind is Transitions:  # the replay server's checks beyond decoding: its width, then the rows' values
@@ -162,7 +168,9 @@ def _send_hostile(obs, keys: Keys) -> tuple[int, Counter]:
         (Transitions, keys.transitions("x"), None, ["replay"]),
         *[(k, key(i), i, ["chief"]) for k, key in ((EpisodeReward, keys.episode), (DistanceReport, keys.report),
                                                   (EvalResult, keys.evaluation), (LearnerStatus, keys.learner_status),
-                                                  (TrainStats, keys.train_stats)) for i in (0, 1, 5)],
+                                                  (TrainStats, keys.train_stats), (Steps, keys.steps))
+          for i in (0, 1, 5)],
+        (Budget, keys.budget, None, [f"learner{i}" for i in range(N)]),
         (Guide, keys.guide, None, [f"learner{i}" for i in range(N)]),
         (Control, keys.control, None, ["replay", *[f"learner{i}" for i in range(N)]]),
         # The chief reads the server's statuses too: its last one is D's final count (end.json).

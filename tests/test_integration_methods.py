@@ -69,8 +69,8 @@ def test_eso_publishes_no_guide_and_no_report(tmp_path, endpoint, observed_run):
 
 
 def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_run):
-    # No period step moves t_stop in eso: the chief sends guide 0 again with the t_stop at which the
-    # learners still running spend the rest of the budget (docs/design.md, "eso, drl, single").
+    # No period step moves t_stop in eso: the chief sends a budget with the t_stop at which the
+    # learners still running spend the rest of it (docs/design.md, "eso, drl, single").
     # Learners of eso never wait for each other, and the observer may connect seconds after they
     # started: the budget leaves learner 0 thousands of steps to go when learner 1 dies.
     run, n, budget = "it-eso-kill", 2, 6000
@@ -87,7 +87,8 @@ def test_eso_survivors_spend_a_dead_learners_share(tmp_path, endpoint, observed_
     assert rows[1].t < budget // n  # killed before its own share was spent
     assert rows[0].t > budget // n  # learner 0 ran past its own share
     with obs.lock:
-        assert set(obs.guides) == {0} and obs.guides[0].t_stop > budget // n  # guide 0 again, t_stop moved
+        assert not obs.guides  # eso publishes no guide: guide 0 goes by query
+        assert obs.budgets and obs.budgets[-1].t_stop > budget // n and obs.chief[-1].t_stop == obs.budgets[-1].t_stop
 
 
 def test_drl_actors_act_with_the_learners_published_policy(tmp_path, observed_run):

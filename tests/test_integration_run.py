@@ -48,7 +48,7 @@ def test_local_run_to_completion(tmp_path, observed_run):
         assert 0 <= cur.best < n
         assert set(cur.params) == set(guides[periods[0]].params)
     assert changed >= 1, "beta never changed"
-    assert guides[periods[-1]].t_stop == budget // n
+    assert {st.t_stop for st in obs.chief if st.phase == "run"} == {budget // n}
 
     # Status messages from the chief, the replay server and every learner.
     assert len(obs.chief) >= 3 and obs.chief[-1].env_steps == budget
@@ -117,7 +117,8 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
     assert rows[2].alive is False
     assert rows[0].alive and rows[1].alive
     assert rows[0].t > rows[2].t and rows[1].t > rows[2].t
-    assert max(g.t_stop for g in guides.values()) > budget // n
+    t_stop = max(st.t_stop for st in obs.chief)
+    assert t_stop > budget // n
     # After the kill no guide names the dead learner as best, and periods went on.
     assert all(g.best != 2 for k, g in guides.items() if k > killed_at + 1)
     assert max(guides) > killed_at + 5
@@ -126,7 +127,7 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
     rows = list(csv.DictReader(open(tmp_path / run / "curve.csv")))
     steps = [int(r["env_steps"]) for r in rows]
     assert steps == sorted(set(steps)), steps
-    assert steps[-1] == last.env_steps < n * max(g.t_stop for g in guides.values())
+    assert steps[-1] == last.env_steps < n * t_stop
     assert all(r["learner2"] == "" for r in rows if int(r["index"]) > killed_at * 50 * n // 1000 + 1)
 
 

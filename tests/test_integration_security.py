@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, SMALL_RUN, Observer, child_pid, finish, free_port, learner_pid, local_sh
 
-from proto import Control, Guide, Keys
+from proto import Budget, Control, Guide, Keys
 from proto.transport import BLOCK, TransportError, close_session, open_session
 
 pytestmark = pytest.mark.slow
@@ -63,14 +63,16 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
                 conf.write_text('{transport: {link: {tls: {root_ca_certificate: "%s"}}}}' % (kit / "ca.pem"))
             with pytest.raises(TransportError):
                 _client(endpoint.replace("tls/", "tcp/") if conf is None else endpoint, conf, "watch", wait_s=3)
-        # Learner 0's credentials: a guide that would end the run at t = 1, an exit, and garbage on learner
-        # 1's keys are dropped by the router; garbage on its own key reaches the chief (counted there).
+        # Learner 0's credentials: a guide with a zero phi^b, a budget that would end the run at t = 1, an
+        # exit, and garbage on learner 1's keys are dropped by the router; garbage on its own key reaches
+        # the chief (counted there).
         me = _client(endpoint, str(kit), "learner0")
         try:
             g = obs.guides[max(obs.guides)]
             me.put(keys.guide, Guide(period=g.period + 1, t=(g.period + 1) * 50, best=0, beta=1.0,
-                                     params={k: np.zeros_like(v) for k, v in g.params.items()}, t_stop=1).encode(),
+                                     params={k: np.zeros_like(v) for k, v in g.params.items()}, budget_seq=1).encode(),
                    congestion_control=BLOCK)
+            me.put(keys.budget, Budget(t_stop=1, seq=10**6).encode(), congestion_control=BLOCK)
             me.put(keys.control, Control(command="exit", reason="forged").encode(), congestion_control=BLOCK)
             me.put(keys.episode(1), b"forged", congestion_control=BLOCK)
             me.put(keys.transitions(1), b"forged", congestion_control=BLOCK)
@@ -82,7 +84,8 @@ def test_a_secure_run_refuses_strangers_and_forgeries(tmp_path, kit, procs):
         code, out = finish(p, timeout=400)
         assert code == 0, out[-3000:]
         assert obs.chief[-1].env_steps >= budget and obs.chief[-1].rejected == {"episode": 1}, obs.chief[-1]
-        assert all(t_stop > 1 for _, t_stop in obs.guide_order), "a forged guide got through"
+        assert all(b.t_stop > 1 for b in obs.budgets), "a forged budget got through"
+        assert all(any(v.any() for v in gg.params.values()) for gg in obs.guides.values()), "a forged guide got through"
         assert obs.replay[-1].rejected == {}, obs.replay[-1].rejected
         assert all(st[-1].rejected == {} for st in obs.learners.values())
     finally:

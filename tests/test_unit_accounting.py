@@ -88,7 +88,7 @@ class Process:
 
     def account(self) -> Account:
         return Account(self.t, self.steps, self.steps, self.eval_index, self.first_index, self.done, *self.resumed,
-                       *self.held)
+                       *self.held, 0)
 
 
 class World:

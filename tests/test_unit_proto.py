@@ -17,6 +17,7 @@ from proto import codec
 from proto import messages as pm
 from proto.codec import SCHEMA_VERSION, DecodeError, Message, RejectCounter, decode_one_of
 from proto.messages import (
+    Budget,
     ChiefStatus,
     Control,
     DistanceReport,
@@ -79,7 +80,7 @@ def samples() -> list[Message]:
                       steps_per_s=100.5, transitions_sent=300, guide_period=1, last_reward=None, last_eval=3.5,
                       phase="wait"),
         PolicyReply(learner=0, t=250, period=1, params=params()),
-        Guide(period=1, t=250, best=2, beta=2.0, params=params(), t_stop=5000, d_best=0.05, d_change=None),
+        Guide(period=1, t=250, best=2, beta=2.0, params=params(), budget_seq=3, d_best=0.05, d_change=None),
         Control(command="exit", reason="budget spent", expected_transitions=20000),
         ChiefStatus(period=3, t=750, env_steps=3000, env_steps_budget=20000, beta=0.5, best=1,
                     learners=[row(0), row(1), row(2)], d_best=0.03, d_change=0.01, best_eval=None,
@@ -97,6 +98,7 @@ def samples() -> list[Message]:
               done=True, resumed_at=2000, held_incarnation="a0", held_t=2100),
         StepsAck(learner=2, incarnation="a1", seq=7),
         EvalAck(learner=1, index=2),
+        Budget(t_stop=5000, seq=3),
     ]
 
 
@@ -121,7 +123,7 @@ def assert_same(a, b):
 def test_samples_cover_every_message_class():
     in_module = {c for c in Message.__subclasses__() if c.__module__ == pm.__name__}
     assert {type(m) for m in samples()} == in_module
-    assert len(in_module) == 17
+    assert len(in_module) == 18
     assert all(c.KIND == c.__struct_config__.tag for c in in_module)
 
 

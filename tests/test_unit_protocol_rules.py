@@ -25,6 +25,7 @@ from chief.periods import Periods
 from chief.policies import PolicyFetcher
 from chief.server import Chief
 from proto import (
+    Budget,
     Control,
     DistanceReport,
     EpisodeReward,
@@ -124,11 +125,13 @@ class Harness:
         self.learners = learners_of(FakeSession(), n, alive, self.cfg.recent_episodes)
         self.rows: list[dict] = []
         self.guides: list[Guide] = []
+        self.budgets: list[Budget] = []
         self.asked: list[int] = []
         self.answering = set(range(n))
         self.periods = Periods(self.cfg, self.learners, IPE(), SimpleNamespace(period_row=self.rows.append),
-                               self._fetch, self.guides.append)
-        self.periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000))
+                               self._fetch, self.guides.append, self.budgets.append)
+        self.periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(),
+                                   budget_seq=self.periods.set_t_stop(1000).seq))
         self.periods.best = prev_best
 
     def _fetch(self, i: int, period: int | None) -> PolicyReply | None:
@@ -196,8 +199,10 @@ def test_guide_0_takes_phi_from_the_lowest_live_learner_that_answers_with_float3
     session.policies[3] = [PolicyReply(learner=3, t=350, period=7, params={"w": np.ones((2, 2), np.float32)}).encode()]
     session.on_get = lambda i: learners.alive._set(1, False) if i == 1 else None
     guides: list[Guide] = []
+    budgets: list[Budget] = []
     ns = SimpleNamespace(cfg=cfg, learners=learners, started_at=time.monotonic(), phase="start", t0_run=None)
-    ns.periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, guides.append)
+    ns.periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, guides.append,
+                         budgets.append)
     ns.fetch_policy = fetcher(session, learners, lambda: ns.periods.guide)
     assert ChiefCore.start(ns)
     assert session.asked[:3] == [1, 2, 3]
@@ -205,14 +210,16 @@ def test_guide_0_takes_phi_from_the_lowest_live_learner_that_answers_with_float3
     assert (g.period, g.t, g.best, g.beta) == (0, 0, -1, cfg.beta_init)
     assert (g.d_best, g.d_change) == (None, None)
     assert set(g.params) == {"w"} and g.params["w"].dtype == np.float32
-    # t_stop shares the budget among the learners live at the start (3 of 4 here), rounded up.
-    assert g.t_stop == math.ceil(cfg.env_steps / 3)
+    # t_stop shares the budget among the learners live at the start (3 of 4 here), rounded up; it went
+    # out before the guide that names it.
+    (b,) = budgets
+    assert b.t_stop == math.ceil(cfg.env_steps / 3) and g.budget_seq == b.seq == 1
 
 
 def test_policy_reply_after_guide_0_must_fit_guide_0s_layout():
     session = FakeSession()
     learners = learners_of(session, 3)
-    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000)
+    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), budget_seq=1)
     rejects = RejectCounter(LOG)
     fetch = fetcher(session, learners, lambda: g0, rejects)
     bad = {
@@ -231,7 +238,7 @@ def test_policy_reply_after_guide_0_must_fit_guide_0s_layout():
 def test_policy_reply_must_name_the_asked_learner_and_with_the_barrier_be_of_period_k_or_later():
     session = FakeSession()
     learners = learners_of(session, 3)
-    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1000)
+    g0 = Guide(period=0, t=0, best=-1, beta=1.0, params=params(), budget_seq=1)
     fetch = fetcher(session, learners, lambda: g0)
     session.policies[1] = [PolicyReply(learner=2, t=3 * M, period=3, params=params()).encode()]
     assert fetch(1, 3, timeout=0.3) is None  # another learner's policy on learner 1's key
@@ -253,7 +260,8 @@ def test_t_stop_at_a_period_end_shares_what_is_left_among_the_running_learners()
     h.learners.steps(2, status(2, "run", t=40, env_steps=40))
     h.reports(2, {0: 0.1, 3: 0.1})
     h.periods.end(2)
-    assert h.guides[-1].t_stop == 2 * M + math.ceil((3000 - 390) / 2)
+    assert h.budgets[-1].t_stop == 2 * M + math.ceil((3000 - 390) / 2)
+    assert h.guides[-1].budget_seq == h.budgets[-1].seq  # the guide names the budget sent before it
 
 
 def test_t_stop_is_kept_when_no_learner_is_running():
@@ -262,7 +270,7 @@ def test_t_stop_is_kept_when_no_learner_is_running():
         h.learners.steps(i, status(i, "done", t=M, env_steps=M))
     assert h.periods.add(0, report(0, 1, 0.1))
     h.periods.end(1)
-    assert h.guides[-1].t_stop == 1000  # guide 0's
+    assert h.budgets[-1].t_stop == 1000 and len(h.budgets) == 1  # guide 0's, not sent again
 
 
 def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control], held: int | None = None,
@@ -274,7 +282,8 @@ def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control], held: 
         cfg=cfg, phase="run", learners=learners, final_best=None, current_best=lambda: 0, run_seconds=lambda: 1.0,
         curve=SimpleNamespace(owed=lambda: 0, best_eval=lambda: None, write=lambda final=False: None),
         exports=SimpleNamespace(final=lambda steps_at: None),
-        periods=Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None))
+        periods=Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None,
+                        lambda b: None))
     core.conclude = lambda gone=False: ChiefCore.conclude(core, gone)
     core.finished = lambda: ChiefCore.finished(core)
     final = ReplayStatus(size=0, capacity=1, inserts=learners.transitions_promised() if held is None else held,
@@ -310,21 +319,21 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
 
 def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():
     # Every method: learner 0 reached its t_stop and waits for the chief's word when learner 1 dies
-    # short of its own. The guide goes out again with the t_stop at which learner 0 spends the rest.
+    # short of its own. A budget goes out with the t_stop at which learner 0 spends the rest.
     cfg = cfg_of(2)  # 3000 env steps
     learners = learners_of(FakeSession(), 2)
-    loud: list[Guide] = []
-    periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+    loud: list[Budget] = []
+    periods = Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None,
                       loud.append)
-    g5 = Guide(period=5, t=5 * M, best=1, beta=2.0, params=params(), t_stop=1500)
+    g5 = Guide(period=5, t=5 * M, best=1, beta=2.0, params=params(), budget_seq=periods.set_t_stop(1500).seq)
     periods.publish(g5)
     learners.steps(0, status(0, "done", t=1500, env_steps=1500))
     learners.steps(1, status(1, "run", t=1450, env_steps=1450))
     periods.top_up()
-    assert loud == [g5]  # learner 1 still runs: nothing to top up
+    assert [b.t_stop for b in loud] == [1500]  # learner 1 still runs: nothing to top up
     learners.alive._set(1, False)
     periods.top_up()
-    assert loud[-1] == msgspec.structs.replace(g5, t_stop=1550)  # the same guide, 50 steps more
+    assert loud[-1] == Budget(t_stop=1550, seq=2)  # 50 steps more
     periods.top_up()
     assert len(loud) == 2  # not sent again while learner 0 has not taken it
     learners.steps(0, status(0, "done", t=1550, env_steps=1550))
@@ -563,25 +572,27 @@ def test_spread_time_step_shares_what_is_left_among_learners_at_different_t():
 
 
 def test_without_periods_a_dead_learners_share_goes_to_the_others():
-    # eso, drl: no period step moves t_stop, so the chief sends guide 0 again with a new t_stop when the
-    # running learners change, on the wire (learners take a guide of the same period with another t_stop).
+    # eso, drl: no period step moves t_stop, so the chief sends a budget with a new t_stop when the
+    # running learners change (and the guide not again).
     from chief.methods.eso import ESO
 
     cfg = cfg_of(2)  # 3000 env steps: t_stop 1500 each
     learners = learners_of(FakeSession(), 2)
     quiet: list[Guide] = []
-    loud: list[Guide] = []
+    loud: list[Budget] = []
     periods = Periods(cfg, learners, ESO(), SimpleNamespace(period_row=lambda row: None), None, quiet.append,
                       loud.append)
-    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1500))
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), budget_seq=periods.set_t_stop(1500).seq))
+    loud.clear()
     for i in range(2):
         learners.steps(i, status(i, "run", t=400, env_steps=400))
     periods.respread()
     assert len(quiet) == 1 and loud == []  # both running, as at the start: nothing to change
     learners.alive._set(1, False)  # learner 1 dies at t = 400
     periods.respread()
-    (g,) = loud
-    assert (g.period, g.t_stop) == (0, 400 + (3000 - 800))  # learner 0 alone spends the 2200 left
+    (b,) = loud
+    assert (b.seq, b.t_stop) == (2, 400 + (3000 - 800))  # learner 0 alone spends the 2200 left
+    assert len(quiet) == 1  # and no guide goes again
     periods.respread()
     assert len(loud) == 1  # the same learners: not sent again
     learners.alive._set(1, True)  # it is back (restarted from a checkpoint at t = 400)
@@ -598,10 +609,11 @@ def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went
 
     cfg = RunConfig(run=RUN, learners=1, method="single", env_steps=100_000)
     learners = learners_of(FakeSession(), 1)
-    loud: list[Guide] = []
-    periods = Periods(cfg, learners, Single(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+    loud: list[Budget] = []
+    periods = Periods(cfg, learners, Single(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None,
                       loud.append)
-    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=100_000))
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(),
+                          budget_seq=periods.set_t_stop(100_000).seq))
     loud.clear()
     v = learners.view[0]
     v.count("A", 50212, 50212)
@@ -634,10 +646,10 @@ def test_a_resumed_chief_without_periods_spreads_t_stop_only_once_its_learners_a
 
     cfg = cfg_of(2, start_timeout=120.0)
     learners = learners_of(FakeSession(), 2, alive=[0])
-    loud: list[Guide] = []
-    periods = Periods(cfg, learners, ESO(), SimpleNamespace(period_row=lambda row: None), None, loud.append,
+    loud: list[Budget] = []
+    periods = Periods(cfg, learners, ESO(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None,
                       loud.append)
-    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), t_stop=1500))
+    periods.publish(Guide(period=0, t=0, best=-1, beta=1.0, params=params(), budget_seq=periods.set_t_stop(1500).seq))
     loud.clear()
     periods.expect_back({0, 1})
     for i in range(2):

@@ -3,8 +3,8 @@ network namespaces of their own, 2 ms and 0.1% loss on every link; needs root an
 munge). From the processes' events (proto/events.py), per repeat:
 
 - a time limit: from Slurm's signal to every learner's stop checkpoint on disk; from the requeue to every
-  learner's first time step in the requeued attempt (Slurm's two-minute hold cut short, as an
-  administrator can); the evaluation just before the stop and the first one after;
+  learner's first time step in the requeued attempt (after Slurm's hold, the cluster's cred_expire: 30 s
+  on the test cluster, 120 s by default); the evaluation just before the stop and the first one after;
 - a preemption by a job of a higher-priority partition: from the preemption to every process stopped,
   and the time steps the learners took again (their resume point against their stop);
 - sbatch to the first time step.
@@ -51,8 +51,10 @@ def _rows(run: Path) -> list[str]:
 
 
 def _released(cluster: Cluster, job: str) -> None:
+    """More time for the requeued job; it starts when Slurm's hold after a requeue ends (the cluster's
+    cred_expire): a hold cut short can start it on nodes that still refuse its revoked credential."""
     cluster.wait(lambda: cluster.job_state(job) == "PENDING", 120, "the requeued job")
-    cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now", "TimeLimit=15")
+    cluster.run("scontrol", "update", f"JobId={job}", "TimeLimit=15")
 
 
 def _running(run: Path, k: int) -> bool:
@@ -117,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"commit {commit_of()[:12]}, {args.repeat} runs on the multi-host test cluster")
     for key, what in (("first_step_s", "sbatch to every learner's first time step (s)"),
                       ("signal_to_checkpoints_s", "time-limit signal to every learner's stop checkpoint (s)"),
-                      ("requeue_to_steps_s", "requeue to every learner's first time step after it (s, hold cut)"),
+                      ("requeue_to_steps_s", "requeue to every learner's first time step after it (s, hold included)"),
                       ("preemption_to_stopped_s", "preemption to every process stopped (s)"),
                       ("steps_redone", "time steps taken again after a preemption (all learners)")):
         values = [g[key] for g in got]

@@ -33,6 +33,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DAEMONS = ("munged", "slurmctld", "slurmd", "sinfo", "sbatch", "nsenter", "ip")
 NET, FABRIC = "10.77.0", "10.78.0"
+# A job step's credential lives this long, and a requeued job waits as long before it starts again:
+# its nodes revoked the last attempt's credential, and a batch started sooner is killed ("Job
+# credential revoked"). Slurm's default is 120 s; a cluster's admin sets it in AuthInfo.
+CRED_EXPIRE_S = 30
 CTL_ADDR, LOGIN_ADDR = f"{NET}.1", f"{NET}.100"
 GRACE_S = 60  # the batch partition's GraceTime: what a preempted job has to checkpoint
 
@@ -92,7 +96,8 @@ class Cluster:
         n = len(self.nodes)
         self.conf.write_text("\n".join([
             f"ClusterName=ipe{os.getpid()}", f"SlurmctldHost={host}({CTL_ADDR})",
-            "SlurmUser=root", "SlurmdUser=root", "AuthType=auth/munge", f"AuthInfo=socket={self.munge}/socket",
+            "SlurmUser=root", "SlurmdUser=root", "AuthType=auth/munge",
+            f"AuthInfo=socket={self.munge}/socket,cred_expire={CRED_EXPIRE_S}",
             "ProctrackType=proctrack/linuxproc", "TaskPlugin=task/affinity", "SelectType=select/cons_tres",
             "SelectTypeParameters=CR_Core", "SchedulerType=sched/backfill", "MpiDefault=none", "GresTypes=gpu",
             f"StateSaveLocation={f}/state", f"SlurmdSpoolDir={f}/spool/%n",

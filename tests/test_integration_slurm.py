@@ -96,13 +96,13 @@ def attempt(folder: Path, restart: int) -> dict | None:
 
 
 def release(cluster: Cluster, job: str, *more: str) -> None:
-    """A requeued job starts now, not after Slurm's two minutes' hold, once its last attempt has left its
-    nodes (what the hold leaves time for: a new attempt's steps would otherwise wait for the old ones')."""
+    """A requeued job back in the queue, `more` set on it (an administrator's more time). It starts when
+    Slurm's hold after a requeue ends (the cluster's cred_expire, tests/slurmcluster.py): cutting the hold
+    short started the batch on nodes that still refused the last attempt's revoked credential, and the
+    job failed ("Killing non-startable batch job: Job credential revoked", seen 2 runs in 20)."""
     cluster.wait(lambda: cluster.job_state(job) == "PENDING", 120, f"job {job} back in the queue")
-    cluster.wait(lambda: not cluster.completing(), 120, f"job {job}'s last attempt off its nodes")
-    cluster.run("scontrol", "update", f"JobId={job}", "StartTime=now", *more)
-    # A launch that failed on a loaded node leaves the job held ("launch failed requeued held"): released.
-    cluster.run("scontrol", "release", job, check=False)
+    if more:
+        cluster.run("scontrol", "update", f"JobId={job}", *more)
 
 
 def learners_of(folder: Path, n: int) -> list[str]:

@@ -226,8 +226,8 @@ class Learner:
         g = self.guides.fetch_initial(timeout)
         if g is not None and g.period > 0 and not self.resumed:
             self.core.join(g)
-            log.info("joined run %s at period %d (t = %d), policy initialised from learner %d",
-                     self.cfg.run, g.period, g.t, g.best)
+            said(log, "joined", "joined run {run} at period {period} (t = {t}), policy initialised from learner "
+                 "{best}", run=self.cfg.run, period=g.period, t=g.t, best=g.best)
         self._apply_newest()
 
     def _apply_newest(self) -> None:

@@ -131,7 +131,7 @@ def test_killing_a_learner_does_not_stop_the_others(tmp_path, endpoint, observed
     assert all(r["learner2"] == "" for r in rows if int(r["index"]) > killed_at * 50 * n // 1000 + 1)
 
 
-def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
+def test_a_restarted_learner_rejoins_the_run(tmp_path, endpoint, observed_run, procs):
     run = "it-rejoin"
     n, budget = 2, 3000
     p, obs = observed_run(run, n, budget, "--restarts", "0")  # started again by hand, below
@@ -150,7 +150,8 @@ def test_a_restarted_learner_rejoins_the_run(endpoint, observed_run, procs):
     assert code == 0, out[-3000:]
     rc, out1 = finish(again, timeout=60)
     assert rc == 0, out1[-3000:]
-    assert "joined run it-rejoin at period" in out1
+    (joined,) = events(tmp_path / run, "learner1", "joined")
+    assert joined["run"] == run and joined["period"] >= joined_at and joined["t"] == joined["period"] * 50
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     obs.wait(lambda: any(r.phase == "done" for r in obs.replay), 20, "the replay server's final status")
     with obs.lock:

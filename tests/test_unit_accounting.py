@@ -195,6 +195,10 @@ class World:
             # Before its first transition it asks the server how far D holds its predecessor's: some
             # t between the checkpoint and where that one was when it died.
             p.held = (before.name, self.rng.randint(t, before.t))
+            run_t = max((q.t for q in self.live()), default=0)
+            if run_t > t and self.rng.random() < 0.5:  # behind the run: it takes the run's clock
+                p.t = p.start = run_t
+                p.first_index = run_t // EVAL_EVERY
         else:  # a late joiner takes the run's clock: where the others are
             t = max((q.t for q in self.live()), default=0)
             p = Process(i, name, t, t, sender, eval_index=0, first_index=t // EVAL_EVERY)

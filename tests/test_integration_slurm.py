@@ -336,8 +336,9 @@ def test_a_node_lost_without_room_ends_degraded_and_a_failing_squeue_changes_not
     lost = attempt(folder, 0)["placed"]["2"]
     cluster.lose_node(lost)  # learner 2's; the other node holds learners 0 and 1: no room for it
     try:
-        wait_for(cluster, lambda: ev(folder, "slurm", "learner_left_out"), 150, "learner 2 left out")
-        wait_for(cluster, lambda: (folder / "complete.json").exists(), 400, "the run's end")
+        wait_for(cluster, lambda: ev(folder, "slurm", "learner_left_out"), 150, "learner 2 left out",
+                 folder=folder)
+        wait_for(cluster, lambda: (folder / "complete.json").exists(), 400, "the run's end", folder=folder)
     finally:
         cluster.restore_node(lost)
     marker = read_json(folder / "complete.json")

@@ -3,7 +3,7 @@ network namespaces of their own, 2 ms and 0.1% loss on every link; needs root an
 munge). From the processes' events (proto/events.py), per repeat:
 
 - a time limit: from Slurm's signal to every learner's stop checkpoint on disk; from the requeue to every
-  learner's first time step in the requeued attempt (after Slurm's hold, the cluster's cred_expire: 30 s
+  learner's first time step in the requeued attempt (after Slurm's hold, the cluster's cred_expire: 60 s
   on the test cluster, 120 s by default); the evaluation just before the stop and the first one after;
 - a preemption by a job of a higher-priority partition: from the preemption to every process stopped,
   and the time steps the learners took again (their resume point against their stop);

@@ -36,7 +36,7 @@ NET, FABRIC = "10.77.0", "10.78.0"
 # A job step's credential lives this long, and a requeued job waits as long before it starts again:
 # its nodes revoked the last attempt's credential, and a batch started sooner is killed ("Job
 # credential revoked"). Slurm's default is 120 s; a cluster's admin sets it in AuthInfo.
-CRED_EXPIRE_S = 30
+CRED_EXPIRE_S = 60
 CTL_ADDR, LOGIN_ADDR = f"{NET}.1", f"{NET}.100"
 GRACE_S = 60  # the batch partition's GraceTime: what a preempted job has to checkpoint
 

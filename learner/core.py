@@ -297,11 +297,10 @@ class LearnerCore:
                               updates=self.algo.updates, incarnation=incarnation)
 
     def take(self, g: Guide) -> None:
-        """Guide k applied: the reference pi^b, beta, b, and the method's word on it (once a guide: Re-TD3
-        copies phi^b once; a guide heard again, from a query or a restored chief, changes nothing)."""
-        applied, self.guide = self.guide, g
-        if applied is not None and g.period == applied.period and g.encode() == applied.encode():
-            return
+        """Guide k applied: the reference pi^b, beta, b, and the method's word on it. Each guide comes once:
+        the inbox takes only a later period (a guide heard again, from a query or a restored chief, is
+        not handed over), so Re-TD3 copies phi^b once a guide."""
+        self.guide = g
         if g.t > self.t:
             # The run went on without this learner (its link lapsed past the lease, or it missed the
             # barrier's timeout): it takes the run's clock from the guide and goes on from there.

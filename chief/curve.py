@@ -10,7 +10,7 @@ from collections.abc import Callable
 from chief.exports import Exports
 from chief.learners import Learners
 from chief.records import RunRecords
-from proto import EvalResult
+from proto import EvalResult, events
 
 log = logging.getLogger("chief")
 
@@ -129,7 +129,8 @@ class Curve:
         that a chief restored later knows every incarnation these rows counted and its next row cannot
         count fewer steps than they do.
         """
-        live = self.learners.live() | self.awaited()
+        alive = self.learners.live()  # one look for the whole write: a token can come meanwhile
+        live = alive | self.awaited()
         if not live and not final:
             return  # no learner to wait for: results of those gone come in any order; the rows wait
         top = max(self.written, default=0)
@@ -144,8 +145,13 @@ class Curve:
                 before()
                 before = None
             ev = self.evals[idx]
-            steps = self.learners.steps_at(max(e.t for e in ev.values()))
+            t = max(e.t for e in ev.values())
+            steps = self.learners.steps_at(t, alive)  # who was live as the row was judged ready
             self.records.curve_row(idx, steps, {i: e.mean_return for i, e in ev.items()})
+            # What the row's x counted, per learner and incarnation ([start, steps, running]): a curve
+            # that steps back can be read off the events.
+            events.emit("row", index=idx, t=t, env_steps=steps, live=sorted(live), results=sorted(ev),
+                        counted=self.learners.counted_at(t, alive))
             self.written.add(idx)
             if self.exports is not None:
                 self.exports.row(ev, steps)

@@ -220,19 +220,31 @@ class Learners:
         """What the replay server must hold at the end (its exit message): LearnerView.promised, summed."""
         return sum(v.promised() for v in self.view.values())
 
+    def promised_by(self) -> dict[str, int]:
+        """transitions_promised per "learner/incarnation" (the end event, beside the server's `taken`)."""
+        return {f"{i}/{inc}": v.caps.get(inc, v.sent.get(inc, 0)) for i, v in self.view.items()
+                for inc in v.sent.keys() | v.caps.keys()}
+
     def steps_at_period_end(self, period_reports: dict[int, DistanceReport], running: set[int]) -> int:
         at_report = {i: r.env_steps + sum(n for inc, n in self.view[i].steps.items() if inc != r.incarnation)
                      for i, r in period_reports.items()}
         return committed_steps({i: v.env_steps for i, v in self.view.items()}, at_report, running)
 
-    def steps_at(self, t: int) -> int:
-        """The run's environment steps at time step t: the sum over learners (LearnerView.steps_at)."""
-        live = self.live()
-        total = 0
-        for i, v in self.view.items():
-            running = v.newest if i in live and v.account is not None and not v.done else None
-            total += v.steps_at(t, running)
-        return total
+    def steps_at(self, t: int, live: set[int] | None = None) -> int:
+        """The run's environment steps at time step t: the sum over learners (LearnerView.steps_at).
+        `live`: who is live, as the caller judged it (a token can come between its look and this one)."""
+        live = self.live() if live is None else live
+        return sum(v.steps_at(t, self._running(i, live)) for i, v in self.view.items())
+
+    def _running(self, i: int, live: set[int]) -> str | None:
+        """Learner i's incarnation that is taking steps now, if any: its newest, while it is live and not done."""
+        v = self.view[i]
+        return v.newest if i in live and v.account is not None and not v.done else None
+
+    def counted_at(self, t: int, live: set[int]) -> dict[str, dict[str, list]]:
+        """What steps_at(t, live) adds up: per learner, per incarnation, [its start, its steps, running]."""
+        return {str(i): {inc: [s, v.steps[inc], inc == self._running(i, live)] for inc, s in v.starts.items()}
+                for i, v in self.view.items()}
 
     # --- the best learner (section 3) --------------------------------------------------------------
     def best_of(self, candidates: set[int], fallback: int) -> int:

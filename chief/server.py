@@ -59,13 +59,16 @@ class Chief:
         if marker is not None:  # periods.jsonl back to the checkpoint's period: the rest is taken again
             chief_checkpoint.cut_periods(cfg.run_path() / "periods.jsonl", marker["period"])
         self.inbox = Inbox(cfg.learners, {}, self._on_alive)
+        self._arrived: set[int] = set()  # tokens seen (_token_came), also before the core below exists
         self.rejects, self.drain = self.inbox.rejects, self.inbox.drain
-        alive = AliveSet(session, self.keys.alive_all("learner"), self.inbox.alive)
+        alive = AliveSet(session, self.keys.alive_all("learner"), self.inbox.alive, on_arrival=self._token_came)
         self.fetch_policy = PolicyFetcher(session, self.keys, self.rejects, alive.snapshot, self.drain,
                                           lambda: self.core.periods.guide, self.stop)
         self.core = ChiefCore(cfg, alive, self.fetch_policy, self._send_guide, self._send_budget,
                               self._save_before_rows, resume_at=marker["env_steps"] if marker else None)
         core = self.core
+        for i in list(self._arrived):  # tokens that came before the core did (after it: _token_came)
+            self._token_came(i)
         self.inbox.handlers.update({EpisodeReward: core.learners.episode, DistanceReport: core.report,
                                     LearnerStatus: core.learners.status, EvalResult: self._on_eval,
                                     Steps: self._on_steps, TrainStats: core.train_stats})
@@ -96,10 +99,18 @@ class Chief:
         ]
 
     # --- transport -------------------------------------------------------------------------------
+    def _token_came(self, i: int) -> None:
+        """On Zenoh's thread, before learner i is live to the chief's thread: its rows wait for the word
+        of whichever process holds the token (LearnerView.awaiting_word), never count a dead one's.
+        Noted first: one that comes while the core is being built is marked by __init__ once it is."""
+        self._arrived.add(i)
+        core = getattr(self, "core", None)
+        if core is not None and (v := core.learners.view.get(i)) is not None:  # an id past N: no view
+            v.awaiting_word = True
+
     def _on_alive(self, i: int, up: bool) -> None:
         if up:
             self.core.learners.view[i].ever_alive = True
-            self.core.learners.view[i].awaiting_word = True
         self.events.emit("learner_joined" if up else "learner_gone", learner=i)
 
     def _on_steps(self, i: int, msg: Steps) -> None:
@@ -183,19 +194,8 @@ class Chief:
             log.error("D lost %d of %d promised transitions", lost, promised)
             line += f"; D lost {lost} of {promised} promised transitions"
             code = EXIT_LOST if code == 0 else code
-        # A run whose end some learner did not reach ran part of its budget with fewer learners than it
-        # asked: degraded, and a grid does not count it as a run of its variant (experiments/runner.py).
-        finished = sorted(i for i, v in core.learners.view.items() if v.done)
-        degraded = len(finished) < self.cfg.learners
-        if degraded:
-            line += f"; degraded: {len(finished)} of {self.cfg.learners} learners reached the end"
-        core.records.end({"exit": code, "reason": reason, "env_steps": core.learners.env_steps(),
-                          "env_steps_budget": self.cfg.env_steps, "transitions_promised": promised,
-                          "transitions_held": held, "transitions_lost": lost, "learners": self.cfg.learners,
-                          "learners_finished": finished, "degraded": degraded})
-        self.events.emit("ended", exit=code, reason=reason, degraded=degraded, learners_finished=finished,
-                         env_steps=core.learners.env_steps(), budget=self.cfg.env_steps, transitions_lost=lost,
-                         best=core.final_best)
+        line = _record_end(self.events, core, self.cfg.learners, self.cfg.env_steps, code, reason, line,
+                           promised, held, lost)
         self.out(line)
         return code
 
@@ -263,6 +263,25 @@ class Chief:
             self.core.close()
         for d in self.decls:
             d.undeclare()
+
+
+def _record_end(events, core, learners: int, budget: int, code: int, reason: str, line: str, promised: int,
+                held: int | None, lost: int | None) -> str:
+    """end.json and the `ended` event; the last line, with "degraded" added where it applies. A run
+    whose end some learner did not reach ran part of its budget with fewer learners than it asked:
+    degraded, and a grid does not count it as a run of its variant (experiments/runner.py)."""
+    finished = sorted(i for i, v in core.learners.view.items() if v.done)
+    degraded = len(finished) < learners
+    if degraded:
+        line += f"; degraded: {len(finished)} of {learners} learners reached the end"
+    core.records.end({"exit": code, "reason": reason, "env_steps": core.learners.env_steps(),
+                      "env_steps_budget": budget, "transitions_promised": promised, "transitions_held": held,
+                      "transitions_lost": lost, "learners": learners, "learners_finished": finished,
+                      "degraded": degraded})
+    events.emit("ended", exit=code, reason=reason, degraded=degraded, learners_finished=finished,
+                env_steps=core.learners.env_steps(), budget=budget, transitions_lost=lost,
+                promised_by=core.learners.promised_by(), best=core.final_best)
+    return line
 
 
 __all__ = ["Chief", "ChiefError"]

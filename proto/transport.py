@@ -218,12 +218,17 @@ class AliveSet:
     """
 
     def __init__(self, session: zenoh.Session, key: str,
-                 on_change: Callable[[int, bool], None] | None = None):
+                 on_change: Callable[[int, bool], None] | None = None,
+                 on_arrival: Callable[[int], None] | None = None):
+        """`on_change(i, up)`: after the set changed. `on_arrival(i)`: before a new id is in the set, on
+        the thread that saw it, so that whoever reads the set finds what must hold for a new token
+        already done (the chief: the learner's word awaited before its rows count it)."""
         self._lock = threading.Lock()
         self.ids: set[int] = set()
         self.session = session
         self.key = key
         self._on_change = on_change
+        self._on_arrival = on_arrival
         self._sub = session.liveliness().declare_subscriber(key, self._on_sample, history=True)
 
     @staticmethod
@@ -234,6 +239,8 @@ class AliveSet:
             return None
 
     def _set(self, i: int, alive: bool) -> None:
+        if alive and self._on_arrival is not None and i not in self.snapshot():
+            self._on_arrival(i)
         with self._lock:
             changed = (i in self.ids) != alive
             if alive:

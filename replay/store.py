@@ -8,6 +8,7 @@ once for the whole batch, each group's fresh rows into D and the log in one writ
 
 from __future__ import annotations
 
+import collections
 import logging
 import shutil
 import time
@@ -41,6 +42,9 @@ class Store:
         # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
         self.last: dict[int, tuple[str, int]] = {}
         self.duplicates = 0
+        # Rows taken per "learner/incarnation" by this process, with those read back from the log (a
+        # snapshot's are not split so): what the final event tells, to set beside the chief's promises.
+        self.taken: collections.Counter[str] = collections.Counter()
         self.sample_requests = 0
         self.batches_served = 0
         self.journal: Journal | None = None
@@ -70,6 +74,7 @@ class Store:
         rec = read_log(journal_folder(self.cfg), self.buffer.width, first_segment, self._log_meta)
         self.buffer.add_rows(rec.rows)
         self.last.update(rec.last())
+        self.taken.update(f"{i}/{inc}" for i, inc in zip(rec.learners.tolist(), rec.incarnations, strict=True))
         if len(rec.ts) or rec.dropped:
             said(log, "resumed_log", "resumed {transitions} transitions from the insert log (segments {segments}) in "
                  "{seconds:.2f} s; dropped {dropped} cut short or corrupt", transitions=len(rec.ts),
@@ -86,6 +91,7 @@ class Store:
                 return None
             rows, t = rows[skip:], t + skip
         self.last[learner] = (incarnation, t + len(rows) - 1)
+        self.taken[f"{learner}/{incarnation}"] += len(rows)
         return t, rows
 
     def insert(self, groups: list[Pending]) -> None:

@@ -156,10 +156,13 @@ class Cluster:
         return int(pidfile.read_text())
 
     def stop_ctld(self) -> None:
-        """slurmctld stops answering: killed (its jobs' steps go on under their slurmd)."""
+        """slurmctld stops answering, as in an admin's restart or an upgrade: SIGTERM, so that it saves
+        its state first (its jobs' steps go on under their slurmd). A SIGKILL seconds after a job began
+        can lose the start: the restarted slurmctld then launches the job a second time on nodes that
+        still run it (launch_failed_requeued_held), a fault of Slurm's own and not the one tested here."""
         pid = int((self.folder / "slurmctld.pid").read_text())
-        _signal(pid, signal.SIGKILL)
-        self.wait(lambda: not _alive(pid), 10, "slurmctld to die")
+        _signal(pid, signal.SIGTERM)
+        self.wait(lambda: not _alive(pid), 60, "slurmctld to save its state and exit")
         (self.folder / "slurmctld.pid").unlink(missing_ok=True)
 
     def start_ctld(self) -> None:

@@ -284,10 +284,18 @@ def _power_cut(tmp_path, endpoint, procs, run: str, budget: int, *extra: str) ->
     return args, checkpointed()
 
 
+def _skipped(folder, role: str) -> int:
+    """Time steps a resumed learner skipped: the chief's checkpoint was at a later period than the
+    learner's, so it took the run's clock from the guide (docs/design.md, "Resuming a whole run"). The
+    killed process took them, and their transitions died with a D that had no log of them."""
+    return sum(e["guide_t"] - e["t"] for e in events(folder, role, "behind"))
+
+
 def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path, endpoint, procs):
     """Every process SIGKILLed (a power cut) before the buffer's first snapshot (due after 10^5 s), and no
     insert log, so D comes back empty; the learner sends again every transition up to its checkpoint,
-    which it kept there, and D ends with one transition for each time step of the learner's final history."""
+    which it kept there, and D ends with one transition for each time step of the learner's final history
+    (less the steps it skipped where the chief's checkpoint was ahead of its own)."""
     run = "it-hard"
     folder = tmp_path / run
     args, at = _power_cut(tmp_path, endpoint, procs, run, 4000, "--no-journal")
@@ -299,13 +307,13 @@ def test_a_run_killed_hard_and_resumed_loses_no_checkpointed_transition(tmp_path
     assert [e["t"] for e in events(folder, "learner0", "resumed")] == [at]
     sent = [(e["transitions"], e["after"]) for e in events(folder, "learner0", "sent_again") if e["of"] == "checkpoint"]
     assert sent == [(at, -1)], sent  # transitions 0 .. at-1, each once
-    final_t = events(folder, "learner0", "done")[-1]["t"]
+    history = events(folder, "learner0", "done")[-1]["t"] - _skipped(folder, "learner0")
     size = events(folder, "replay", "final")[-1]["size"]
-    assert size == final_t, (size, final_t)
+    assert size == history, (size, history)
     # What the chief tells the buffer to expect is that history too: the first process's steps after its
-    # checkpoint, taken again by the second, are not owed twice (the buffer would wait and exit 1).
+    # checkpoint, taken again by the second or skipped, are not owed (the buffer would wait and exit 5).
     expected = events(folder, "replay", "exit_requested")[-1]["expected"]
-    assert expected == final_t and not events(folder, "replay", "short")
+    assert expected == history and not events(folder, "replay", "short")
 
 
 def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpoint, procs):
@@ -328,8 +336,9 @@ def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpo
     assert sum(resent) == max(0, at - recovered), (resent, at, recovered)
     final_t = events(folder, "learner0", "done")[-1]["t"]
     # D holds the final history and the killed process's steps after its checkpoint that reached the log
-    # (real transitions, taken again by its successor; the budget counts them once).
-    assert events(folder, "replay", "final")[-1]["size"] == final_t + max(0, recovered - at)
+    # (real transitions, taken again by its successor or skipped by it; the budget counts them once).
+    history = final_t - at - _skipped(folder, "learner0")  # the successor's own steps
+    assert events(folder, "replay", "final")[-1]["size"] == max(recovered, at) + history
     assert not events(folder, "replay", "short")
     assert json.loads((folder / "end.json").read_text())["transitions_lost"] == 0
 

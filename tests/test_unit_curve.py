@@ -244,3 +244,34 @@ def test_a_restored_chief_writes_no_row_before_a_learner_it_waits_for_is_back(tm
     curve.write()
     records.close()
     assert [r[0] for r in _rows(tmp_path)] == ["1", "2", "3", "4", "5", "6"]
+
+
+class _TokenDuringWrite(_Alive):
+    """A token that comes while the chief writes: its second look at who is live finds one more."""
+
+    def __init__(self, first: set[int], then: set[int]):
+        super().__init__(first)
+        self.then = then
+
+    def snapshot(self) -> set[int]:
+        ids, self.ids = self.ids, self.then
+        return set(ids)
+
+
+def test_a_row_counts_the_learners_it_judged_live_not_a_token_that_came_meanwhile(tmp_path):
+    # Seen in the seeded chaos test under load: learner 2's process "b" died at t = 2950, and its
+    # successor's token came while row 13 (t = 4334) was being written without it. The count looked at
+    # who was live again, found learner 2, and counted "b" (its newest word) as running to t = 4334:
+    # 13323 env steps, then 13277 in row 14.
+    learners = Learners(3, 10, _TokenDuringWrite({0, 1}, {0, 1, 2}))
+    records = RunRecords(tmp_path, 3)
+    curve = Curve(learners, {0, 1, 2}, records)
+    curve.resume([[str(k), str(1000 * k), "1.0"] for k in range(1, 13)])  # rows 1-12 are out
+    for i in (0, 1):
+        learners.steps(i, _status(i, 4334, "run", evals=13, eval_index=13))
+    learners.steps(2, _status(2, 2950, "run", evals=8, eval_index=8, inc="b"))
+    for i in (0, 1):
+        curve.add(i, _eval(i, 13, 1.0 + i, t=4334))
+    curve.write()
+    records.close()
+    assert _rows(tmp_path) == [["13", str(2 * 4334 + 2950), "2.0", "1.0", "2.0", ""]]

@@ -1,5 +1,6 @@
-"""proto.transport.zenoh_config: a --zenoh-config file or folder adds to the role's settings; and
-RunConfig's run identity (what a joining learner must share with its chief)."""
+"""proto.transport.zenoh_config: a --zenoh-config file or folder adds to the role's settings;
+RunConfig's run identity (what a joining learner must share with its chief); and AliveSet's order of
+announcing a new token."""
 
 from __future__ import annotations
 
@@ -7,9 +8,11 @@ import json
 from types import SimpleNamespace
 
 import pytest
+import zenoh
 
 from proto import RunConfig
-from proto.transport import TransportError, config_file, zenoh_config
+from proto.transport import AliveSet, TransportError, config_file, zenoh_config
+from proto.waiting import until
 
 
 def _cfg(path=None, listen=None, connect=None):
@@ -83,3 +86,24 @@ def test_run_identity_names_each_differing_flag_and_ignores_a_processs_own():
     assert other.digest() != run.digest()
     assert other.differences(run.run_fields()) == ["--hidden 64 64 (the run: 400 300)",
                                                    "--period 500 (the run: 250)"]
+
+
+def test_a_new_token_is_announced_before_the_set_holds_it(endpoint):
+    """AliveSet.on_arrival runs before the id is in the set: the chief marks a learner's word awaited
+    there, so its curve never sees the learner live with a dead process's word as its newest."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    with zenoh.open(conf) as session:
+        seen: list[tuple[int, bool]] = []
+        alive = AliveSet(session, "t/alive/*", on_arrival=lambda i: seen.append((i, i in alive.snapshot())))
+        token = session.liveliness().declare_token("t/alive/3")
+        try:
+            assert until(lambda: 3 in alive.snapshot(), 10.0, None, every=0.01)
+            assert seen == [(3, False)]
+            alive.refresh()  # asked again: not new, not announced again
+            assert seen == [(3, False)]
+        finally:
+            token.undeclare()
+            alive.undeclare()

@@ -41,7 +41,27 @@ class LearnerView:
 
     @property
     def env_steps(self) -> int:
-        return sum(self.steps.values())
+        """Its distinct time steps: each counted once, however many of its incarnations took it (one
+        resumed from a checkpoint takes again the steps its predecessor took after it)."""
+        return self.covered(self.steps)
+
+    def covered(self, counts: dict[str, int], t: int | None = None, running: str | None = None) -> int:
+        """The time steps some incarnation took, each once: incarnation inc took [start, start + counts[inc])
+        (`starts`); up to time step t if given, where the `running` one has taken every step to t."""
+        spans = []
+        for inc, start in self.starts.items():
+            end = start + counts.get(inc, 0)
+            if t is not None:
+                end = t if inc == running else min(end, t)
+            if end > start:
+                spans.append((start, end))
+        # One heard of only by its count (a report before any Steps) has no start yet: its steps add.
+        total, reach = sum(n for inc, n in counts.items() if inc not in self.starts), 0
+        for a, b in sorted(spans):
+            if b > reach:
+                total += b - max(a, reach)
+                reach = b
+        return total
 
     @property
     def account(self) -> Steps | None:
@@ -136,15 +156,21 @@ class LearnerView:
         if incarnation in self.caps:
             self.caps[incarnation] = max(self.caps[incarnation], t - self.starts[incarnation])
 
+    def frontier(self) -> int:
+        """The time step from which the newest incarnation's steps are new: its t, or past it the end of
+        the steps its predecessors took that it is taking again (one resumed from an older checkpoint)."""
+        spans = sorted((s, s + self.steps.get(inc, 0)) for inc, s in self.starts.items())
+        reach = self.t
+        for a, b in spans:
+            if a <= reach < b:
+                reach = b
+        return reach
+
     def steps_at(self, t: int, running: str | None) -> int:
-        """Environment steps this learner had taken by time step t, over all its incarnations: one a
-        time step from its start; an incarnation that is over (dead, done) stops at its last count.
+        """Distinct environment steps this learner had taken by time step t, over all its incarnations:
+        one a time step from its start; an incarnation that is over (dead, done) stops at its last count.
         `running`: the incarnation still taking steps, if any."""
-        n = 0
-        for inc, start in self.starts.items():
-            k = max(0, t - start)
-            n += k if inc == running else min(k, self.steps[inc])
-        return n
+        return self.covered(self.steps, t, running)
 
     def promised(self) -> int:
         """The transitions D must hold from this learner: what each incarnation sent, or, where a later
@@ -226,7 +252,7 @@ class Learners:
                 for inc in v.sent.keys() | v.caps.keys()}
 
     def steps_at_period_end(self, period_reports: dict[int, DistanceReport], running: set[int]) -> int:
-        at_report = {i: r.env_steps + sum(n for inc, n in self.view[i].steps.items() if inc != r.incarnation)
+        at_report = {i: self.view[i].covered({**self.view[i].steps, r.incarnation: r.env_steps})
                      for i, r in period_reports.items()}
         return committed_steps({i: v.env_steps for i, v in self.view.items()}, at_report, running)
 

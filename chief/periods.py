@@ -134,7 +134,8 @@ class Periods:
         live = self.learners.live()
         if not live:
             return
-        t_stop = spread_time_step({i: self.learners.view[i].t for i in live}, self.learners.env_steps(),
+        # From where each one's steps are new: a time step taken again counts once (LearnerView.frontier).
+        t_stop = spread_time_step({i: self.learners.view[i].frontier() for i in live}, self.learners.env_steps(),
                                   self.cfg.env_steps)
         if t_stop != self.budget.t_stop:
             said(log, "t_stop_spread", "learners {learners} run on: t_stop {old} -> {new}", learners=sorted(live),

@@ -232,12 +232,12 @@ def test_a_learner_at_its_t_stop_spends_the_share_of_one_that_dies_then(tmp_path
     assert code == 0, out[-3000:]  # the budget was spent: exit 0, not "the run ended with ... env steps"
     obs.wait(lambda: obs.chief and obs.chief[-1].phase == "done", 20, "the chief's final status")
     # Spent once: t_stop is rounded up per learner, so at most n - 1 steps past the budget. single's
-    # successor went on from its checkpoint at 2000, behind its predecessor, and its t_stop came from
-    # where it went on: the steps after 2000 are taken twice, and the budget counts them.
+    # successor went on from its checkpoint at 2000, behind its predecessor: it takes the steps after
+    # 2000 again, each counted once, so its t_stop stays the budget's 3000.
     assert budget <= obs.chief[-1].env_steps < budget + n, obs.chief[-1]
     spread = [(e["learners"], e["old"], e["new"]) for e in events(tmp_path / run, "chief", "t_stop_spread")]
     if method == "single":
-        assert any(who == [0] and 2000 <= new < 3000 for who, _, new in spread), spread
+        assert spread == [] and last(0).t == t_stop, (spread, last(0))
     else:
         # learner 0, waiting at its t_stop, was given learner 1's share and took it
         assert any(who == [0] and old == t_stop for who, old, _ in spread), spread

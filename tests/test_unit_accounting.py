@@ -299,8 +299,9 @@ class World:
 
     # --- the invariants ---------------------------------------------------------------------------
     def taken_by(self, t: int) -> int:
-        """Environment steps the run had really taken by time step t, every process counted."""
-        return sum(max(0, min(t, p.t) - p.start) for ps in self.procs.values() for p in ps)
+        """Distinct environment steps the run had really taken by time step t: per learner, the time steps
+        some process of it took (one resumed from a checkpoint takes some again: they count once)."""
+        return sum(len({s for p in ps for s in range(p.start, min(t, p.t))}) for ps in self.procs.values())
 
     def check(self) -> None:
         for i, ps in self.procs.items():

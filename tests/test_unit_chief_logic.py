@@ -231,13 +231,15 @@ def test_a_learner_resumed_from_its_checkpoint_adds_the_steps_its_predecessor_to
     assert v.env_steps == 600 and v.steps_at(600, "new") == 600
     v.resumed("new", 439, "old", 0)  # once
     assert v.env_steps == 600
-    # A successor that went on from an older checkpoint redoes steps: they count as steps taken again.
+    # A successor that went on from an older checkpoint redoes steps: a time step taken twice counts
+    # once (the distinct steps, 0..599), and so does the curve's x at any t.
     w = LearnerView(recent=collections.deque(maxlen=10))
     w.count("old", 433, 433)
     w.count("new", 0, 400)
     w.resumed("new", 400, "old", 0)
     w.count("new", 200, 600)
-    assert w.env_steps == 633
+    assert w.env_steps == 600 and w.steps_at(433, "new") == 433 and w.steps_at(600, "new") == 600
+    assert sum(w.steps.values()) == 633  # the steps each process took, as D holds them
 
 
 def test_the_steps_d_holds_of_a_killed_learner_past_the_chief_last_word_count_once():
@@ -259,7 +261,8 @@ def test_the_steps_d_holds_of_a_killed_learner_past_the_chief_last_word_count_on
     v.count("B", 100, 500)
     v.sent["B"] = 100
     v.held("A", 445)  # every status of B says it again
-    assert v.env_steps == 545 and v.promised() == 545 and v.steps_at(500, "B") == 545
+    # D holds both takes of 400..444 (545 transitions); the distinct steps are 0..499.
+    assert v.env_steps == 500 and v.promised() == 545 and v.steps_at(500, "B") == 500
     # A server back from a snapshot older than the checkpoint holds less: the checkpoint's resend fills
     # D up to t = 400, and nothing changes.
     w = LearnerView(recent=collections.deque(maxlen=10))

@@ -275,3 +275,24 @@ def test_a_row_counts_the_learners_it_judged_live_not_a_token_that_came_meanwhil
     curve.write()
     records.close()
     assert _rows(tmp_path) == [["13", str(2 * 4334 + 2950), "2.0", "1.0", "2.0", ""]]
+def test_seed_4s_steps_taken_again_make_no_jump_in_the_curve(tmp_path):
+    # single-x4 seed 4 as its chief heard it: incarnation "a" took t = 0..51985 (evaluations 1-12, one
+    # every 4000 steps) and was killed hard; "b" went on from a's checkpoint at 50000 and took 50000..51985
+    # again. Counting both takes put row 13 at 53986, a jump of +5986 over row 12; each time step counts
+    # once, so the rows stay 4000 apart.
+    curve, learners, records = _curve(tmp_path)
+    for k in range(1, 13):
+        learners.steps(0, _status(0, 4000 * k, "run", evals=k, eval_index=k))
+        curve.add(0, _eval(0, k, 1.0, t=4000 * k))
+        curve.write()
+    learners.steps(0, _status(0, 51986, "run", evals=12, eval_index=12))
+    learners.steps(0, msgspec.structs.replace(_status(0, 50000, "run", 0, 12, inc="b", env_steps=0, eval_from=12),
+                                              resumed_at=50000, resumed_from="a", resumed_from_start=0))
+    for k in range(13, 18):
+        learners.steps(0, _status(0, 4000 * k, "run", evals=k - 12, eval_index=k, inc="b",
+                                  env_steps=4000 * k - 50000, eval_from=12))
+        curve.add(0, _eval(0, k, 1.0, t=4000 * k))
+        curve.write()
+    records.close()
+    xs = [int(r[1]) for r in _rows(tmp_path)]
+    assert xs == [4000 * k for k in range(1, 18)], xs

@@ -603,8 +603,10 @@ def test_without_periods_a_dead_learners_share_goes_to_the_others():
 def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went_on():
     # single (also eso, drl): the grid's TD3 x4 seed 3, as its chief heard it. A took t = 0..50211 and
     # was killed; B went on from A's checkpoint at 50000 and was heard of up to t = 71867 before it was
-    # killed; C goes on from B's checkpoint at 70000. Its liveliness token comes first, while the chief
-    # knows only B's t: C's first status must move t_stop to where C spends the rest, 70000 + 27920.
+    # killed; C goes on from B's checkpoint at 70000. Each time step counts once however many took it:
+    # A and B took 71868 distinct ones, and C's steps from 70000 are new only past 71867, so t_stop stays
+    # 100000 throughout (counting them twice, as the grid's commit did, moved it to 97920 and left the
+    # run 2080 distinct steps short).
     from chief.methods.single import Single
 
     cfg = RunConfig(run=RUN, learners=1, method="single", env_steps=100_000)
@@ -621,22 +623,23 @@ def test_a_learner_resumed_behind_its_predecessor_gets_t_stop_from_where_it_went
     v.resumed("B", 50000, "A", 0)
     v.count("B", 21868, 71868)
     periods.respread()
-    assert [g.t_stop for g in loud] == [100_000 - 212]  # as the chief knew it then: B runs to 99788
+    assert loud == [] and v.env_steps == 71868  # 50000..50211 taken twice, counted once
     learners.alive._set(0, False)  # B killed
     periods.respread()
     learners.alive._set(0, True)  # C's token: C's first status is still on its way
     periods.respread()
-    assert len(loud) == 1 and v.t == 71868
+    assert loud == [] and v.t == 71868
     learners.steps(0, msgspec.structs.replace(status(0, "run", t=70000, env_steps=0), incarnation="C",
                                            resumed_at=70000, resumed_from="B", resumed_from_start=50000))
-    assert v.t == 70000 and v.env_steps == 50212 + 21868
+    assert v.t == 70000 and v.env_steps == 71868 and v.frontier() == 71868
     periods.respread()
-    assert [g.t_stop for g in loud] == [99788, 97920]
-    assert v.env_steps + (loud[-1].t_stop - 70000) == 100_000  # the budget, spent once
+    assert loud == []  # C runs to 100000: 28132 new steps past 71867, the budget spent once
+    v.count("C", 30000, 100_000)
+    assert v.env_steps == 100_000
     # A late word of B (crossing C's) changes neither where the learner is nor t_stop.
     v.count("B", 21868, 71868)
     periods.respread()
-    assert v.t == 70000 and len(loud) == 2
+    assert v.t == 100_000 and loud == []
 
 
 def test_a_resumed_chief_without_periods_spreads_t_stop_only_once_its_learners_are_back():

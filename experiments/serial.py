@@ -21,6 +21,7 @@ from chief.status import done_line, period_line
 from learner.batches import ToBatches
 from learner.core import EpisodeBooks, LearnerCore, Parts
 from learner.device import configure_torch, resolve_device
+from learner.loop import ACTED, BEGUN, FINISHED, UPDATED, Period, algorithm1
 from learner.methods import METHODS
 from learner.methods.base import MethodContext
 from learner.nets import Batch
@@ -89,6 +90,26 @@ class LocalStore:
         """Each insert is in D at once."""
 
 
+class _InProcess:
+    """The loop's ports in one process: the guide is applied as the chief sends it (SerialRun._take), no
+    checkpoint is written, and the step accounts go once every learner has finished the time step
+    (SerialRun._tell_chief)."""
+
+    incarnation = "serial"
+
+    def going_on(self) -> bool:
+        return True
+
+    def kept(self, *transition) -> None:
+        raise AssertionError("no env process and no stop in a lock-step run")
+
+    def take_guide(self) -> None:
+        pass
+
+    def after_step(self, t: int) -> None:
+        pass
+
+
 class SerialRun:
     def __init__(self, cfg: RunConfig, out=print):
         self.cfg, self.out = cfg, out
@@ -139,27 +160,25 @@ class SerialRun:
         self.chief.learners.steps(i, msg)
         self.accounts[i].on_ack(StepsAck(learner=i, incarnation=msg.incarnation, seq=msg.seq))
 
-    def _period_end(self, k: int) -> None:
-        for i, c in enumerate(self.cores):
-            report, stats = c.period_end(k, "serial"), c.train_stats("serial")
-            if stats is not None:
-                self.chief.train_stats(i, stats)
-            if report is not None:
-                self.chief.report(i, report)
-
     def run(self) -> int:
+        """The N learners' loops (learner/loop.py) in lock-step: each part of a time step done by every
+        learner before any goes on; at t = kM every report in before the chief's period step."""
         chief, cores, lead = self.chief, self.cores, self.cores[0]
         chief.start()  # guide 0: phi^init and t_stop, taken by every core
+        loops = [algorithm1(c, o, _InProcess()) for c, o in zip(cores, self.obs, strict=True)]
         while lead.t < lead.t_stop:
-            for c in cores:
-                c.begin()
-            self.obs = [c.act(o) for c, o in zip(cores, self.obs, strict=True)]
-            for step in (LearnerCore.update, LearnerCore.finish):
-                for c in cores:
-                    step(c)
+            for part in (BEGUN, ACTED, UPDATED, FINISHED):
+                for loop in loops:
+                    assert next(loop) == part
             self._tell_chief("run")
             if lead.t % self.cfg.period == 0:
-                self._period_end(lead.t // self.cfg.period)
+                for i, (c, loop) in enumerate(zip(cores, loops, strict=True)):
+                    period = next(loop)
+                    assert isinstance(period, Period)
+                    if (stats := c.train_stats("serial")) is not None:
+                        self.chief.train_stats(i, stats)
+                    if period.report is not None:
+                        self.chief.report(i, period.report)
             for row in chief.period_steps():
                 self.out(period_line(row, chief.curve.best_eval()))
             chief.curve.write()

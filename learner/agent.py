@@ -25,6 +25,7 @@ from learner.envs import env_dims, make_env
 from learner.evaluator import Evaluator
 from learner.experience import Experience
 from learner.guides import NUDGE_S, GuideInbox
+from learner.loop import Period, algorithm1, run_alone
 from learner.methods import METHODS
 from learner.methods.base import MethodContext
 from learner.nets import numpy_params
@@ -236,10 +237,10 @@ class Learner:
         if (b := self.guides.take_budget()) is not None:
             self.core.take_budget(b)
 
-    def _period_end(self, k: int) -> None:
-        """t = kM: phi^i's snapshot and the period's statistics; the report, and with the barrier the wait
-        for guide k (docs/design.md, "The period protocol")."""
-        report = self.core.period_end(k, self.incarnation)
+    def _period_end(self, period: Period) -> None:
+        """t = kM, phi^i's snapshot taken and the report made (learner/loop.py): the period's statistics;
+        the report, and with the barrier the wait for guide k (docs/design.md, "The period protocol")."""
+        k, report = period
         if (stats := self.core.train_stats(self.incarnation, self.rates.updates_per_s)) is not None:
             self.links.stats.put(stats.encode())  # the means of the update's values since the last ones
         if report is None:
@@ -291,22 +292,25 @@ class Learner:
         learner_checkpoint.save(self.cfg, self.core, self.experience, self.evals, self.incarnation)
         log.info("checkpoint at t = %d in %.2f s", self.core.t, time.monotonic() - t0)
 
-    def _time_step(self, obs):
-        """One time step t of Algorithm 1 for this learner (lines 4-29), then the run's business at t;
-        the next state."""
-        cfg = self.cfg
-        obs = self.core.time_step(obs, kept=self.d.kept)
-        t = self.core.t
-        if t % cfg.period == 0:
-            self._period_end(t // cfg.period)
+    # --- the loop's ports (learner/loop.py) ---------------------------------------------------
+    def going_on(self) -> bool:
+        return not self.stop.is_set() and not self.guides.exit_requested.is_set()
+
+    def kept(self, t: int, obs, action, next_obs, reward: float, terminated: bool, truncated: bool) -> None:
+        self.d.kept(t, obs, action, next_obs, reward, terminated, truncated)
+
+    def take_guide(self) -> None:
         self._apply_newest()
-        # After the period end's barrier and guide; the first also at the first period step, so that a
-        # learner killed early has a checkpoint to go on from, whatever --checkpoint-steps is.
+
+    def after_step(self, t: int) -> None:
+        """After the period end's barrier and guide: the checkpoint when due, the first also at the first
+        period step, so that a learner killed early has one to go on from, whatever --checkpoint-steps
+        is; the chief's presence; the step account."""
+        cfg = self.cfg
         if t % cfg.checkpoint_steps == 0 or t == cfg.first_period * cfg.period:
             self.save()
         self.guides.check_chief()
         self.report()
-        return obs
 
     def run(self, stop: threading.Event) -> None:
         cfg, core = self.cfg, self.core
@@ -325,8 +329,7 @@ class Learner:
             # (D may have come back without it, or empty: learner/experience.py).
             self.experience.ensure_server(core.t, cfg.peer_timeout, stop)
             while True:
-                while core.t < core.t_stop and not stop.is_set() and not self.guides.exit_requested.is_set():
-                    obs = self._time_step(obs)
+                obs = run_alone(algorithm1(core, obs, self), self._period_end)
                 if stop.is_set():
                     return
                 core.end_of_share(wait=cfg.peer_timeout)  # every evaluation owed is published before "done"

@@ -1,11 +1,12 @@
 """Algorithm 1 (2 for SAC, 3 for DQN) for one learner i, with no transport in it.
 
-The core holds the time step (act, store into D, N updates on mini-batches from D), the period end
-(phi^i's snapshot and the distance report of eq. 3), a guide's application, and the evaluation
-schedule with its final evaluation at the end of the budget. What it reaches beyond itself it is
-given, as small ports: D as this learner adds to it and samples it (`Store`, `Batches`), the
-evaluations (learner/evaluator.py) and a hook for phi's snapshot. Two runners drive it: the learner
-process over Zenoh (learner/agent.py) and the lock-step serial run (experiments/serial.py).
+The core holds the parts of a time step (act, store into D, N updates on mini-batches from D), the
+period end (phi^i's snapshot and the distance report of eq. 3), a guide's application, and the
+evaluation schedule with its final evaluation at the end of the budget; learner/loop.py calls them
+in Algorithm 1's order. What it reaches beyond itself it is given, as small ports: D as this learner
+adds to it and samples it (`Store`, `Batches`), the evaluations (learner/evaluator.py) and a hook for
+phi's snapshot. Two runners drive that loop: the learner process over Zenoh (learner/agent.py) and
+the lock-step serial run (experiments/serial.py).
 """
 
 from __future__ import annotations
@@ -190,7 +191,7 @@ class LearnerCore:
         seed = self.parts.seeds.env + self.t
         return self.envproc.reset(seed) if self.envproc is not None else self.env.reset(seed=seed)[0]
 
-    # --- one time step (lines 4-29) --------------------------------------------------------------
+    # --- one time step (lines 4-24; learner/loop.py runs them in order) ---------------------------
     def begin(self) -> int:
         """t <- t + 1, and the method's word before a_t is chosen (after T_initial)."""
         self.t += 1
@@ -268,17 +269,6 @@ class LearnerCore:
         self.method.after_step(self.t)
         if self.evals is not None and self.evals.due(self.t):
             self.evals.evaluate(self.t, (self.cfg.learners * self.t) // self.cfg.eval_every)
-
-    def time_step(self, obs: np.ndarray, kept: Callable[..., None]) -> np.ndarray:
-        """One time step t of this learner alone (the order of Algorithm 1 for one i); the next state."""
-        self.begin()
-        if self.envproc is not None:
-            obs = self.act_overlapped(obs, kept)
-        else:
-            obs = self.act(obs)
-            self.update()
-        self.finish()
-        return obs
 
     # --- the period end (lines 25-29) ------------------------------------------------------------
     def period_end(self, k: int, incarnation: str = "") -> DistanceReport | None:

@@ -18,6 +18,7 @@ from experiments.serial import LocalD
 from learner.acting import TD3Acting
 from learner.core import LearnerCore, Parts
 from learner.envproc import ActingSpec, EnvProcess, EnvProcessError
+from learner.loop import algorithm1, run_alone
 from learner.methods import METHODS
 from learner.methods.base import MethodContext
 from learner.shared import SharedPolicy
@@ -62,6 +63,30 @@ class Patient:
         return self.d.states(batches)
 
 
+class _Alone:
+    """The loop's ports for `steps` time steps (learner/loop.py), with `kept` for a transition cut off."""
+
+    incarnation = ""
+
+    def __init__(self, steps: int, kept):
+        self.left, self.kept = steps, kept
+
+    def going_on(self) -> bool:
+        self.left -= 1
+        return self.left >= 0
+
+    def take_guide(self) -> None:
+        pass
+
+    def after_step(self, t: int) -> None:
+        pass
+
+
+def _steps(core, obs, n: int, kept=lambda *a: None):
+    """n time steps of Algorithm 1's loop, as the distributed learner drives it; the state after them."""
+    return run_alone(algorithm1(core, obs, _Alone(n, kept)), lambda period: None)
+
+
 def _core(make_envproc):
     """A one-learner core (TD3, D local) acting through `make_envproc(parts)`; (core, D, its batches)."""
     cfg = RunConfig(learners=1, env="InvertedPendulum-v5", hidden=(16, 16), t_initial=1, batch_size=4,
@@ -83,10 +108,10 @@ def test_an_overlapped_step_with_an_empty_d_stores_its_transition_first():
     core.t = 5  # resumed past T_initial, D lost
     obs = core.reset()
     kept: list = []
-    core.time_step(obs, kept=lambda *a: kept.append(a))
+    _steps(core, obs, 1, kept=lambda *a: kept.append(a))
     # The first request found D empty and gave up; the transition went in; the update then sampled it.
     assert batches.sizes == [0, 1] and d.buffer.size == 1 and core.algo.updates == 1 and kept == []
-    core.time_step(obs, kept=lambda *a: kept.append(a))
+    _steps(core, obs, 1, kept=lambda *a: kept.append(a))
     assert batches.sizes == [0, 1, 1] and d.buffer.size == 2 and core.algo.updates == 2  # overlapped again
 
 
@@ -101,8 +126,7 @@ def test_a_step_whose_env_process_ended_is_not_taken(when):
     assert envproc is not None
     try:
         obs = core.reset()
-        for _ in range(5):
-            obs = core.time_step(obs, kept=lambda *a: None)
+        obs = _steps(core, obs, 5)
         assert core.t == 5 and d.buffer.size == 5
         pid = envproc.proc.pid
         if when == "before the step":  # gone before a_t is asked for: the request fails
@@ -112,7 +136,7 @@ def test_a_step_whose_env_process_ended_is_not_taken(when):
             os.kill(pid, signal.SIGSTOP)
             threading.Timer(0.5, os.kill, (pid, signal.SIGKILL)).start()
         with pytest.raises(EnvProcessError, match="env process ended"):
-            core.time_step(obs, kept=lambda *a: None)
+            _steps(core, obs, 1)
         assert core.t == 5 and d.buffer.size == 5
     finally:
         envproc.close()

@@ -20,6 +20,7 @@ from chief.logic import stop_time_step
 from chief.methods import METHODS
 from chief.periods import Periods
 from chief.records import RunRecords
+from chief.tracking import tracker
 from proto import Budget, DistanceReport, Guide, PolicyReply, RunConfig, TrainStats
 
 log = logging.getLogger("chief")
@@ -54,7 +55,8 @@ class ChiefCore:
         steps."""
         self.cfg = cfg
         self.method = METHODS[cfg.method]()
-        self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=resume_at)
+        self.records = RunRecords(cfg.run_path(), cfg.learners, resume_at=resume_at,
+                                  tracker=tracker(cfg, cfg.run_path()))
         self.learners = Learners(cfg.learners, cfg.recent_episodes, alive)
         self.exports = Exports(cfg)
         self.periods = Periods(cfg, self.learners, self.method, self.records, fetch_policy, send, send_budget,
@@ -157,6 +159,7 @@ class ChiefCore:
         self.phase = "done"
         self.curve.write(final=True)
         self.exports.final(self.learners.steps_at)
+        self.records.policies(self.exports.folder)
         if gone:
             return 1, "every learner gone for --peer-timeout"
         if total < self.cfg.env_steps:

@@ -14,7 +14,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 HISTORY = 60  # curve rows and betas the chief's status carries for the watcher's charts
 
@@ -54,13 +54,15 @@ class RunRecords:
     """curve.csv (index, env_steps, max_return, learner0..N-1), periods.jsonl (one JSON row a period)
     and the TensorBoard scalars."""
 
-    def __init__(self, folder: Path, learners: int, resume_at: int | None = None):
+    def __init__(self, folder: Path, learners: int, resume_at: int | None = None, tracker: Any = None):
         """`resume_at`: a chief restored from its checkpoint at that many environment steps appends to the
-        files as they are (TensorBoard drops what an earlier chief wrote from that step on)."""
+        files as they are (TensorBoard drops what an earlier chief wrote from that step on). `tracker`:
+        where the scalars go too (chief/tracking.py: W&B), with the policies at the end."""
         folder.mkdir(parents=True, exist_ok=True)
         self.folder = folder
         self.learners = learners
         self.tb = Scalars(folder, purge_step=resume_at)
+        self.tracker = tracker
         fresh = resume_at is None or not (folder / "curve.csv").is_file()
         self._curve = open(folder / "curve.csv", "w" if fresh else "a", newline="")
         self._csv = csv.writer(self._curve)
@@ -90,6 +92,17 @@ class RunRecords:
             except (ValueError, KeyError, TypeError):
                 continue
 
+    def _scalar(self, tag: str, value: float, step: int) -> None:
+        self.tb.add_scalar(tag, value, step)
+        if self.tracker is not None:
+            self.tracker.add_scalar(tag, value, step)
+
+    def policies(self, folder: Path) -> None:
+        """The run's saved policies, once they are final: to the tracker, if any (TensorBoard has no place
+        for them; they stay in the run folder)."""
+        if self.tracker is not None:
+            self.tracker.policies(folder)
+
     def curve_row(self, index: int, env_steps: int, returns: dict[int, float]) -> None:
         """One evaluation instant (section 4.2): the max over learners of their 10-episode means."""
         self._csv.writerow([index, env_steps, max(returns.values())]
@@ -97,10 +110,10 @@ class RunRecords:
         _sync(self._curve)
         mean = sum(returns.values()) / len(returns)
         self.recent_curve.append([float(env_steps), float(max(returns.values())), float(mean)])
-        self.tb.add_scalar("eval/max_return", max(returns.values()), env_steps)
-        self.tb.add_scalar("eval/mean_return", mean, env_steps)
+        self._scalar("eval/max_return", max(returns.values()), env_steps)
+        self._scalar("eval/mean_return", mean, env_steps)
         for i, r in returns.items():
-            self.tb.add_scalar(f"eval/learner{i}", r, env_steps)
+            self._scalar(f"eval/learner{i}", r, env_steps)
 
     def end(self, record: dict) -> None:
         """end.json: how the run ended (its exit code, steps against the budget, transitions D lost)."""
@@ -118,18 +131,20 @@ class RunRecords:
         step = row["env_steps"]
         for key in ("beta", "best", "d_best", "d_change"):
             if row.get(key) is not None:
-                self.tb.add_scalar(f"guide/{key}", row[key], step)
+                self._scalar(f"guide/{key}", row[key], step)
         for i, r in row.get("mean_rewards", {}).items():
             if r is not None:
-                self.tb.add_scalar(f"reward/learner{i}", r, step)
+                self._scalar(f"reward/learner{i}", r, step)
 
     def train_stats(self, learner: int, means: dict[str, float], updates_per_s: float, env_steps: int) -> None:
         """A learner's means over its last period's updates (losses, Q, the IPE term, SAC's alpha)."""
         for key, value in means.items():
-            self.tb.add_scalar(f"learner{learner}/{key}", value, env_steps)
-        self.tb.add_scalar(f"learner{learner}/updates_per_s", updates_per_s, env_steps)
+            self._scalar(f"learner{learner}/{key}", value, env_steps)
+        self._scalar(f"learner{learner}/updates_per_s", updates_per_s, env_steps)
 
     def close(self) -> None:
         self.tb.close()
+        if self.tracker is not None:
+            self.tracker.close()
         self._curve.close()
         self._periods.close()

@@ -191,6 +191,14 @@ class DeploymentFlags:
     local_learners: int | None = None
     """deploy/local.sh: start only learners 0..K-1 on this machine; the others join from other machines
     (README "Running across machines"). All N by default."""
+    wandb: str = ""
+    """Send the chief's scalars (TensorBoard's keys, environment steps as x), the resolved config and the
+    saved policies to this Weights & Biases project (chief/tracking.py; WANDB_MODE=offline for no network).
+    Off by default; wandb is imported only when set."""
+    wandb_entity: str = ""
+    """--wandb: the W&B entity (team or user); W&B's default if empty."""
+    wandb_group: str = ""
+    """--wandb: the W&B group of the run (e.g. a grid's name), to compare its seeds together."""
     restarts: int = 3
     """deploy/local.sh: a process that dies abnormally is started again from its checkpoint, at most this
     many times per process (with a backoff of 1, 2, 4, ... s)."""

@@ -9,7 +9,7 @@ with a tls endpoint on a host the certificate names:
 
     deploy/local.sh --zenoh-config OUT --endpoint tls/127.0.0.1:7447
 
-On other machines copy OUT/ca.pem and that machine's learner<i>.json5 only (README "Security"); the
+On other machines copy OUT/ca.pem and that machine's learner<i>.json5 only (docs/security.md ("Security")); the
 paths inside the files are absolute, so edit them there or keep the same layout.
 
 What the router's access control allows (everything else is denied):

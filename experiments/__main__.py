@@ -12,8 +12,8 @@
 results/<grid name>/ (or --out); run it again to finish an interrupted grid. `report` rebuilds each
 grid folder's plots and table from its CSVs alone (every results/*/ with a grid.toml by default).
 `run --slurm` submits each run not yet complete, queued or running as a Slurm job of its own
-(experiments/slurmgrid.py; every flag it does not know goes to ipe-slurm: README "Running on a Slurm
-cluster"); `status` shows each run's state from squeue, sacct and the run folders. `pull` measures,
+(experiments/slurmgrid.py; every flag it does not know goes to ipe-slurm: docs/slurm.md ("Running on a Slurm
+cluster")); `status` shows each run's state from squeue, sacct and the run folders. `pull` measures,
 at an IPE-TD3 run's learner checkpoints, how hard eq. (6)'s IPE term pulls against its Q term.
 """
 

@@ -190,7 +190,7 @@ class DeploymentFlags:
     restarted server rebuilds D from the last snapshot and the log. --no-journal: the snapshots alone."""
     local_learners: int | None = None
     """deploy/local.sh: start only learners 0..K-1 on this machine; the others join from other machines
-    (README "Running across machines"). All N by default."""
+    (docs/machines.md ("Running across machines")). All N by default."""
     wandb: str = ""
     """Send the chief's scalars (TensorBoard's keys, environment steps as x), the resolved config and the
     saved policies to this Weights & Biases project (chief/tracking.py; WANDB_MODE=offline for no network).
@@ -352,7 +352,7 @@ class Preset:
 
 # Every default that is not RunConfig's own (the paper's IPE-TD3, section 4.1), and its source. Every
 # preset that matches a run applies, later rows over earlier ones; a flag given on the command line
-# still wins (proto/runtime.py). README "Presets" shows this table.
+# still wins (proto/runtime.py). docs/configuration.md ("Presets") shows this table.
 #
 # T_initial: IPE-TD3's 250 / 2500 time steps (section 4.1) are, with N = 4, TD3's own 1,000 / 10,000
 # random environment steps (Fujimoto et al. 2018, 6.1), which single takes: every TD3 method of a
@@ -384,7 +384,7 @@ PRESETS: tuple[Preset, ...] = (
 
 
 def presets_table() -> str:
-    """PRESETS as the Markdown table of README "Presets" (a test keeps the two the same)."""
+    """PRESETS as the Markdown table of docs/configuration.md ("Presets") (a test keeps the two the same)."""
     def flag(k: str, v) -> str:
         v = " ".join(map(str, v)) if isinstance(v, tuple) else v
         return f"`--{k.replace('_', '-')} {v}`"

@@ -17,7 +17,7 @@ import tyro
 
 from proto.waiting import until
 
-# Exit codes shared by every process (README "Exit codes").
+# Exit codes shared by every process (docs/faults.md ("Exit codes")).
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2

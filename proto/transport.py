@@ -1,6 +1,6 @@
 """Opening and closing Zenoh sessions the way every process of a run needs them.
 
-Topology (README "Zenoh endpoints"): the replay server is a Zenoh router listening on the run's
+Topology (docs/machines.md ("Zenoh endpoints")): the replay server is a Zenoh router listening on the run's
 endpoint (default tcp/127.0.0.1:7447); the chief, the learners and watchers are Zenoh clients that
 connect to it. Multicast scouting is always off (it fails silently on loopback). `--listen`,
 `--connect` and `--zenoh-config` override this.
@@ -77,7 +77,7 @@ def zenoh_config(cfg: Any, hub: bool, role: str = "") -> zenoh.Config:
 
     A `--zenoh-config` file (or a folder of one file per role) gives TLS, authentication, access
     control and anything else; the role's mode, the endpoints and the lease below apply unless the
-    file sets them itself, and --listen/--connect always apply (README "Security")."""
+    file sets them itself, and --listen/--connect always apply (docs/security.md ("Security"))."""
     role = role or ("replay" if hub else "chief")
     if getattr(cfg, "zenoh_config", None):
         path = config_file(cfg.zenoh_config, role)

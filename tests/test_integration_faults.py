@@ -346,7 +346,7 @@ def test_a_run_killed_hard_comes_back_with_d_from_its_insert_log(tmp_path, endpo
 def test_a_run_whose_d_lost_transitions_says_so(tmp_path, endpoint, procs):
     """The power cut again, and then the buffer's files deleted before the resume (a lost disk): the
     learner's checkpoint holds only what was not yet durable, so D ends short; the run says by how much,
-    in its last line and end.json, and exits with code 5 (README "Exit codes")."""
+    in its last line and end.json, and exits with code 5 (docs/faults.md ("Exit codes"))."""
     run, budget = "it-lost", 4000
     folder = tmp_path / run
     args, _ = _power_cut(tmp_path, endpoint, procs, run, budget)

@@ -9,8 +9,7 @@ import struct
 from pathlib import Path
 
 import pytest
-
-from tests.conftest import SMALL_RUN, finish, local_sh
+from conftest import SMALL_RUN, finish, local_sh
 
 pytestmark = pytest.mark.slow
 

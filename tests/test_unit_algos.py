@@ -178,10 +178,10 @@ def test_t_initial_presets_follow_algo_method_and_env(args, t_initial):
     assert cfg(*args).t_initial == t_initial
 
 
-def test_the_readme_shows_every_preset():
-    """README "Presets" is PRESETS rendered (proto/config.py presets_table): one source for both."""
+def test_the_docs_show_every_preset():
+    """docs/configuration.md ("Presets") is PRESETS rendered (proto/config.py presets_table): one source for both."""
     from conftest import ROOT
 
     from proto.config import presets_table
 
-    assert presets_table() in (ROOT / "README.md").read_text()
+    assert presets_table() in (ROOT / "docs" / "configuration.md").read_text()

@@ -19,7 +19,7 @@ echo "setting up $venv (first run only; takes a minute or two)" >&2
 [[ -x "$venv/bin/python" ]] || "$py" -m venv "$venv"
 log="$venv/setup.log"
 if ! { "$venv/bin/python" -m pip install -q --upgrade pip &&
-       "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test,bench,report,track,docs]"; } >"$log" 2>&1; then
+       "$venv/bin/python" -m pip install -q -c constraints.txt -e ".[test,bench,report,track,docs,tune]"; } >"$log" 2>&1; then
   echo "error: installing the project failed; the last lines of $log:" >&2
   tail -n 20 "$log" >&2
   exit 1

@@ -49,6 +49,10 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.pull import main as pull
 
         return pull(argv[1:])
+    if argv[:1] == ["tune"]:  # its own flags (experiments/tune.py)
+        from experiments.tune import main as tune
+
+        return tune(argv[1:])
     ap = argparse.ArgumentParser(prog="python -m experiments", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -71,6 +75,8 @@ def main(argv: list[str] | None = None) -> int:
     status.add_argument("--envs", type=lambda s: s.split(","), help="only these of its envs (a try's)")
     sub.add_parser("pull", add_help=False, help="how hard eq. (6)'s IPE term pulls against its Q term, at an "
                    "IPE-TD3 run's checkpoints (python -m experiments pull --help)")
+    sub.add_parser("tune", add_help=False, help="a hyperparameter search with Optuna over real runs, on "
+                   "PostgreSQL or SQLite (python -m experiments tune --help)")
     pln = sub.add_parser("plan", help="what a grid costs at its budget and the seeds its comparisons need, "
                          "into <grid>-cost.md (experiments/plan.py)")
     pln.add_argument("grids", nargs="+", type=Path, help="grid files")

@@ -278,3 +278,24 @@ def test_a_runs_session_keeps_the_runners_nice_value():
     assert out.returncode == 0, out.stderr
     runner_nice, group = out.stdout.strip().splitlines()
     assert int(runner_nice) >= 7 and group.split()[-2:] == ["nice", runner_nice], out.stdout  # not the new group's 0
+
+
+@pytest.mark.parametrize("change, says", [
+    (("objective = \"auc\"", "objective = \"best\""), "objective must be"),
+    (("seed = { low = 0, high = 5 }", ""), "[space] is empty"),
+    (("[[enqueue]]\nseed = 0", "[[enqueue]]\nrho = 2.0"), "[[enqueue]] sets rho"),
+    (("env-steps = 3000", "env-stepz = 3000"), "its flags are refused"),
+    (("grace_s = 3", "grace_s = 1"), "heartbeat_s must be"),
+])
+def test_a_bad_study_file_is_one_clear_error(tmp_path, change, says):
+    from test_integration_tune import STUDY
+
+    from experiments.tune import load_study
+
+    good = STUDY.format(url="sqlite:///x.db")
+    path = tmp_path / "study.toml"
+    path.write_text(good)
+    assert load_study(path).trials == 4
+    path.write_text(good.replace(*change, 1))
+    with pytest.raises(GridError, match=re.escape(says)):
+        load_study(path)

@@ -278,10 +278,10 @@ def chief_ns(learners: Learners, cfg: RunConfig, controls: list[Control], held: 
     """The Zenoh chief around a core of real Learners and Periods; the rest stands in. `held`: the
     replay server's final count of D (None: as many as promised); `ends`: end.json's records."""
     core = SimpleNamespace(
-        records=SimpleNamespace(end=(ends if ends is not None else []).append),
+        records=SimpleNamespace(end=(ends if ends is not None else []).append, policies=lambda folder: None),
         cfg=cfg, phase="run", learners=learners, final_best=None, current_best=lambda: 0, run_seconds=lambda: 1.0,
         curve=SimpleNamespace(owed=lambda: 0, best_eval=lambda: None, write=lambda final=False: None),
-        exports=SimpleNamespace(final=lambda steps_at: None),
+        exports=SimpleNamespace(final=lambda steps_at: None, folder=None),
         periods=Periods(cfg, learners, IPE(), SimpleNamespace(period_row=lambda row: None), None, lambda g: None,
                         lambda b: None))
     core.conclude = lambda gone=False: ChiefCore.conclude(core, gone)

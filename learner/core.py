@@ -22,7 +22,7 @@ import torch
 from learner.algorithm import build_acting, build_algorithm
 from learner.envproc import EnvProcessError, choose_action
 from learner.envs import action_scale, env_dims, make_env
-from learner.evaluator import Evaluations
+from learner.evaluator import Evaluations, crosses_eval
 from learner.nets import numpy_params, torch_params
 from learner.seeds import LearnerSeeds
 from learner.steps import Account
@@ -318,7 +318,9 @@ class LearnerCore:
         self.d.flush()  # before "done": the chief's count of what D owes includes every step
         if self.evals is None:
             return
-        if self.t >= self.t_stop and (cfg.learners * self.t) % cfg.eval_every:
+        # The last point at the budget's end, unless time step t took one already (t_stop can be a step
+        # where N t crosses a multiple of R_eval without being one).
+        if self.t >= self.t_stop and not crosses_eval(self.t, cfg.learners, cfg.eval_every):
             self.evals.evaluate(self.t, self.evals.index + 1)
         self.evals.collect(wait=wait)
 

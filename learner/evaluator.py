@@ -23,6 +23,12 @@ from proto.waiting import until
 log = logging.getLogger("learner")
 
 
+def crosses_eval(t: int, learners: int, eval_every: int) -> bool:
+    """Time step t is where N t reaches or passes the next multiple of R_eval environment steps (section
+    4.2, environment steps = N t): the step that takes a regular evaluation."""
+    return (learners * t) // eval_every > (learners * (t - 1)) // eval_every
+
+
 @dataclass
 class EvalJob:
     index: int
@@ -234,7 +240,7 @@ class Evaluations:
                  "again", index=job.index, t=job.t)
             self._submit(job)
 
-    def due(self, t: int) -> bool:
+    def due(self, t: int) -> bool:  # crosses_eval(t), with this process's own count of evaluations
         """Time step t crosses the next multiple of R_eval environment steps (environment steps = N t)."""
         return (self.cfg.learners * t) // self.cfg.eval_every > self.index
 

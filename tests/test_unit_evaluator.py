@@ -201,3 +201,14 @@ def test_a_checkpoint_keeps_the_evaluation_in_flight_and_the_last_results():
     assert (restored.index, restored.last) == (2, got[1].mean_return)
     assert (restored.published, restored.published_index) == (1, 2)  # sent again: not counted as published
 
+
+
+def test_the_budget_end_takes_its_own_evaluation_only_where_no_regular_one_fell():
+    # Seen in the Slurm lost-node test: N = 3, R_eval = 1000, t_stop = 28334 after a respread. N t = 85002
+    # crosses 85000 there, so evaluation 85 fell at t = 28334, and the end's own made a second row (86)
+    # at the same environment steps.
+    from learner.evaluator import crosses_eval
+
+    assert crosses_eval(28334, 3, 1000) and not crosses_eval(28333, 3, 1000) and not crosses_eval(28335, 3, 1000)
+    assert crosses_eval(1000, 1, 1000) and not crosses_eval(999, 1, 1000)  # N t a multiple: crossed there
+    assert crosses_eval(1500, 2, 3000) and not crosses_eval(1501, 2, 3000)

@@ -134,7 +134,7 @@ class ChiefCore:
 
     def finished(self) -> bool:
         """No learner is running (also when the network is asked again), one reached its t_stop, and
-        the budget is spent or no learner is left to spend it.
+        the budget is spent.
 
         Every learner gone before its end is not an end: a lapse of this chief's own link reports every
         learner gone at once, and they come back when it is restored; the runner waits --peer-timeout for
@@ -147,8 +147,10 @@ class ChiefCore:
         if self.learners.running() or not self.learners.any_done():
             return False
         # Learners wait at their t_stop for this word: while the budget is not spent, those still
-        # here take what is left (Periods.top_up) instead of ending the run short.
-        return self.learners.env_steps() >= self.cfg.env_steps or not self.learners.live()
+        # here take what is left (Periods.top_up) instead of ending the run short. None live is not an
+        # end either, with one done: a restart of the router (the replay server) or a lapse of this
+        # chief's link reports every learner gone at once; the runner waits --peer-timeout for them.
+        return self.learners.env_steps() >= self.cfg.env_steps
 
     def conclude(self, gone: bool = False) -> tuple[int, str]:
         """The end: the best learner named (eso, drl, single: here, section 4.3), the last curve rows and the

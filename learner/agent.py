@@ -264,6 +264,7 @@ class Learner:
             self.steps.unack()
             if self.evals is not None:
                 self.evals.publish_again()
+        self.experience.catch_up(self.cfg.peer_timeout, self.stop)
         self.status.maybe(force)  # first: it publishes the evaluations finished, which the account counts
         held = self.experience.predecessor or ("", -1)
         self.steps.note(self.core.account(self.phase == "done", self.experience.transitions_sent,

@@ -140,6 +140,15 @@ class Experience:
         if self._resumed:
             self.resend_inherited(timeout, stop)
 
+    def catch_up(self, timeout: float, stop: threading.Event) -> None:
+        """Between transitions (at a barrier, or done at t_stop with none left to send): a server that came
+        back since the last one was sent gets now what it lacks, not at a next transition that may never
+        come. Nothing while it is away: the next transition waits for it (`ensure_server`)."""
+        if self.server.present and self.server.departures != self._departures_seen:
+            self._departures_seen = self.server.departures
+            log.info("the replay server is back")
+            self.resend(timeout, stop)
+
     def _fresh_status(self, timeout: float, stop: threading.Event, kept: int) -> ReplayStatus | None:
         """A status the server sends after this call (so it reports what it holds now), or None after
         `timeout` s."""

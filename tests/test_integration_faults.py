@@ -15,6 +15,7 @@ import time
 import pytest
 from conftest import (
     SMALL_RUN,
+    child_pid,
     curve_is_continuous,
     end_of,
     evaluator_pid,
@@ -362,6 +363,40 @@ def test_a_run_whose_d_lost_transitions_says_so(tmp_path, endpoint, procs):
     assert end["transitions_lost"] > 0
     assert end["transitions_lost"] == end["transitions_promised"] - end["transitions_held"]
     assert events(folder, "chief", "ended")[-1]["transitions_lost"] == end["transitions_lost"]
+
+
+def test_a_learner_done_at_its_t_stop_sends_again_to_a_server_back_from_a_crash(tmp_path, endpoint, observed_run):
+    """eso, two learners, no insert log and no snapshot before the end, so a crashed server comes back with
+    D empty. Learner 1 is held short of its t_stop (its env process stopped) and learner 0 is done and
+    waiting at its own when the server is killed: learner 0 has no transition left to send, and still
+    sends again, once the server is back, everything it kept; D ends with every promised transition."""
+    run, n, budget = "it-done-resend", 2, 6000
+    p, obs = observed_run(run, n, budget, "--method", "eso", "--env-process", "on", "--no-journal",
+                          "--snapshot-every", "100000")
+    folder = tmp_path / run
+
+    def last(i: int):
+        return obs.learners[i][-1] if obs.learners.get(i) else None
+
+    obs.wait(lambda: last(1) is not None and last(1).t >= 300, 240, "learner 1 at t = 300")
+    env1 = child_pid(learner_pid(run, endpoint, 1), "ipe-env")
+    os.kill(env1, signal.SIGSTOP)
+    try:
+        obs.wait(lambda: last(0) is not None and last(0).phase == "done", 240, "learner 0 at its t_stop")
+        server = _one(pids_of(run, endpoint, "-m replay"))
+        os.kill(server, signal.SIGKILL)
+        wait_gone(server, 10)
+        poll_until(lambda: any(e["of"] == "lapse" for e in events(folder, "learner0", "sent_again")), 120,
+                   "learner 0, done, sending again what it kept")
+    finally:
+        os.kill(env1, signal.SIGCONT)
+    code, out = finish(p, timeout=600)
+    assert code == 0, out[-3000:]
+    [again] = [e for e in events(folder, "learner0", "sent_again") if e["of"] == "lapse"]
+    assert again["after"] == -1 and again["transitions"] == budget // n  # D came back empty: all of them
+    end = end_of(folder)
+    assert end["transitions_lost"] == 0 and end["transitions_held"] >= end["transitions_promised"], end
+    assert not events(folder, "replay", "short")
 
 
 CHAOS_SEED = int(os.environ.get("IPE_CHAOS_SEED", "20261218"))

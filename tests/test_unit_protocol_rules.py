@@ -308,13 +308,15 @@ def test_the_run_ends_when_no_live_learner_runs_and_one_said_done():
     assert not ns.core.finished()  # "wait" is running too
     learners.alive._set(1, False)
     # Learner 1 gone with 50 steps of its share left: learner 0 waits at its t_stop for them, so the
-    # run is not over (Periods.top_up gives it the 50), until the budget is spent or no one is left.
+    # run is not over (Periods.top_up gives it the 50), until the budget is spent.
     assert not ns.core.finished()
+    # Short, and no learner live: not an end yet. A restart of the router or a lapse of the chief's link
+    # reports every learner gone at once; the runner waits --peer-timeout for them to come back.
+    learners.alive._set(0, False)
+    assert not ns.core.finished()
+    learners.alive._set(0, True)
     learners.steps(0, status(0, "done", t=1550, env_steps=1550))
     assert ns.core.finished()  # learner 0 done again, the budget spent
-    learners.steps(0, status(0, "done", t=1520, env_steps=1520))
-    learners.alive._set(0, False)
-    assert ns.core.finished()  # short, but no learner is left to spend it
 
 
 def test_learners_waiting_at_their_t_stop_take_a_dead_learners_share():

@@ -304,9 +304,8 @@ class Learner:
         self._apply_newest()
 
     def after_step(self, t: int) -> None:
-        """After the period end's barrier and guide: the checkpoint when due, the first also at the first
-        period step, so that a learner killed early has one to go on from, whatever --checkpoint-steps
-        is; the chief's presence; the step account."""
+        """After the period end's guide: the checkpoint when due (also at the first period step, so that a
+        learner killed early has one, whatever --checkpoint-steps is); the chief's presence; the account."""
         cfg = self.cfg
         if t % cfg.checkpoint_steps == 0 or t == cfg.first_period * cfg.period:
             self.save()

@@ -71,15 +71,20 @@ def _die_with_parent() -> None:
 
 def check_flags(grid: Grid) -> None:
     """Every run's flags parse, before anything starts (a typo would otherwise fail hours in)."""
+    for spec in grid.runs():
+        check_run_flags(spec.args(), f"variant {spec.variant.name} on {spec.env}")
+
+
+def check_run_flags(args: list[str], where: str) -> None:
+    """`args` parse as a run's flags (as a learner's: every process parses them), or one GridError
+    naming `where` (the parser has printed what it refused)."""
     from proto import LearnerConfig
     from proto.runtime import parse
 
-    for spec in grid.runs():
-        try:
-            parse(LearnerConfig, "grid check", [*spec.args(), "--id", "0"])
-        except SystemExit as exc:
-            raise GridError(f"variant {spec.variant.name} on {spec.env}: its flags are refused "
-                            f"(exit {exc.code}; the message is above)") from None
+    try:
+        parse(LearnerConfig, "flags check", [*args, "--id", "0"])
+    except SystemExit as exc:
+        raise GridError(f"{where}: its flags are refused (exit {exc.code}; the message is above)") from None
 
 
 @dataclass

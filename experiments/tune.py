@@ -57,7 +57,7 @@ from typing import Any
 
 from experiments.grid import GridError, flag_args
 from experiments.report import FINAL_POINTS
-from experiments.runner import _die_with_parent, free_port
+from experiments.runner import _die_with_parent, check_run_flags, free_port
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -134,15 +134,8 @@ def load_study(path: Path) -> Study:
 def _check_flags(path: Path, study: Study) -> None:
     """[base] with each [space] flag at its first choice or its low end parses as a run's flags, before
     any trial starts (a typo would otherwise fail every trial)."""
-    from proto import LearnerConfig
-    from proto.runtime import parse
-
     probe = {**study.base, **{k: (v["choices"][0] if "choices" in v else v["low"]) for k, v in study.space.items()}}
-    args = [a for key, value in probe.items() for a in flag_args(key, value)]
-    try:
-        parse(LearnerConfig, "study check", [*args, "--id", "0"])
-    except SystemExit as exc:
-        raise GridError(f"{path}: its flags are refused (exit {exc.code}; the message is above)") from None
+    check_run_flags([a for key, value in probe.items() for a in flag_args(key, value)], str(path))
 
 
 def _suggest(trial, name: str, spec: dict[str, Any]):

@@ -239,8 +239,11 @@ class AliveSet:
             return None
 
     def _set(self, i: int, alive: bool) -> None:
-        if alive and self._on_arrival is not None and i not in self.snapshot():
-            self._on_arrival(i)
+        if alive and self._on_arrival is not None:
+            with self._lock:
+                new = i not in self.ids
+            if new:
+                self._on_arrival(i)
         with self._lock:
             changed = (i in self.ids) != alive
             if alive:

@@ -282,7 +282,7 @@ class ReplayServer:
         said(log, "final", "final: size {size}, inserts {inserts}, batches served {batches_served}, rejected "
              "{rejected}",
              size=final.size, inserts=final.inserts, batches_served=final.batches_served, rejected=final.rejected,
-             taken=dict(self.d.taken))
+             taken=self.d.taken_by())
         if self.exit_msg is not None and self.buffer.inserts < self.exit_msg.expected_transitions:
             said(log, "short", "only {have} of {expected} promised transitions arrived", level=40,
                  have=self.buffer.inserts, expected=self.exit_msg.expected_transitions)

@@ -42,9 +42,9 @@ class Store:
         # Per learner: (incarnation, last t) taken; what the status acknowledges and duplicates are told by.
         self.last: dict[int, tuple[str, int]] = {}
         self.duplicates = 0
-        # Rows taken per "learner/incarnation" by this process, with those read back from the log (a
+        # Rows taken per (learner, incarnation) by this process, with those read back from the log (a
         # snapshot's are not split so): what the final event tells, to set beside the chief's promises.
-        self.taken: collections.Counter[str] = collections.Counter()
+        self.taken: collections.Counter[tuple[int, str]] = collections.Counter()
         self.sample_requests = 0
         self.batches_served = 0
         self.journal: Journal | None = None
@@ -74,7 +74,7 @@ class Store:
         rec = read_log(journal_folder(self.cfg), self.buffer.width, first_segment, self._log_meta)
         self.buffer.add_rows(rec.rows)
         self.last.update(rec.last())
-        self.taken.update(f"{i}/{inc}" for i, inc in zip(rec.learners.tolist(), rec.incarnations, strict=True))
+        self.taken.update(zip(rec.learners.tolist(), rec.incarnations, strict=True))
         if len(rec.ts) or rec.dropped:
             said(log, "resumed_log", "resumed {transitions} transitions from the insert log (segments {segments}) in "
                  "{seconds:.2f} s; dropped {dropped} cut short or corrupt", transitions=len(rec.ts),
@@ -91,7 +91,7 @@ class Store:
                 return None
             rows, t = rows[skip:], t + skip
         self.last[learner] = (incarnation, t + len(rows) - 1)
-        self.taken[f"{learner}/{incarnation}"] += len(rows)
+        self.taken[learner, incarnation] += len(rows)
         return t, rows
 
     def insert(self, groups: list[Pending]) -> None:
@@ -138,6 +138,10 @@ class Store:
         self.batches_served += req.batches
         reply = SampleReply(size=self.buffer.size, obs_dim=self.buffer.obs_dim or 0, rows=rows)
         return reply.encode_sized(rows.nbytes)
+
+    def taken_by(self) -> dict[str, int]:
+        """`taken` as the final event tells it: by "<learner>/<incarnation>"."""
+        return {f"{i}/{inc}": n for (i, inc), n in self.taken.items()}
 
     def durable_of_current(self) -> dict[str, int]:
         """`durable` as the status says it: per learner, of the incarnation `incarnations` names (the last

@@ -32,12 +32,15 @@ flags and the trial's values of the `[space]` flags (any run flag: `d-search`, `
     period = 250
     d-search = 0.04
 
-Workers share the study through its storage, so more of them can run on other machines or as Slurm
-jobs (`python -m experiments tune STUDY.toml --worker` in the job's script, the same study file): a
-database server, PostgreSQL, is what several hosts can share; SQLite on a shared filesystem is not
-(its locks do not hold there). Each worker's heartbeat is in the storage: a trial whose worker stops
-beating for grace_s is marked failed by the next trial that starts, and tried again with the same
-values (Optuna's RetryHeartbeatStaleTrialCallback). At the end the best trial's flags go to
+With `--slurm [SLURM FLAGS]` every trial is a Slurm job of its own, submitted through ipe-slurm
+(deploy/slurm.py) with those flags; the workers stay on this machine, submit, read the job's curve.csv
+on the shared filesystem, and cancel a pruned trial's job. Workers share the study through its
+storage, so more of them can run on other machines (`python -m experiments tune STUDY.toml --worker`,
+the same study file): a database server, PostgreSQL, is what several hosts can share; SQLite on a
+shared filesystem is not (its locks do not hold there). Each worker's heartbeat is in the storage: a
+trial whose worker stops beating for grace_s is marked failed by a live worker (each looks while its
+own trial runs), its Slurm job cancelled, and tried again with the same values (Optuna's
+RetryHeartbeatStaleTrialCallback). At the end the best trial's flags go to
 `<out>/best.toml`, which `deploy/local.sh --config <out>/best.toml` runs again; `--status` prints the
 study. optuna-dashboard shows it live: `optuna-dashboard postgresql+psycopg://...`.
 """
@@ -45,8 +48,10 @@ study. optuna-dashboard shows it live: `optuna-dashboard postgresql+psycopg://..
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -69,6 +74,8 @@ HEARTBEAT_S = 10  # each running trial's heartbeat in the storage (the study's h
 GRACE_S = 60  # a trial unheard this long is its dead worker's: failed, and tried again (grace_s)
 POLL_S = 0.5  # how often a worker reads its run's curve.csv (the rows it reports to the pruner)
 STOP_S = 60.0  # a pruned run's local.sh stops its processes within this (SIGINT, then SIGKILL)
+SQUEUE_S = 5.0  # how often a worker asks squeue about its trial's job (slurmctld serves every user)
+CANCEL_S = 120.0  # a cancelled trial's job leaves the queue within this (its processes checkpoint first)
 
 
 @dataclass
@@ -175,38 +182,110 @@ class RunFailed(RuntimeError):
     """A trial's run ended with an exit code other than 0: the trial fails (it is not retried)."""
 
 
-def _stop(p: subprocess.Popen) -> None:
-    if p.poll() is not None:
-        return
-    try:
-        os.killpg(p.pid, signal.SIGINT)  # local.sh stops every process of its run
-        p.wait(STOP_S)
-    except (ProcessLookupError, subprocess.TimeoutExpired):
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
+class LocalRun:
+    """A trial's run on this machine: deploy/local.sh, in a session of its own."""
+
+    def __init__(self, flags: list[str], runs: Path, name: str):
+        cmd = ["bash", str(ROOT / "deploy" / "local.sh"), "--run", name, "--run-dir", str(runs),
+               "--endpoint", f"tcp/127.0.0.1:{free_port()}", *flags]
+        with open(runs / f"{name}.out", "w") as log:
+            self.p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                      preexec_fn=_die_with_parent)
+        self.folder = runs / name
+
+    def ended(self) -> bool:
+        return self.p.poll() is not None
+
+    def stop(self) -> None:
+        p = self.p
+        if p.poll() is not None:
+            return
+        try:
+            os.killpg(p.pid, signal.SIGINT)  # local.sh stops every process of its run
+            p.wait(STOP_S)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+    def failure(self) -> str | None:
+        return None if self.p.returncode == 0 else f"exited with {self.p.returncode} (see {self.folder})"
 
 
-def run_trial(study: Study, out: Path, trial) -> float:
-    """One trial: its run, its curve's rows reported to the pruner as they come; the objective."""
+class SlurmRun:
+    """A trial's run as a Slurm job of its own, through ipe-slurm's submission (deploy/slurm.py): the job
+    runs on the cluster's nodes and writes the run folder on the shared filesystem, where the worker reads
+    it. A job that squeue cannot tell about is taken as still there: a slurmctld that does not answer
+    for a while ends no trial."""
+
+    def __init__(self, slurm_argv: list[str], flags: list[str], runs: Path, name: str):
+        from deploy import slurm
+
+        try:
+            self.job, _ = slurm.submit([*slurm_argv, *flags, "--run", name, "--run-dir", str(runs)],
+                                       say=lambda _line: None)
+        except SystemExit as exc:  # ipe-slurm said why on stderr
+            raise RunFailed(f"ipe-slurm did not submit run {name} (exit {exc.code})") from None
+        self.folder, self.gone, self.asked = runs / name, False, 0.0
+
+    def ended(self) -> bool:
+        from experiments.slurmgrid import ACTIVE, QueueUnknown, queue_states
+
+        if self.gone or time.monotonic() - self.asked < SQUEUE_S:
+            return self.gone
+        self.asked = time.monotonic()
+        try:
+            state = queue_states([self.job]).get(self.job)
+        except QueueUnknown:
+            return False
+        self.gone = state not in ACTIVE  # left the queue (or ended and still listed)
+        return self.gone
+
+    def stop(self) -> None:
+        if self.gone:
+            return
+        cancel(self.job)
+        deadline = time.monotonic() + CANCEL_S
+        while not self.ended() and time.monotonic() < deadline:
+            time.sleep(1.0)  # the job's processes checkpoint and stop: squeue is all there is to ask
+
+    def failure(self) -> str | None:
+        try:
+            ended = json.loads((self.folder / "slurm" / "exit.json").read_text())
+        except (OSError, ValueError):
+            return f"job {self.job} ended with no exit recorded (see {self.folder}/slurm/)"
+        if ended.get("exit") == 0:
+            return None
+        return f"job {self.job} ended with {ended.get('exit')}: {ended.get('reason', '')} (see {self.folder})"
+
+
+def cancel(job: str) -> None:
+    """scancel a trial's job; a job already gone is no error."""
+    if shutil.which("scancel"):
+        subprocess.run(["scancel", job], capture_output=True, timeout=60)
+
+
+def run_trial(study: Study, out: Path, trial, slurm_argv: list[str] | None = None) -> float:
+    """One trial: its run, its curve's rows reported to the pruner as they come; the objective. While it
+    runs, trials of dead workers are failed (and tried again) every heartbeat: a Slurm trial can last
+    hours, and its dead worker's job must not hold the cluster that long."""
     import optuna
 
     params = {name: _suggest(trial, name, spec) for name, spec in study.space.items()}
     name = f"{study.name}-{trial.number}"
     runs = out / "runs"
     runs.mkdir(parents=True, exist_ok=True)
-    cmd = ["bash", str(ROOT / "deploy" / "local.sh"), "--run", name, "--run-dir", str(runs),
-           "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
-    for key, value in {**study.base, **params}.items():
-        cmd += flag_args(key, value)
+    flags = [a for key, value in {**study.base, **params}.items() for a in flag_args(key, value)]
     trial.set_user_attr("run", name)
-    with open(runs / f"{name}.out", "w") as log:
-        p = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
-    reported = 0
+    trial.set_user_attr("slurm_job", "")  # a retried trial's attrs are its first try's
+    run = LocalRun(flags, runs, name) if slurm_argv is None else SlurmRun(slurm_argv, flags, runs, name)
+    if isinstance(run, SlurmRun):
+        trial.set_user_attr("slurm_job", run.job)
+    reported, looked = 0, time.monotonic()
     try:
         while True:
-            ended = p.poll() is not None
-            values = _rows(runs / name / "curve.csv")
+            ended = run.ended()
+            values = _rows(run.folder / "curve.csv")
             for k in range(reported, len(values)):
                 trial.report(score(values[:k + 1], study.objective), step=k + 1)
                 reported = k + 1
@@ -214,12 +293,33 @@ def run_trial(study: Study, out: Path, trial) -> float:
                     raise optuna.TrialPruned(f"pruned at curve row {k + 1}")
             if ended:
                 break
+            if time.monotonic() - looked > study.heartbeat_s:
+                optuna.storages.fail_stale_trials(trial.study)
+                looked = time.monotonic()
             time.sleep(POLL_S)  # a run's curve.csv grows on disk: there is nothing to block on
     finally:
-        _stop(p)
-    if p.returncode != 0:
-        raise RunFailed(f"run {name} exited with {p.returncode} (see {runs / name})")
+        run.stop()
+    why = run.failure()
+    if why is not None:
+        raise RunFailed(f"run {name} {why}")
     return score(values, study.objective)
+
+
+class StaleTrial:
+    """A dead worker's trial, found by its stale heartbeat: its Slurm job cancelled (a local run died with
+    its worker), then tried again with the same values (Optuna's RetryHeartbeatStaleTrialCallback)."""
+
+    def __init__(self, retries: int):
+        from optuna.storages import RetryHeartbeatStaleTrialCallback
+
+        self.retry = RetryHeartbeatStaleTrialCallback(max_retry=retries)
+
+    def __call__(self, study, trial) -> None:
+        job = trial.user_attrs.get("slurm_job")
+        if job:
+            cancel(job)
+            print(f"trial {trial.number}'s worker is gone: its job {job} cancelled", file=sys.stderr, flush=True)
+        self.retry(study, trial)
 
 
 def _storage(study: Study):
@@ -229,10 +329,8 @@ def _storage(study: Study):
 
     # Heartbeats and their retry are "experimental" in Optuna's words; they are what this relies on.
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-    from optuna.storages import RetryHeartbeatStaleTrialCallback
-
     return optuna.storages.RDBStorage(study.storage, heartbeat_interval=study.heartbeat_s, grace_period=study.grace_s,
-                                      heartbeat_stale_trial_callback=RetryHeartbeatStaleTrialCallback(max_retry=study.retries))
+                                      heartbeat_stale_trial_callback=StaleTrial(study.retries))
 
 
 def open_study(study: Study, create: bool = False):
@@ -256,8 +354,9 @@ def _finished(s) -> int:
     return len(s.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
 
 
-def worker(study: Study, out: Path) -> int:
-    """Trials one after another until the study holds `trials` finished ones."""
+def worker(study: Study, out: Path, slurm_argv: list[str] | None = None) -> int:
+    """Trials one after another until the study holds `trials` finished ones (each a Slurm job of its own
+    with `slurm_argv`, ipe-slurm's flags; on this machine without)."""
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -268,7 +367,7 @@ def worker(study: Study, out: Path) -> int:
             print(f"error: study {study.name}: {most} trials and only {_finished(s)} finished", file=sys.stderr)
             return 1
         # One trial a call: Optuna fails the trials of dead workers (stale heartbeats) as each starts.
-        s.optimize(lambda t: run_trial(study, out, t), n_trials=1, catch=(RunFailed,), gc_after_trial=False)
+        s.optimize(lambda t: run_trial(study, out, t, slurm_argv), n_trials=1, catch=(RunFailed,), gc_after_trial=False)
     return 0
 
 
@@ -308,12 +407,24 @@ def status(study: Study) -> str:
         value = "" if t.value is None else f" {study.objective} {t.value:.6g}"
         steps = f" rows {max(t.intermediate_values)}" if t.intermediate_values else ""
         again = f" (again: trial {retried})" if retried is not None else ""
-        rows.append(f"  trial {t.number:3d} {t.state.name:8s}{value}{steps}{again} {t.params}")
+        job = f" job {t.user_attrs['slurm_job']}" if t.user_attrs.get("slurm_job") else ""
+        rows.append(f"  trial {t.number:3d} {t.state.name:8s}{value}{steps}{again}{job} {t.params}")
     try:
         rows.append(f"best: trial {s.best_trial.number}, {study.objective} {s.best_value:.6g}, {s.best_params}")
     except ValueError:
         rows.append("best: none yet")
     return "\n".join(rows)
+
+
+def _check_slurm(slurm_argv: list[str]) -> None:
+    """ipe-slurm's flags, before any trial is submitted: a run's flag here would be every trial's, behind
+    the study's back."""
+    from deploy import slurm
+
+    slurm.need_slurm("sbatch")
+    _, rest = slurm.split(slurm_argv)
+    if rest:
+        raise GridError(f"not ipe-slurm flags: {' '.join(rest)} (a run's flags go in the study's [base] or [space])")
 
 
 def main(argv: list[str]) -> int:
@@ -323,11 +434,17 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--out", type=Path, help="where the trials' runs and best.toml go (default runs/tune/<name>)")
     ap.add_argument("--workers", type=int, help="trials at once on this machine (default: the study's)")
     ap.add_argument("--worker", action="store_true", help="be one worker (what the command starts K of; "
-                    "also what a Slurm job or another machine runs)")
+                    "also what another machine runs)")
     ap.add_argument("--status", action="store_true", help="print the study's trials and its best, and exit")
-    args = ap.parse_args(argv)
+    ap.add_argument("--slurm", action="store_true", help="every trial a Slurm job of its own (ipe-slurm); the "
+                    "flags this command does not know go to ipe-slurm (--partition, --time, --nodes, ...)")
+    args, slurm_argv = ap.parse_known_args(argv)
+    if slurm_argv and not args.slurm:
+        ap.error(f"unrecognized arguments: {' '.join(slurm_argv)}")
     try:
         study = load_study(args.study)
+        if args.slurm:
+            _check_slurm(slurm_argv)
     except GridError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -337,10 +454,11 @@ def main(argv: list[str]) -> int:
         print(status(study))
         return 0
     if args.worker:
-        return worker(study, out)
+        return worker(study, out, slurm_argv if args.slurm else None)
     s = open_study(study, create=True)  # before the workers race to create it
     k = args.workers or study.workers
-    cmd = [sys.executable, "-m", "experiments", "tune", str(args.study), "--out", str(out), "--worker"]
+    cmd = [sys.executable, "-m", "experiments", "tune", str(args.study), "--out", str(out.resolve()), "--worker",
+           *(["--slurm", *slurm_argv] if args.slurm else [])]
     procs = [subprocess.Popen(cmd, cwd=ROOT, preexec_fn=_die_with_parent) for _ in range(k)]
     codes = [p.wait() for p in procs]
     for code in codes:

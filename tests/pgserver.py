@@ -1,6 +1,7 @@
 """A real PostgreSQL server for a test: Debian's binaries (deploy/setup-postgres.sh installs them), a
-data folder of its own made by initdb, a port of its own on 127.0.0.1, run as the `postgres` user
-(the server refuses root), stopped by its pid."""
+data folder of its own made by initdb, a port of its own on 127.0.0.1 (or on an address inside a
+network namespace: `inside`, a command prefix such as nsenter's), run as the `postgres` user (the
+server refuses root), stopped by its pid."""
 
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ def _bin() -> Path | None:
 
 
 class Postgres:
-    def __init__(self):
+    def __init__(self, inside: list[str] | tuple[str, ...] = (), host: str = "127.0.0.1"):
         if _bin() is None:
             subprocess.run(["bash", str(ROOT / "deploy" / "setup-postgres.sh")], check=True, capture_output=True)
         bindir = _bin()
@@ -34,31 +35,30 @@ class Postgres:
         # Not under pytest's tmp_path: its folders are root's alone, and the server runs as postgres.
         self.folder = Path(tempfile.mkdtemp(prefix="ipe-pg-"))
         os.chown(self.folder, user.pw_uid, user.pw_gid)
-        data, self.port = self.folder / "data", free_port()
+        data, self.port = self.folder / "data", free_port()  # free here; a new namespace has every port free
+        self.bindir, self.inside, self.host = bindir, list(inside), host
         as_pg = ["runuser", "-u", "postgres", "--"]
         subprocess.run([*as_pg, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "ipe", "--no-sync"],
                        check=True, capture_output=True)
+        with open(data / "pg_hba.conf", "a") as hba:  # initdb's -A trust covers the loopback alone
+            hba.write(f"host all all {host}/32 trust\n")
         self.log = open(self.folder / "server.log", "w")
-        self.proc = subprocess.Popen([*as_pg, str(bindir / "postgres"), "-D", str(data), "-p", str(self.port),
-                                      "-c", "listen_addresses=127.0.0.1",
+        self.proc = subprocess.Popen([*self.inside, *as_pg, str(bindir / "postgres"), "-D", str(data), "-p",
+                                      str(self.port), "-c", f"listen_addresses={host}",
                                       "-c", f"unix_socket_directories={self.folder}", "-c", "fsync=off"],
                                      stdout=self.log, stderr=subprocess.STDOUT)
-        self.url = f"postgresql+psycopg://ipe@127.0.0.1:{self.port}/postgres"
+        self.url = f"postgresql+psycopg://ipe@{host}:{self.port}/postgres"
         self._wait_ready(60.0)
 
     def _wait_ready(self, timeout: float) -> None:
-        import psycopg
-
+        """Until the server takes connections, asked where its clients are (pg_isready, in `inside`)."""
         deadline = time.monotonic() + timeout
-        while True:
+        ask = [*self.inside, str(self.bindir / "pg_isready"), "-h", self.host, "-p", str(self.port), "-U", "ipe",
+               "-d", "postgres", "-t", "2"]
+        while subprocess.run(ask, capture_output=True).returncode != 0:
             assert self.proc.poll() is None, (self.folder / "server.log").read_text()
-            try:
-                psycopg.connect(f"host=127.0.0.1 port={self.port} user=ipe dbname=postgres", connect_timeout=2).close()
-                return
-            except psycopg.OperationalError:
-                if time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)  # the server is starting: there is nothing to block on
+            assert time.monotonic() < deadline, f"PostgreSQL not ready after {timeout:.0f} s"
+            time.sleep(0.2)  # the server is starting: there is nothing to block on
 
     @property
     def pid(self) -> int:

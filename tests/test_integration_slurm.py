@@ -12,6 +12,8 @@ partition), everything submitted and watched from a "login" namespace, as a user
   node with room, over TLS; with no room, the run ends degraded and the grid does not count it; a
   failing squeue changes nothing;
 - the first node lost: its guard requeues the job and fences the lost attempt off;
+- a hyperparameter study whose trials are Slurm jobs, on PostgreSQL in the login namespace: a dead
+  worker's queued job cancelled and its trial tried again, a trial pruned, the best found;
 - bad input.
 
 The tests read the processes' events (proto/events.py) and the run folders' JSON, not their logs.
@@ -20,13 +22,16 @@ Skipped, saying why, where Slurm cannot be installed or namespaces made."""
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
 from conftest import PY, ROOT, SMALL_RUN, curve_is_continuous
-from slurmcluster import FABRIC, GRACE_S, NET, Cluster, missing
+from slurmcluster import FABRIC, GRACE_S, LOGIN_ADDR, NET, Cluster, missing
+from test_integration_tune import STUDY as LOCAL_STUDY
 
 from proto import events as run_events
 
@@ -391,6 +396,99 @@ def test_the_table1_grid_runs_on_the_cluster_at_a_tiny_budget(tmp_path, cluster)
     for run in (out / "runs").iterdir():
         end = run_done(run)
         assert end["exit"] == 0 and end["env_steps"] >= 1000 and not end["degraded"], (run.name, end)
+
+
+# The tuning study of tests/test_integration_tune.py, its trials Slurm jobs: seeds in the random phase,
+# whose rows are fixed (seed 1's 4.5 is below seed 0's 7.0 and seed 3's 10.0); three trials, one worker.
+STUDY = (LOCAL_STUDY.split("[[enqueue]]")[0].replace('name = "pendulum-seeds"', 'name = "sl-seeds"')
+         .replace("trials = 4", "trials = 3").replace("workers = 2", "workers = 1")
+         + "".join(f"[[enqueue]]\nseed = {seed}\n" for seed in (3, 0, 1)))
+
+
+TRIALS = """
+import json, sys, warnings
+import optuna
+from optuna.storages import RetryHeartbeatStaleTrialCallback as R
+warnings.simplefilter("ignore")
+print(json.dumps([{"number": t.number, "state": t.state.name, "params": t.params, "again": R.retried_trial_number(t),
+                   "job": t.user_attrs.get("slurm_job"), "rows": sorted(t.intermediate_values)}
+                  for t in optuna.load_study(study_name=sys.argv[2], storage=sys.argv[1]).get_trials()]))
+"""
+
+
+def _worker(parent: int) -> int:
+    """The pid of the tune worker `parent` started."""
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = open(f"/proc/{pid}/stat").read()
+            cmd = open(f"/proc/{pid}/cmdline").read().split("\0")
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and "--worker" in cmd:
+            return int(pid)
+    raise AssertionError(f"no tune worker under {parent}")
+
+
+def test_a_study_s_trials_are_slurm_jobs_a_dead_worker_s_job_is_cancelled_and_its_trial_retried(tmp_path,
+                                                                                                  cluster):
+    from pgserver import Postgres
+
+    pg = Postgres(inside=cluster.inside("login", []), host=LOGIN_ADDR)  # where the workers are
+    blocker = None
+    tune = victim = None
+    try:
+        study, out = tmp_path / "study.toml", tmp_path / "tune"
+        study.write_text(STUDY.format(url=pg.url))
+        cmd = [PY, "-m", "experiments", "tune", str(study), "--out", str(out), "--slurm", "--head-learners", "1",
+               "--learners-per-node", "1", "--cpus-per-learner", "1"]
+        # Every node taken: the first trial's job waits in the queue.
+        blocker = cluster.run("sbatch", "--parsable", "-N", "4", "--exclusive", "-J", "blocker", "--wrap",
+                              "sleep 900").stdout.strip()
+        wait_for(cluster, lambda: cluster.job_state(blocker) == "RUNNING", 60, "the blocking job to run")
+        said = tmp_path / "victim.out"
+        with open(said, "w") as f:
+            victim = cluster.popen(*cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+        first = out / "runs" / "sl-seeds-0"
+        wait_for(cluster, lambda: (first / "slurm" / "job.json").exists() or victim.poll() is not None, 120,
+                 "trial 0's job")
+        assert victim.poll() is None, said.read_text()
+        j0 = job_of(first)
+        assert cluster.job_state(j0) == "PENDING"
+        os.kill(_worker(victim.pid), signal.SIGKILL)  # trial 0's heartbeat stops; its job stays queued
+        assert victim.wait(60) == 1  # no trial finished by its one worker
+        tune = cluster.popen(*cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                             start_new_session=True)
+        # The live worker, waiting on its own trial's job, finds trial 0 stale and cancels its job.
+        wait_for(cluster, lambda: cluster.job_field(j0, "JobState") == "CANCELLED", 60, "trial 0's job cancelled")
+        assert not (first / "slurm" / "exit.json").exists()  # it never ran
+        cluster.run("scancel", blocker)
+        t0 = time.monotonic()
+        text, _ = tune.communicate(timeout=600)
+        assert tune.returncode == 0, text[-3000:]
+        trials = json.loads(cluster.run(PY, "-c", TRIALS, pg.url, "sl-seeds").stdout)
+        by = {t["number"]: t for t in trials}
+        assert by[0]["state"] == "FAIL" and by[0]["job"] == j0, trials
+        again = [t for t in trials if t["again"] == 0]
+        assert len(again) == 1 and again[0]["params"] == {"seed": 3} and again[0]["state"] == "COMPLETE", trials
+        assert by[1]["params"] == {"seed": 0} and by[1]["state"] == "COMPLETE", trials
+        assert by[2]["params"] == {"seed": 1} and by[2]["state"] == "PRUNED" and by[2]["rows"] == [1], trials
+        jobs = [t["job"] for t in trials]
+        assert len(set(jobs)) == 4 and all(jobs), trials  # one job a trial
+        for t in (by[1], again[0]):
+            folder = out / "runs" / f"sl-seeds-{t['number']}"
+            assert read_json(folder / "slurm" / "exit.json")["exit"] == 0 and job_of(folder) == t["job"]
+        assert all(cluster.job_state(j) is None for j in jobs)  # the pruned trial's job too: none left
+        assert "seed = 3" in (out / "best.toml").read_text()
+        assert f"job {j0}" in text, text[-3000:]  # the status the command ends with
+        print(f"tuning on Slurm: {len(trials)} trials as jobs (2 complete, 1 pruned, 1 cancelled in the queue and "
+              f"retried) in {time.monotonic() - t0:.0f} s from the cluster's release")
+    finally:
+        for p in (victim, tune):
+            if p is not None and p.poll() is None:
+                os.killpg(p.pid, signal.SIGKILL)
+        if blocker:
+            cluster.run("scancel", blocker, check=False)
+        pg.stop()
 
 
 def test_bad_input_gets_one_line_and_nothing_is_submitted(tmp_path, cluster):

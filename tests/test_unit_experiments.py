@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from experiments import stats
 from experiments.grid import GridError, parse_grid
@@ -299,3 +300,24 @@ def test_a_bad_study_file_is_one_clear_error(tmp_path, change, says):
     path.write_text(good.replace(*change, 1))
     with pytest.raises(GridError, match=re.escape(says)):
         load_study(path)
+
+
+@pytest.mark.parametrize("extra, code, says", [
+    (["--partition", "batch"], 2, "unrecognized arguments: --partition batch"),  # Slurm flags need --slurm
+    (["--slurm", "--rho", "3"], 2, "not ipe-slurm flags: --rho 3"),  # a run's flag belongs to the study
+    (["--slurm", "--nodes", "0"], 2, "--nodes must be >= 1"),
+])
+def test_bad_slurm_flags_of_a_study_are_one_clear_error_before_anything_runs(tmp_path, extra, code, says):
+    from test_integration_tune import STUDY
+
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.format(url=f"sqlite:///{tmp_path}/x.db"))
+    fake = tmp_path / "bin"
+    fake.mkdir()
+    (fake / "sbatch").write_text("#!/bin/sh\nexit 1\n")  # found on the PATH; never run: refused before
+    (fake / "sbatch").chmod(0o755)
+    p = subprocess.run([sys.executable, "-m", "experiments", "tune", str(study), "--out", str(tmp_path / "out"),
+                        *extra], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"})
+    assert p.returncode == code and says in p.stderr, p.stderr
+    assert not (tmp_path / "x.db").exists()  # no study was made

@@ -28,6 +28,7 @@ from chief.methods import METHODS
 from experiments.grid import Grid, GridError, Variant, counts_as_complete, load_grid, marker_of, tomllib
 
 FINAL_POINTS = 3
+PAPER_STEPS = 1_000_000  # the budget of the paper's Table 1
 # The paper's Table 1 (steady state after 10^6 environment steps, gym's MuJoCo v1 envs, 5 seeds).
 PAPER_TABLE1 = {
     "Hopper": {"ipe": 3729.92, "reload": 3619.04, "eso": 3745.77, "drl": 3456.30, "single": 2555.85},
@@ -93,6 +94,12 @@ def paper_value(variant: Variant, env: str) -> float | None:
     return PAPER_TABLE1.get(env.split("-")[0], {}).get(variant.method)
 
 
+def paper_mark(grid: Grid, variant: Variant, env: str) -> float | None:
+    """The paper's Table 1 value a plot marks for `variant`: only at the paper's budget, since Table 1 is a
+    steady state after 10^6 steps and a shorter curve is not expected to reach it."""
+    return paper_value(variant, env) if grid.env_steps >= PAPER_STEPS else None
+
+
 def on_grid(x: np.ndarray, c: Curve, column: str) -> np.ndarray:
     return np.interp(x, c.steps, getattr(c, column))
 
@@ -120,6 +127,10 @@ def plot_env(folder: Path, grid: Grid, env: str, runs: dict[tuple[str, str], dic
         if max(c.learners for c in curves) > 1:
             mean = np.stack([on_grid(x, c, "mean_return") for c in curves]).mean(0)
             ax.plot(x, mean, color=colour, linestyle="--", linewidth=1, label=f"{v.label} (mean over learners)")
+        paper = paper_mark(grid, v, env)
+        if paper is not None:
+            ax.axhline(paper, color=colour, linestyle=":", linewidth=1, label=f"{v.label}: the paper's Table 1 "
+                       f"({paper:.0f}, v1 env)")
         drawn = True
     if not drawn:
         plt.close(fig)

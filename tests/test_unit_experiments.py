@@ -58,6 +58,16 @@ def test_a_grid_is_seeds_by_envs_by_variants_with_their_flags():
     assert (serial.updating_learners, serial.updates_per_env_step) == (1, 4)  # one process, IPE's updates
 
 
+def test_a_plot_marks_the_papers_table1_value_only_at_the_papers_budget():
+    from experiments.report import paper_mark
+
+    ant = parse_grid(GRID.replace('"Hopper-v5"', '"Ant-v5"').replace("12000", "1000000"))
+    ipe, x4 = ant.variants
+    assert paper_mark(ant, ipe, "Ant-v5") == 5501.87  # Table 1, IPE-TD3 on Ant
+    assert paper_mark(ant, x4, "Ant-v5") is None  # TD3 x4: not a row of the paper's
+    assert paper_mark(parse_grid(GRID), parse_grid(GRID).variants[0], "Hopper-v5") is None  # 12000 steps
+
+
 def test_the_time_left_is_the_cost_of_what_is_left_over_the_cores(tmp_path):
     """One complete ipe run of 12000 env steps took 600 s on 2 cores: 0.1 core-s per env step, 0.025 per
     update. Left: 2 ipe runs (0.1 each step) and 3 single-x4 runs (4 updates per step: 0.1 too)."""

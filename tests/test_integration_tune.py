@@ -13,6 +13,8 @@ import os
 import signal
 import subprocess
 import time
+import urllib.request
+from pathlib import Path
 
 import pytest
 from conftest import PY, ROOT, finish, free_port, local_sh
@@ -90,6 +92,18 @@ def _worker_of(run: str) -> int | None:
     return None
 
 
+def _get_json(url: str, server: subprocess.Popen, timeout: float = 60.0) -> dict:
+    """GET `url` once `server` answers (it has just been started: no event says when it listens)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with urllib.request.urlopen(url, timeout=5) as r:
+                return json.loads(r.read())
+        except OSError:
+            assert server.poll() is None and time.monotonic() < deadline, f"{url} never answered"
+            time.sleep(0.2)  # polling a port: there is nothing to block on
+
+
 def test_a_study_on_postgres_prunes_retries_a_dead_workers_trial_and_replays_its_best(tmp_path, postgres):
     import optuna
     from optuna.storages import RetryHeartbeatStaleTrialCallback
@@ -135,6 +149,19 @@ def test_a_study_on_postgres_prunes_retries_a_dead_workers_trial_and_replays_its
     st = subprocess.run([PY, "-m", "experiments", "tune", str(study_file), "--out", str(out), "--status"], cwd=ROOT,
                         capture_output=True, text=True, timeout=120)
     assert st.returncode == 0 and "PRUNED" in st.stdout and "(again: trial 0)" in st.stdout, st.stdout + st.stderr
+    # Optuna's dashboard on the study's database, as the docs give it: every trial, in its state.
+    port = free_port()
+    dash = subprocess.Popen([str(Path(PY).parent / "optuna-dashboard"), postgres.url, "--port", str(port), "--quiet"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        shown = _get_json(f"http://127.0.0.1:{port}/api/studies", dash)
+        sid = next(x["study_id"] for x in shown["study_summaries"] if x["study_name"] == "pendulum-seeds")
+        seen = {t["number"]: t["state"] for t in _get_json(f"http://127.0.0.1:{port}/api/studies/{sid}?after=0",
+                                                            dash)["trials"]}
+        assert seen == {t.number: t.state.name.title() for t in trials}, seen
+    finally:
+        dash.terminate()
+        dash.wait(30)
     # The best trial's config, run again.
     again = local_sh(["--config", str(best), "--run", "best", "--run-dir", str(tmp_path), "--endpoint",
                       f"tcp/127.0.0.1:{free_port()}"])

@@ -245,7 +245,18 @@ def test_a_preempted_run_checkpoints_in_its_grace_and_past_its_requeue_cap_stops
     # Submitted again through the grid: from its checkpoints, to its end.
     p = experiments(cluster, "run", str(grid), "--out", str(out), "--slurm", *slurm)
     assert p.returncode == 0, p.stdout + p.stderr
-    wait_for(cluster, lambda: _state(cluster, grid, out).get(name, ("",))[0] == "complete", 400, "the run complete")
+    # The last attempt spends nearly all of the budget at the host's speed: a deadline on its progress (a
+    # new curve row within 240 s, Slurm's hold included), not on its length (406 s on a loaded host, seen once).
+    def rows() -> int:
+        return len((folder / "curve.csv").read_text().splitlines()) if (folder / "curve.csv").exists() else 0
+
+    def done() -> bool:
+        return _state(cluster, grid, out).get(name, ("",))[0] == "complete"
+
+    while not done():
+        seen = rows()
+        wait_for(cluster, lambda seen=seen: rows() > seen or done(), 240,
+                 f"the run's next curve row after {seen - 1} rows, or its end", every=2, folder=folder)
     # What the preemptions cost: no time step redone (each learner went on from its stop checkpoint).
     assert resumes(folder, n) == stops(folder, n)
     end = run_done(folder)

@@ -277,10 +277,9 @@ def run_trial(study: Study, out: Path, trial, slurm_argv: list[str] | None = Non
     runs.mkdir(parents=True, exist_ok=True)
     flags = [a for key, value in {**study.base, **params}.items() for a in flag_args(key, value)]
     trial.set_user_attr("run", name)
-    trial.set_user_attr("slurm_job", "")  # a retried trial's attrs are its first try's
     run = LocalRun(flags, runs, name) if slurm_argv is None else SlurmRun(slurm_argv, flags, runs, name)
-    if isinstance(run, SlurmRun):
-        trial.set_user_attr("slurm_job", run.job)
+    # Always set: a retried trial's attrs are its first try's, whose job is not this one's.
+    trial.set_user_attr("slurm_job", run.job if isinstance(run, SlurmRun) else "")
     reported, looked = 0, time.monotonic()
     try:
         while True:

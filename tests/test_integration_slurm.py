@@ -453,8 +453,8 @@ def test_a_study_s_trials_are_slurm_jobs_a_dead_worker_s_job_is_cancelled_and_it
         cmd = [PY, "-m", "experiments", "tune", str(study), "--out", str(out), "--slurm", "--head-learners", "1",
                "--learners-per-node", "1", "--cpus-per-learner", "1"]
         # Every node taken: the first trial's job waits in the queue.
-        blocker = cluster.run("sbatch", "--parsable", "-N", "4", "--exclusive", "-J", "blocker", "--wrap",
-                              "sleep 900").stdout.strip()
+        blocker = cluster.run("sbatch", "--parsable", "-N", "4", "--exclusive", "-J", "blocker", "-o",
+                              str(tmp_path / "blocker.out"), "--wrap", "sleep 900").stdout.strip()
         wait_for(cluster, lambda: cluster.job_state(blocker) == "RUNNING", 60, "the blocking job to run")
         said = tmp_path / "victim.out"
         with open(said, "w") as f:

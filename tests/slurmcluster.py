@@ -246,6 +246,26 @@ class Cluster:
         out = self.run("sinfo", "-h", "-N", "-o", "%N %t").stdout
         return sorted({line.split()[0] for line in out.splitlines() if line.split()[1].startswith("comp")})
 
+    def in_service(self, timeout: float = 240.0) -> None:
+        """Until every node is idle, as a test expects to find the cluster. A node back from being lost
+        can come back drained, "Kill task failed": its slurmstepd was still retrying, over the links that
+        were down, to report its step's end when the job's kill came, and Slurm drains a node whose step
+        outlives UnkillableStepTimeout. A site's admin resumes such a node; so does this, and only such a
+        node: any other drain is left and times out here with sinfo's reasons."""
+        deadline = time.monotonic() + timeout
+        while True:
+            rows = [line.split(None, 2) for line in
+                    self.run("sinfo", "-h", "-N", "-o", "%N %t %E").stdout.splitlines() if line.strip()]
+            if {r[0] for r in rows} == set(self.nodes) and all(r[1] == "idle" for r in rows):  # a row a partition
+                return
+            killed = {r[0] for r in rows if r[1] == "drain" and r[2:] and r[2].startswith("Kill task failed")}
+            for name in sorted(killed):
+                self.run("scontrol", "update", f"NodeName={name}", "State=RESUME", check=False)
+            if time.monotonic() > deadline:
+                raise AssertionError(f"timed out after {timeout:.0f} s waiting for every node idle: "
+                                     + "; ".join(" ".join(r) for r in rows))
+            time.sleep(1.0)  # polling slurmctld's view of its nodes: there is nothing to block on
+
     def job_state(self, job: str) -> str | None:
         """squeue's state of `job` (PENDING, RUNNING, ...), or None once it left the queue."""
         out = self.run("squeue", "-h", "-j", job, "-o", "%T", check=False).stdout.strip()

@@ -53,6 +53,12 @@ def cluster(tmp_path_factory):
         c.stop()
 
 
+@pytest.fixture(autouse=True)
+def every_node_in_service(cluster):
+    """Each test starts on all four nodes, whatever the test before it lost and restored."""
+    cluster.in_service()
+
+
 def ipe_slurm(cluster: Cluster, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return cluster.run(PY, "-m", "deploy.slurm", *args, cwd=ROOT, timeout=timeout, check=False)
 
